@@ -1,0 +1,137 @@
+"""Map files: parse, load and check them against a set of agents.
+
+A map is plain text, one character per cell: ``.`` free, ``~`` puddle, ``#`` wall. The top
+line is the highest y, so a file reads like the plot; `parse_map` reverses the lines so that
+row index = y.
+
+Shipped maps (``envs/maps/*.txt``):
+
+- ``puddle25``: our reconstruction of the paper's Fig. 2, which the text lacks. A 25 x 25
+  world with a large central puddle (x 7..17, y 7..17, with ragged edges) and a puddle
+  barrier that runs from that block down to the bottom edge at x 17..18. The central block
+  cuts every straight start-goal line of Table 1 (the four diagonals and the two axes through
+  (12, 12)), so every agent must detour around it. The barrier closes the lower-right
+  corridor, which breaks the symmetry between the two 40-step routes of agent 1
+  ((2, 2) -> (22, 22)): its best route runs up the left side and then right along the top
+  ("along the upper left", Fig. 7). Starts and goals sit at least four cells from any puddle,
+  so the best routes stay puddle free even with slip. `tests/test_maps.py` checks all of this
+  by value iteration on the true MDP.
+- ``maze9``: a 9 x 9 maze with walls and one puddle, for tests of walls; `MAZE9_AGENTS` gives
+  agents for it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.world import FREE, PUDDLE, WALL, World
+
+MAP_DIR = Path(__file__).with_name("maps")
+MAP_NAMES: tuple[str, ...] = tuple(sorted(p.stem for p in MAP_DIR.glob("*.txt")))
+"""Names of the shipped maps, usable in `load_map`."""
+CELL_CHARS = {".": FREE, "~": PUDDLE, "#": WALL}
+MAZE9_AGENTS = (((0, 0), (8, 8)), ((8, 8), (0, 0)))
+"""Agents for the ``maze9`` map: corner to corner, both ways."""
+
+
+class MapError(ValueError):
+    """A map file or an agent set that cannot be used; the message names the problem."""
+
+
+def parse_map(text: str, name: str = "custom") -> np.ndarray:
+    """Cells of a map text as a [height, width] int8 array, row index = y.
+
+    Raises MapError naming the problem and the 1-based line of the file. Trailing blank
+    lines are ignored; any other blank line counts as a ragged line.
+    """
+    lines = [line.rstrip("\r") for line in text.split("\n")]
+    while lines and lines[-1] == "":
+        lines.pop()
+    if not lines:
+        raise MapError(f"map {name!r}: empty file (line 1): no cells")
+    width = len(lines[0])
+    rows = []
+    for number, line in enumerate(lines, start=1):
+        if len(line) != width:
+            raise MapError(
+                f"map {name!r}: ragged lines: line {number} has {len(line)} cells, "
+                f"line 1 has {width}")
+        for column, char in enumerate(line, start=1):
+            if char not in CELL_CHARS:
+                raise MapError(
+                    f"map {name!r}: unknown character {char!r} at line {number}, column "
+                    f"{column}; use '.' free, '~' puddle, '#' wall")
+        rows.append([CELL_CHARS[c] for c in line])
+    return np.array(rows[::-1], dtype=np.int8)
+
+
+def load_map(name_or_path: str | Path = "puddle25", slip: float = 0.2,
+             device: str | torch.device = "cpu") -> World:
+    """A World from a shipped map name (see MAP_NAMES) or from a map file path."""
+    key = str(name_or_path)
+    if key in MAP_NAMES:
+        path, name = MAP_DIR / f"{key}.txt", key
+    else:
+        path = Path(key)
+        if not path.is_file():
+            raise MapError(
+                f"unknown map {key!r}: not a file and not one of the shipped maps "
+                f"{list(MAP_NAMES)}")
+        name = path.stem
+    return World.from_cells(parse_map(path.read_text(), name), slip=slip, name=name,
+                            device=device)
+
+
+def reachable(world: World, start: int) -> np.ndarray:
+    """[S] bool: the states a sequence of moves can reach from `start` (puddles passable)."""
+    nxt = world.next_state.cpu().numpy()
+    seen = np.zeros(world.n_states, dtype=bool)
+    seen[start] = True
+    queue = deque([start])
+    while queue:
+        s = queue.popleft()
+        for t in nxt[s]:
+            if not seen[t]:
+                seen[t] = True
+                queue.append(int(t))
+    return seen
+
+
+def validate_agents(world: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]]
+                    ) -> None:
+    """Raise MapError naming the agent (1-based) and the problem if any agent is unusable.
+
+    Problems: start or goal outside the grid, in a wall or in a puddle; start == goal; goal
+    unreachable from start.
+    """
+    cells = world.cells.cpu().numpy()
+    for number, (start, goal) in enumerate(agents, start=1):
+        for what, (x, y) in (("start", start), ("goal", goal)):
+            if not (0 <= x < world.width and 0 <= y < world.height):
+                raise MapError(
+                    f"agent {number}: {what} ({x}, {y}) is outside the {world.width} x "
+                    f"{world.height} grid of map {world.name!r}")
+            kind = cells[world.state(x, y)]
+            if kind == WALL:
+                raise MapError(f"agent {number}: {what} ({x}, {y}) is in a wall")
+            if kind == PUDDLE:
+                raise MapError(f"agent {number}: {what} ({x}, {y}) is in a puddle")
+        if tuple(start) == tuple(goal):
+            raise MapError(f"agent {number}: start == goal {tuple(start)}")
+        if not reachable(world, world.state(*start))[world.state(*goal)]:
+            raise MapError(
+                f"agent {number}: goal {tuple(goal)} is unreachable from start {tuple(start)}")
+
+
+def agent_tensors(world: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]],
+                  device: str | torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(start [A], goal [A]) long state indices of `agents`, on `device` (default: world's)."""
+    device = world.device if device is None else device
+    start = torch.tensor([world.state(*s) for s, _ in agents], dtype=torch.long, device=device)
+    goal = torch.tensor([world.state(*g) for _, g in agents], dtype=torch.long, device=device)
+    return start, goal

@@ -1,0 +1,355 @@
+"""The paper's figures from loaded runs, one function per figure.
+
+Every function takes the dict of loaded runs (case name -> Run, as `kshare_torch.runs.load_run`
+gives) and returns a matplotlib Figure, or None when a case it needs is missing (logged).
+Curves are the mean over agents, then over runs; bands are pointwise 95% percentile
+bootstraps over runs (`stats.bootstrap_band`), computed on the curves after the trailing
+smoothing, so the band is that of the plotted line.
+
+Examples:
+    >>> from kshare_torch.stats import make_synthetic_run
+    >>> runs = {"case1": make_synthetic_run(), "case2": make_synthetic_run(seed=1),
+    ...         "case3": make_synthetic_run(seed=2)}
+    >>> fig = fig4_gain_cases_1_3(runs)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LogNorm  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from kshare_torch import stats  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+SMOOTH = 10
+"""Trailing window of the plotted gain curves (readability only; measures use raw gains)."""
+N_BOOT = 1000
+
+LABELS = {
+    "case1": "case 1 (Q-learning)", "case2": "case 2 (Dyna-Q)",
+    "case3": "case 3 (no sharing)", "case4": "case 4 (pairs)", "case5": "case 5 (quads)",
+    "case6": "case 6 (all 8)", "case7": "case 7 (same side)", "case8": "case 8 (opposite)",
+    "case9": "case 9 (four corners)", "case3_trial": "case 3, trial mode",
+    "case6_trial": "case 6, trial mode",
+}
+
+
+def _label(case: str) -> str:
+    return LABELS.get(case, case)
+
+
+def _need(runs: Mapping[str, Any], cases: Sequence[str], what: str, at_least: int = 1
+          ) -> list[str] | None:
+    """The present cases among `cases`, or None (logged) when fewer than `at_least`."""
+    present = [c for c in cases if c in runs]
+    missing = [c for c in cases if c not in runs]
+    if len(present) < at_least:
+        log.info("skipping %s: cases %s missing", what, ", ".join(missing))
+        return None
+    if missing:
+        log.info("%s: cases %s missing, plotted without them", what, ", ".join(missing))
+    return present
+
+
+def _band(ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0) -> None:
+    """Mean of curves [R, T] with its bootstrap band."""
+    mean, low, high = stats.bootstrap_band(curves, n_boot=N_BOOT, seed=seed)
+    (line,) = ax.plot(x, mean, label=label, lw=1.2)
+    ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, lw=0)
+
+
+def _gain_curves(run: Any, agent: int | None = None, smooth: int = SMOOTH) -> np.ndarray:
+    """[R, T] smoothed gain per run: mean over agents, or one agent's."""
+    g = stats.gain_matrix(run.trials)
+    g = g.mean(axis=1) if agent is None else g[:, agent]
+    return stats.moving_average(g, smooth)
+
+
+def _gain_figure(runs: Mapping[str, Any], cases: Sequence[str], title: str,
+                 smooth: int = SMOOTH) -> Figure | None:
+    present = _need(runs, cases, title)
+    if present is None:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for case in present:
+        c = _gain_curves(runs[case], smooth=smooth)
+        _band(ax, np.arange(1, c.shape[1] + 1), c, _label(case))
+    ax.set_xlabel("real trial")
+    ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def fig4_gain_cases_1_3(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
+    """Fig. 4: gain against real trial, cases 1-3, mean and 95% band over runs."""
+    return _gain_figure(runs, ["case1", "case2", "case3"], "Fig. 4: cases 1-3", smooth)
+
+
+def fig5_gain_cases_3_6(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
+    """Fig. 5: gain against real trial, cases 3-6, mean and 95% band over runs."""
+    return _gain_figure(runs, ["case3", "case4", "case5", "case6"], "Fig. 5: cases 3-6", smooth)
+
+
+def fig6_imaginary_steps(runs: Mapping[str, Any]) -> Figure | None:
+    """Fig. 6: accumulated imaginary steps per agent against real trials, cases 3-6."""
+    present = _need(runs, ["case3", "case4", "case5", "case6"], "Fig. 6")
+    if present is None:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for case in present:
+        im = stats.metric_matrix(runs[case].trials, "imaginary_steps")  # [R, A, T]
+        c = np.cumsum(im, axis=-1).mean(axis=1)  # [R, T]
+        _band(ax, np.arange(1, c.shape[1] + 1), c, _label(case))
+    ax.set_xlabel("real trial")
+    ax.set_ylabel("accumulated imaginary steps (mean per agent)")
+    ax.set_title("Fig. 6: accumulated imaginary steps")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def _grid(run: Any, flat: np.ndarray) -> np.ndarray:
+    """[S] -> [height, width], row index y (plot with origin='lower')."""
+    return np.asarray(flat).reshape(run.config["height"], run.config["width"])
+
+
+def _np(x: Any) -> np.ndarray:
+    return x.numpy() if hasattr(x, "numpy") else np.asarray(x)
+
+
+def fig7_visits_agent1_case3(runs: Mapping[str, Any]) -> Figure | None:
+    """Fig. 7: agent 1's real steps from each cell in case 3, summed over runs."""
+    if _need(runs, ["case3"], "Fig. 7") is None:
+        return None
+    run = runs["case3"]
+    v = _grid(run, _np(run.final["visits"])[:, 0].sum(axis=0))
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    im = ax.imshow(v, origin="lower", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="visits (summed over runs)")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_title("Fig. 7: agent 1's visits, case 3")
+    fig.tight_layout()
+    return fig
+
+
+PLATEAU_CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
+
+
+def plateau_table(runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
+                  ) -> list[dict] | None:
+    """Per case: summed trials to plateau (mean over runs, 95% interval), censored agent-runs.
+
+    None when case 1 (which sets the levels) is missing.
+    """
+    levels = stats.case1_levels(runs)
+    if levels is None:
+        return None
+    rows = []
+    for case in cases:
+        if case not in runs:
+            continue
+        g = stats.gain_matrix(runs[case].trials)
+        if g.shape[1] != levels.size:
+            continue
+        n, cens = stats.trials_to_plateau(g, levels)
+        est, low, high = stats.bootstrap_ci(n.sum(axis=1))
+        rows.append({"case": case, "mean": est, "low": low, "high": high,
+                     "censored": int(cens.sum()), "agent_runs": int(cens.size),
+                     "trials": g.shape[-1]})
+    return rows
+
+
+def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
+    """Fig. 8: summed (over agents) real trials to plateau, mean and 95% interval over runs.
+
+    Hatched bars have censored agents (counted at T, so the bar is a lower bound); the label
+    above says how many agent-runs.
+    """
+    rows = plateau_table(runs)
+    if not rows:
+        log.info("skipping Fig. 8: case 1 (the plateau levels) missing")
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    x = np.arange(len(rows))
+    mean = np.array([r["mean"] for r in rows])
+    err = np.array([[r["mean"] - r["low"] for r in rows], [r["high"] - r["mean"] for r in rows]])
+    bars = ax.bar(x, mean, yerr=err, capsize=4, color="tab:blue", alpha=0.8)
+    for bar, r in zip(bars, rows, strict=True):
+        if r["censored"]:
+            bar.set_hatch("//")
+            ax.annotate(f"{r['censored']}/{r['agent_runs']} censored",
+                        (bar.get_x() + bar.get_width() / 2, r["high"]), ha="center",
+                        va="bottom", fontsize=8)
+    ax.set_xticks(x, [_label(r["case"]) for r in rows], rotation=20, ha="right")
+    ax.set_ylabel("real trials to plateau, summed over agents")
+    ax.set_title("Fig. 8: trials to plateau (90% of case 1's final gain)")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    return fig
+
+
+def fig12_cases_7_9(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
+    """Fig. 12: agent 1's gain (left) and its model's coverage (right), cases 7-9."""
+    present = _need(runs, ["case7", "case8", "case9"], "Fig. 12")
+    if present is None:
+        return None
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for case in present:
+        run = runs[case]
+        g = _gain_curves(run, agent=0, smooth=smooth)
+        x = np.arange(1, g.shape[1] + 1)
+        _band(ax1, x, g, _label(case))
+        cov = stats.metric_matrix(run.trials, "coverage")[:, 0]
+        _band(ax2, x, cov, _label(case))
+    ax1.set_ylabel(f"agent 1's gain (trailing mean of {smooth})")
+    ax2.set_ylabel("agent 1's model coverage (share of (s, a) observed)")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("real trial")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("Fig. 12: cases 7-9")
+    fig.tight_layout()
+    return fig
+
+
+def snapshot_indices(snapshots: Sequence[int], k: int = 3) -> list[int]:
+    """Indices of k snapshot trials spread over the list (all of them when there are <= k)."""
+    n = len(snapshots)
+    if n <= k:
+        return list(range(n))
+    return sorted({int(round(i)) for i in np.linspace(0, n - 1, k)})
+
+
+def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
+    """Fig. 13: cells visited by any agent before three snapshot trials, cases 7-9.
+
+    Rows are cases, columns snapshot trials; counts are summed over agents and runs, on a
+    log colour scale shared by a row; unvisited cells are white.
+    """
+    present = _need(runs, ["case7", "case8", "case9"], "Fig. 13")
+    if present is None:
+        return None
+    ncol = max(len(snapshot_indices(runs[c].final["snapshot_trials"])) for c in present)
+    fig, axes = plt.subplots(len(present), ncol, figsize=(3.9 * ncol, 3.3 * len(present)),
+                             squeeze=False, layout="constrained")
+    for i, case in enumerate(present):
+        run = runs[case]
+        snaps = list(run.final["snapshot_trials"])
+        va = _np(run.final["visits_at"]).sum(axis=(0, 1))  # [K, S]
+        # One log colour scale per case, so its panels compare over time while the few
+        # visits of early snapshots stay visible; unvisited cells are white.
+        norm = LogNorm(vmin=1, vmax=max(2, int(va.max())))
+        cmap = plt.get_cmap("viridis").with_extremes(bad="white")
+        for j, k in enumerate(snapshot_indices(snaps)):
+            ax = axes[i, j]
+            grid = np.ma.masked_less(_grid(run, va[k]).astype(float), 1)
+            im = ax.imshow(grid, origin="lower", cmap=cmap, norm=norm)
+            ax.set_title(f"{_label(case)}, before trial {snaps[k]}", fontsize=9)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        fig.colorbar(im, ax=list(axes[i]), shrink=0.8, label="visits (log; white: none)")
+        for j in range(len(snapshot_indices(snaps)), ncol):
+            axes[i, j].axis("off")
+    fig.suptitle("Fig. 13: visits of all agents (summed over runs)")
+    return fig
+
+
+def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
+    """Step mode against trial mode (SPEC 4): gain of case 3 and case 6 in each mode."""
+    pairs = [(a, b) for a, b in (("case3", "case3_trial"), ("case6", "case6_trial"))
+             if a in runs and b in runs]
+    if not pairs:
+        log.info("skipping the step-vs-trial figure: no case with both modes")
+        return None
+    fig, axes = plt.subplots(1, len(pairs), figsize=(6 * len(pairs), 4.5), squeeze=False)
+    for ax, pair in zip(axes[0], pairs, strict=True):
+        for case in pair:
+            c = _gain_curves(runs[case], smooth=smooth)
+            _band(ax, np.arange(1, c.shape[1] + 1), c,
+                  _label(case) + ("" if case.endswith("_trial") else ", step mode"))
+        ax.set_xlabel("real trial")
+        ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("Step mode vs trial mode")
+    fig.tight_layout()
+    return fig
+
+
+def fig2_map(runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None = None
+             ) -> Figure | None:
+    """Fig. 2: the map with the Table 1 agents, drawn by `kshare_torch.plots.plot_map`.
+
+    None when plot_map (or the world loader) is not importable yet, the run's map cannot be
+    loaded, or no case 1-6 is loaded.
+    """
+    case = next((c for c in ("case1", "case3", "case6", "case2", "case4", "case5")
+                 if c in runs), None)
+    if case is None:
+        log.info("skipping Fig. 2: no case with the Table 1 agents")
+        return None
+    try:
+        from kshare_torch.plots import plot_map
+        if world_loader is None:
+            from kshare_torch.report import default_world_loader as world_loader
+        world = world_loader(runs[case].config)
+    except (ImportError, ValueError, OSError) as e:
+        # No plot_map yet, or the run's map is not a shipped map or file (MapError).
+        log.info("skipping Fig. 2: %s", e)
+        return None
+    agents = [((sx, sy), (gx, gy)) for sx, sy, gx, gy in runs[case].config["agents"]]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    plot_map(world, agents, routes=None, ax=ax)
+    ax.set_title("Fig. 2: puddle world and the agents of Table 1")
+    fig.tight_layout()
+    return fig
+
+
+FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {
+    "fig2_map": fig2_map,
+    "fig4_gain_cases_1_3": fig4_gain_cases_1_3,
+    "fig5_gain_cases_3_6": fig5_gain_cases_3_6,
+    "fig6_imaginary_steps": fig6_imaginary_steps,
+    "fig7_visits_agent1_case3": fig7_visits_agent1_case3,
+    "fig8_trials_to_plateau": fig8_trials_to_plateau,
+    "fig12_cases_7_9": fig12_cases_7_9,
+    "fig13_visits_cases_7_9": fig13_visits_cases_7_9,
+    "fig_step_vs_trial": fig_step_vs_trial,
+}
+"""File stem -> figure function, in report order."""
+
+
+def save_all(runs: Mapping[str, Any], out_dir: str | Path, dpi: int = 120) -> dict[str, Path]:
+    """Draw every figure whose cases are present and write `<out_dir>/<name>.png`.
+
+    Returns name -> path of the figures written (skipped figures are absent).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, fn in FIGURES.items():
+        fig = fn(runs)
+        if fig is None:
+            continue
+        path = out / f"{name}.png"
+        # No metadata, so the same runs give the same bytes.
+        fig.savefig(path, dpi=dpi, metadata={"Software": None})
+        plt.close(fig)
+        paths[name] = path
+    return paths

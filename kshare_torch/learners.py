@@ -1,0 +1,101 @@
+"""Tabular learners as batched tensor updates: rows are agents (flat over runs and agents).
+
+Q-tables are [N, S, 4]. Every function works on all N rows at once and changes state in
+place; a row that should not change is masked with `valid`, never skipped by Python.
+"""
+
+from __future__ import annotations
+
+import torch
+
+N_ACTIONS = 4
+
+
+def epsilon_greedy(q_rows: torch.Tensor, u_explore: torch.Tensor, u_action: torch.Tensor,
+                   u_tie: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """Epsilon-greedy actions with ties among the maxima broken uniformly at random.
+
+    Args:
+        q_rows: [N, 4] the Q-values of each row's state.
+        u_explore, u_action, u_tie: [N] uniforms: explore if u_explore < epsilon, then the
+            random action is floor(4 u_action); otherwise u_tie picks one of the tied maxima.
+    Returns: [N] long actions.
+    """
+    ties = q_rows == q_rows.max(1, keepdim=True).values
+    n_ties = ties.sum(1)
+    k = (u_tie * n_ties).long()  # which of the tied actions, 0-based
+    greedy = (ties.cumsum(1) <= k[:, None]).sum(1)
+    random_action = (u_action * N_ACTIONS).long().clamp(max=N_ACTIONS - 1)
+    return torch.where(u_explore < epsilon, random_action, greedy)
+
+
+def q_update(q: torch.Tensor, s: torch.Tensor, a: torch.Tensor, reward: torch.Tensor,
+             s_next: torch.Tensor, stop: torch.Tensor, valid: torch.Tensor, alpha: float,
+             gamma: float) -> None:
+    """Eq. 1 / 15 / 16 in place: Q(s,a) <- (1-alpha) Q(s,a) + alpha (r + gamma max Q(s',.)).
+
+    Args:
+        q: [N, S, 4].  s, a, s_next: [N] long.  reward: [N] float32.
+        stop: [N] bool, no bootstrap (s' is terminal).  valid: [N] bool, rows to update.
+    """
+    n_rows, n_states, _ = q.shape
+    flat = q.view(-1)
+    row_base = torch.arange(n_rows, device=q.device) * n_states
+    idx = (row_base + s) * N_ACTIONS + a
+    best_next = q.view(-1, N_ACTIONS)[row_base + s_next].max(1).values
+    target = reward + gamma * torch.where(stop, 0.0, best_next)
+    old = flat[idx]
+    flat[idx] = torch.where(valid, (1 - alpha) * old + alpha * target, old)
+
+
+class LastObservationModel:
+    """Dyna-Q's model: for each visited (s, a) of each agent, the last s', reward and ending.
+
+    Planning draws uniformly from the pairs the agent has visited, kept in order of first
+    visit: visited[n, :n_visited[n]].
+
+    Args: n_rows N, n_states S, device.
+    """
+
+    def __init__(self, n_rows: int, n_states: int, device):
+        self.n_states = n_states
+        size = n_rows * n_states * N_ACTIONS
+        self.next_state = torch.zeros(size, dtype=torch.long, device=device)
+        self.reward = torch.zeros(size, device=device)
+        self.terminal = torch.zeros(size, dtype=torch.bool, device=device)
+        self.seen = torch.zeros(size + 1, dtype=torch.bool, device=device)
+        self.visited = torch.zeros(n_rows, n_states * N_ACTIONS + 1, dtype=torch.long,
+                                   device=device)
+        self.n_visited = torch.zeros(n_rows, dtype=torch.long, device=device)
+        self.rows = torch.arange(n_rows, device=device)
+
+    def observe(self, s, a, s_next, reward, terminal, valid) -> None:
+        """Record one real step per row. All [N]; rows with valid False are ignored."""
+        pair = s * N_ACTIONS + a
+        idx = torch.where(valid, self.rows * self.n_states * N_ACTIONS + pair,
+                          self.seen.shape[0] - 1)
+        new = valid & ~self.seen[idx]
+        keep = idx.clamp(max=self.next_state.shape[0] - 1)
+        self.next_state[keep] = torch.where(valid, s_next, self.next_state[keep])
+        self.reward[keep] = torch.where(valid, reward, self.reward[keep])
+        self.terminal[keep] = torch.where(valid, terminal, self.terminal[keep])
+        self.seen[idx] = True
+        # A new pair goes to the end of the row's list; others write to the spare column.
+        column = torch.where(new, self.n_visited, self.visited.shape[1] - 1)
+        self.visited[self.rows, column] = pair
+        self.n_visited += new.long()
+
+    def draw(self, u: torch.Tensor):
+        """A uniformly drawn visited pair per row: s, a, s_next, reward, terminal, valid."""
+        k = (u * self.n_visited).long().clamp(max=(self.n_visited - 1).clamp(min=0))
+        pair = self.visited[self.rows, k]
+        idx = self.rows * self.n_states * N_ACTIONS + pair
+        return (pair // N_ACTIONS, pair % N_ACTIONS, self.next_state[idx], self.reward[idx],
+                self.terminal[idx], self.n_visited > 0)
+
+    def coverage(self, valid_pairs: int) -> torch.Tensor:
+        return self.n_visited.float() / valid_pairs
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"next_state": self.next_state.cpu(), "reward": self.reward.cpu(),
+                "n_visited": self.n_visited.cpu()}

@@ -1,0 +1,431 @@
+"""REPORT.md of a `kshare reproduce` results folder: configuration, timings, the numbers
+behind every figure, the verdict on each claim of SPEC section 6, and the optimality check.
+
+`render_report(results_dir)` (what `kshare report DIR` calls) loads every case folder,
+rewrites the figures and the report. The same folder gives a byte-identical REPORT.md: no
+clock is read, every bootstrap has a fixed seed and every table has a fixed order.
+
+Examples:
+    >>> from kshare_torch.stats import make_synthetic_run
+    >>> runs = {"case1": make_synthetic_run(), "case3": make_synthetic_run(seed=3)}
+    >>> path = write_report("/tmp/kshare_example", runs, timings=None, optimality=None)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from kshare_torch import stats
+
+log = logging.getLogger(__name__)
+
+CASE_ORDER = ("case1", "case2", "case3", "case4", "case5", "case6", "case7", "case8", "case9",
+              "case3_trial", "case6_trial")
+FIGURE_DIR = "figures"
+OPTIMALITY_CSV = "optimality.csv"
+TIMINGS_JSON = "timings.json"
+MC_EPISODES = 200
+"""Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the optimality
+table."""
+
+
+def ordered_cases(names: Sequence[str]) -> list[str]:
+    """The paper's case order first, then any other names sorted."""
+    known = [c for c in CASE_ORDER if c in names]
+    return known + sorted(n for n in names if n not in CASE_ORDER)
+
+
+def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:
+    """The first of `names` present in config (the trainer's field names are its own)."""
+    for n in names:
+        if n in config and config[n] is not None:
+            return config[n]
+    return default
+
+
+def default_world_loader(config: Mapping) -> Any:
+    """The run's World: `envs.load_map(config["map"], slip=config["slip"])`."""
+    from envs import load_map
+
+    return load_map(_cfg(config, ("map", "map_name", "world"), "puddle25"),
+                    slip=float(_cfg(config, ("slip",), 0.2)))
+
+
+# ----------------------------------------------------------------------------- optimality
+
+
+def optimality_table(runs: Mapping[str, Any],
+                     world_loader: Callable[[Mapping], Any] = default_world_loader,
+                     cases: Sequence[str] | None = None, episodes: int = MC_EPISODES,
+                     seed: int = 0) -> pd.DataFrame:
+    """Score each final greedy policy against the true MDP's optimum.
+
+    Per case, run and agent: the greedy policy of the final q (ties split evenly) is
+    evaluated exactly on the true MDP (expected puddle reward) from the agent's start,
+    V_pi(start), against value iteration's V*(start); and the mean gain (reward sum / steps,
+    the paper's measure) of the epsilon-greedy policy of the final q is estimated by Monte
+    Carlo against that of the optimal q's epsilon-greedy policy.
+
+    Returns:
+        one row per (case, run, agent): case, run, agent, v_pi, v_star, value_ratio
+        (v_pi / v_star), gain_pi, gain_pi_se, gain_opt, gain_opt_se, gain_ratio.
+    """
+    from kshare_torch import mdp
+
+    rows = []
+    for case in ordered_cases(list(runs) if cases is None else [c for c in cases if c in runs]):
+        run = runs[case]
+        cfg = run.config
+        world = world_loader(cfg)
+        width = int(cfg["width"])
+        gamma = float(_cfg(cfg, ("gamma",), 0.95))
+        eps = float(_cfg(cfg, ("epsilon", "eps"), 0.1))
+        cap = int(_cfg(cfg, ("step_cap", "max_steps", "cap"), 5000))
+        q_all = run.final["q"]
+        q_all = q_all.numpy() if hasattr(q_all, "numpy") else np.asarray(q_all)  # [R, A, S, 4]
+        optimum: dict[tuple[int, int], tuple[float, float, float]] = {}
+        for a, (sx, sy, gx, gy) in enumerate(cfg["agents"]):
+            start, goal = sy * width + sx, gy * width + gx
+            if (start, goal) not in optimum:
+                m = mdp.build_mdp(world, goal)
+                q_star = mdp.value_iteration(m, gamma)
+                v_star = float(q_star[start].max())
+                g_opt, g_opt_se = mdp.monte_carlo_gain(
+                    world, mdp.epsilon_greedy_policy(q_star, eps), start, goal, episodes, cap,
+                    seed)
+                optimum[(start, goal)] = (v_star, g_opt, g_opt_se, m)
+            v_star, g_opt, g_opt_se, m = optimum[(start, goal)]
+            for r in range(q_all.shape[0]):
+                q = q_all[r, a].astype(np.float64)
+                v_pi = float(mdp.evaluate_policy(m, mdp.greedy_policy(q), gamma)[start])
+                g_pi, g_pi_se = mdp.monte_carlo_gain(
+                    world, mdp.epsilon_greedy_policy(q, eps), start, goal, episodes, cap,
+                    seed + 1 + r)
+                rows.append({
+                    "case": case, "run": r, "agent": a, "v_pi": v_pi, "v_star": v_star,
+                    "value_ratio": v_pi / v_star if v_star else math.nan,
+                    "gain_pi": g_pi, "gain_pi_se": g_pi_se, "gain_opt": g_opt,
+                    "gain_opt_se": g_opt_se,
+                    "gain_ratio": g_pi / g_opt if g_opt else math.nan,
+                })
+    cols = ["case", "run", "agent", "v_pi", "v_star", "value_ratio", "gain_pi", "gain_pi_se",
+            "gain_opt", "gain_opt_se", "gain_ratio"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+# ----------------------------------------------------------------------------- formatting
+
+
+def _f(x: float, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}f}"
+
+
+def _ci(est: float, low: float, high: float, digits: int = 3) -> str:
+    return f"{_f(est, digits)} [{_f(low, digits)}, {_f(high, digits)}]"
+
+
+def _boot(values: np.ndarray, digits: int = 3) -> str:
+    return _ci(*stats.bootstrap_ci(values), digits=digits)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    def cell(v):
+        return str(v).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _verdict(h: bool | None) -> str:
+    return {True: "holds", False: "does not hold", None: "not evaluated"}[h]
+
+
+def _json(v: Any) -> str:
+    return json.dumps(v, sort_keys=True, separators=(",", ":"))
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def _configuration(runs: Mapping[str, Any], cases: list[str]) -> str:
+    keys = sorted({k for c in cases for k in runs[c].config})
+    shared, varying = [], []
+    for k in keys:
+        vals = {_json(runs[c].config.get(k)) for c in cases}
+        (shared if len(vals) == 1 and all(k in runs[c].config for c in cases)
+         else varying).append(k)
+    out = ["## Configuration", "",
+           "Settings shared by every case (each case folder's `config.json` has the rest):", "",
+           _table(["setting", "value"], [[k, _json(runs[cases[0]].config[k])] for k in shared]),
+           "", "Settings that differ between cases:", ""]
+    if varying:
+        out.append(_table(["case"] + varying,
+                          [[c] + [_json(runs[c].config.get(k)) for k in varying]
+                           for c in cases]))
+    else:
+        out.append("(none)")
+    return "\n".join(out)
+
+
+def _timing(runs: Mapping[str, Any], cases: list[str], timings: Mapping[str, float] | None
+            ) -> str:
+    rows = []
+    for c in cases:
+        s = runs[c].summary or {}
+        rows.append([c, _f(s.get("wall_seconds", math.nan), 1), s.get("real_steps", "n/a"),
+                     s.get("imaginary_steps", "n/a"), s.get("ticks", "n/a"),
+                     s.get("complete", "n/a")])
+    total = sum(float((runs[c].summary or {}).get("wall_seconds", 0.0)) for c in cases)
+    out = ["## Time per part", "",
+           "Training time of each case, from its `summary.json`:", "",
+           _table(["case", "wall seconds", "real steps", "imaginary steps", "ticks",
+                   "complete"], rows), "", f"Training total: {total:.1f} s."]
+    if timings:
+        out += ["", "Other parts:", "",
+                _table(["part", "seconds"], [[k, _f(float(v), 1)] for k, v in
+                                             sorted(timings.items())])]
+    return "\n".join(out)
+
+
+def _gain_rows(runs, cases, measures):
+    return [[c, runs[c].config.get("runs", len(measures[c]["final_gain"])),
+             _boot(measures[c]["early_gain"]), _boot(measures[c]["final_gain"])]
+            for c in cases if c in runs]
+
+
+GAIN_HEADER = ["case", "runs", f"early gain (first {stats.EARLY_TRIALS} trials)",
+               f"final gain (last {stats.FINAL_FRACTION:.0%} of trials)"]
+
+
+def upper_left_share(run: Any, agent: int = 0) -> np.ndarray:
+    """[R] share of an agent's real steps taken from cells above the diagonal y > x."""
+    v = run.final["visits"]
+    v = (v.numpy() if hasattr(v, "numpy") else np.asarray(v))[:, agent].astype(np.float64)
+    w = int(run.config["width"])
+    s = np.arange(v.shape[-1])
+    above = (s // w) > (s % w)
+    return (v * above).sum(axis=1) / np.maximum(v.sum(axis=1), 1)
+
+
+def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel: str,
+                     measures: Mapping[str, dict]) -> str:
+    out = ["## Figures and the numbers behind them", "",
+           "Every number is the mean over runs of a per-run value (mean or sum over agents), "
+           "with a 95% percentile bootstrap interval over runs in brackets "
+           "(2000 resamples, seed 0). Curves in the figures are smoothed with a trailing "
+           "mean of 10 trials; the numbers use raw gains."]
+
+    def link(name, title):
+        out.extend(["", f"### {title}", ""])
+        if name in figs:
+            out.append(f"![{title}]({fig_rel}/{name}.png)")
+        else:
+            out.append("(figure not drawn: its cases, or the map tools, are missing)")
+        out.append("")
+
+    link("fig2_map", "Fig. 2: the map")
+    for name, title, cases in [
+            ("fig4_gain_cases_1_3", "Fig. 4: gain, cases 1-3", ["case1", "case2", "case3"]),
+            ("fig5_gain_cases_3_6", "Fig. 5: gain, cases 3-6",
+             ["case3", "case4", "case5", "case6"])]:
+        link(name, title)
+        out.append(_table(GAIN_HEADER, _gain_rows(runs, cases, measures)))
+
+    link("fig6_imaginary_steps", "Fig. 6: accumulated imaginary steps")
+    rows = []
+    for c in ["case3", "case4", "case5", "case6"]:
+        if c not in runs:
+            continue
+        steps = stats.metric_matrix(runs[c].trials, "steps").sum(axis=-1).mean(axis=1)
+        im = measures[c]["imaginary_total"]
+        rows.append([c, _boot(im, 0), _boot(im / np.maximum(steps, 1), 2)])
+    out.append(_table(["case", "imaginary steps per agent, whole run",
+                       "imaginary per real step"], rows))
+
+    link("fig7_visits_agent1_case3", "Fig. 7: agent 1's visits, case 3")
+    if "case3" in runs:
+        out.append(_table(["case", "share of agent 1's steps from cells with y > x "
+                           "(upper left of the start-goal diagonal)"],
+                          [["case3", _boot(upper_left_share(runs["case3"]))]]))
+
+    from kshare_torch.figures import plateau_table, snapshot_indices
+
+    link("fig8_trials_to_plateau", "Fig. 8: summed trials to plateau")
+    levels = stats.case1_levels(runs)
+    rows = plateau_table(runs)
+    if rows:
+        out.append(_table(["case", "summed trials to plateau", "censored agent-runs",
+                           "trials per agent (censoring value)"],
+                          [[r["case"], _ci(r["mean"], r["low"], r["high"], 1),
+                            f"{r['censored']} of {r['agent_runs']}", r["trials"]]
+                           for r in rows]))
+        out += ["", "Plateau level per agent (90% of case 1's final gain, mean over runs): "
+                + ", ".join(f"agent {i + 1}: {lv:.3f}" for i, lv in enumerate(levels)) + ". "
+                "A censored agent counts T trials, so a case with censored agents has a "
+                "summed value that is a lower bound."]
+    else:
+        out.append("(not computed: case 1, which sets the plateau levels, is missing)")
+
+    link("fig12_cases_7_9", "Fig. 12: cases 7-9")
+    rows = [[c, _boot(measures[c]["agent1_early_gain"]), _boot(measures[c]["agent1_final_gain"]),
+             _boot(measures[c].get("early_coverage", np.array([]))),
+             _boot(measures[c].get("final_coverage", np.array([])))]
+            for c in ["case7", "case8", "case9"] if c in runs]
+    out.append(_table(["case", "agent 1 early gain", "agent 1 final gain",
+                       f"agent 1 coverage, mean over first {stats.EARLY_TRIALS} trials",
+                       "agent 1 coverage, last trial"], rows))
+
+    link("fig13_visits_cases_7_9", "Fig. 13: visits, cases 7-9")
+    rows = []
+    for c in ["case7", "case8", "case9"]:
+        if c not in runs:
+            continue
+        fin = runs[c].final
+        va = fin["visits_at"]
+        va = (va.numpy() if hasattr(va, "numpy") else np.asarray(va)).sum(axis=1)  # [R, K, S]
+        snaps = list(fin["snapshot_trials"])
+        for k in snapshot_indices(snaps):
+            rows.append([c, snaps[k], _boot((va[:, k] > 0).mean(axis=-1))])
+    out.append(_table(["case", "before trial", "share of cells visited by any agent"], rows))
+
+    link("fig_step_vs_trial", "Step mode vs trial mode")
+    rows = []
+    for a, b in [("case3", "case3_trial"), ("case6", "case6_trial")]:
+        if a in runs and b in runs:
+            for key in ("early_gain", "final_gain"):
+                rows.append([f"{a} - {b}", key,
+                             _ci(*stats.bootstrap_diff_ci(measures[a][key], measures[b][key]))])
+    out.append(_table(GAIN_HEADER, _gain_rows(runs, ["case3", "case3_trial", "case6",
+                                                     "case6_trial"], measures)))
+    if rows:
+        out += ["", _table(["difference", "measure", "step - trial [95% CI, paired by run]"],
+                           rows)]
+    return "\n".join(out)
+
+
+def _claims(claims: list[stats.Claim]) -> str:
+    rules = sorted({c.rule for c in claims})
+    verdicts = stats.claim_verdicts(claims)
+    out = ["## Claims of the paper (SPEC section 6)", "",
+           "Each verdict is computed from the runs by the rule in its row. Differences are "
+           "mean(A) - mean(B) of per-run values, bootstrapped over runs, paired by run index "
+           "when both cases have the same runs (run i of every case uses the same seed and "
+           "run index: common random numbers). Rules used:", ""]
+    out += [f"- {r}" for r in rules]
+    out += ["", "A claim holds when all its parts hold; a part whose case is missing is not "
+            "evaluated. With few runs the percentile bootstrap is too narrow; trust the "
+            "verdicts more the more runs there are.", "",
+            _table(["claim", "statement", "estimate [95% CI]", "verdict", "rule", "compared"],
+                   [[c.label, c.text, _ci(c.estimate, c.low, c.high), _verdict(c.holds),
+                     c.rule, c.detail] for c in claims]),
+            "", _table(["claim", "verdict"], [[n, _verdict(v)] for n, v in verdicts.items()])]
+    return "\n".join(out)
+
+
+def _optimality(optimality: pd.DataFrame | None) -> str:
+    out = ["## Optimality of the learned policies", ""]
+    if optimality is None or optimality.empty:
+        out.append("Not computed (no optimality table: the true-MDP tools or the maps were not "
+                   "available, or it was not asked for).")
+        return "\n".join(out)
+    out += ["Per case and agent: V_pi(start) / V*(start), the exact discounted value of the "
+            "final greedy policy (ties split evenly) on the true MDP over the optimum from value "
+            "iteration; and the mean gain of the final epsilon-greedy policy against the "
+            "optimal epsilon-greedy one (Monte Carlo). Intervals are over runs.", ""]
+    rows = []
+    order = {c: i for i, c in enumerate(ordered_cases(list(optimality["case"].unique())))}
+    df = optimality.assign(_o=optimality["case"].map(order)).sort_values(["_o", "agent", "run"])
+    for (_case, agent), grp in df.groupby(["_o", "agent"], sort=True):
+        g = grp.sort_values("run")
+        rows.append([g["case"].iloc[0], agent + 1, len(g), _boot(g["value_ratio"].to_numpy()),
+                     _f(g["v_star"].iloc[0]), _boot(g["gain_pi"].to_numpy()),
+                     _f(g["gain_opt"].iloc[0]), _boot(g["gain_ratio"].to_numpy())])
+    out.append(_table(["case", "agent", "runs", "V_pi/V* [95% CI]", "V*(start)",
+                       "eps-greedy gain of learned q", "optimal eps-greedy gain",
+                       "gain ratio"], rows))
+    return "\n".join(out)
+
+
+def write_report(results_dir: str | Path, runs: Mapping[str, Any],
+                 timings: Mapping[str, float] | None = None,
+                 optimality: pd.DataFrame | None = None, draw_figures: bool = True) -> Path:
+    """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
+
+    Args:
+        runs: case name -> loaded Run.
+        timings: seconds of parts other than training (e.g. {"optimality": 12.3}), or None.
+        optimality: `optimality_table`'s DataFrame, or None (claim 5 not evaluated).
+    """
+    from kshare_torch import figures
+
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    cases = ordered_cases(list(runs))
+    figs = figures.save_all(runs, results_dir / FIGURE_DIR) if draw_figures else {}
+    levels = stats.case1_levels(runs)
+    measures = {c: stats.run_measures(runs[c], levels) for c in cases}
+    claims = stats.evaluate_claims(runs, optimality)
+    parts = [
+        "# Reproduction report: knowledge sharing in multi-agent Q-learning (Ito et al., 2003)",
+        "", f"Cases loaded: {', '.join(cases) if cases else '(none)'}.", "",
+        "Agent numbers follow the paper (agent 1 is agent index 0 in the run folders).",
+    ]
+    if cases:
+        parts += ["", _configuration(runs, cases), "", _timing(runs, cases, timings), "",
+                  _figure_sections(runs, figs, FIGURE_DIR, measures)]
+    parts += ["", _claims(claims), "", _optimality(optimality), ""]
+    path = results_dir / "REPORT.md"
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path
+
+
+def load_results(results_dir: str | Path) -> dict[str, Any]:
+    """Every case folder (a sub-folder with config.json) of a results folder, by name."""
+    from kshare_torch.runs import load_run
+
+    results_dir = Path(results_dir)
+    names = [p.name for p in results_dir.iterdir() if (p / "config.json").is_file()]
+    return {n: load_run(results_dir / n) for n in ordered_cases(names)}
+
+
+def render_report(results_dir: str | Path, optimality: bool = True,
+                  episodes: int = MC_EPISODES,
+                  world_loader: Callable[[Mapping], Any] = default_world_loader) -> Path:
+    """Load all case folders of `results_dir` and rewrite its figures and REPORT.md.
+
+    The optimality table is read from `optimality.csv` when present, else computed (when
+    `optimality`) and written there, so re-rendering is fast and gives the same report.
+    `timings.json` (part -> seconds), when present, fills the timing section.
+    """
+    results_dir = Path(results_dir)
+    runs = load_results(results_dir)
+    timings = None
+    if (results_dir / TIMINGS_JSON).is_file():
+        timings = json.loads((results_dir / TIMINGS_JSON).read_text())
+    table = None
+    csv = results_dir / OPTIMALITY_CSV
+    if csv.is_file():
+        table = pd.read_csv(csv)
+    elif optimality and runs:
+        try:
+            table = optimality_table(runs, world_loader, episodes=episodes)
+        except (ImportError, ValueError, OSError) as e:
+            # No true-MDP tools yet, or the runs' map cannot be loaded (MapError).
+            log.info("optimality table not computed: %s", e)
+            table = None
+        if table is not None:
+            table.to_csv(csv, index=False)
+            # Re-read so a fresh table and a cached one format the same floats.
+            table = pd.read_csv(csv)
+    return write_report(results_dir, runs, timings, table)

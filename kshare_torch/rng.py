@@ -1,0 +1,68 @@
+"""Counter-based random streams: every uniform is a hash of (seed, run, agent, tick, purpose).
+
+A run's draws never depend on what else is in the batch, so run r of a 16-run sweep follows
+exactly the trajectory of the same run alone. The hash is integer tensor arithmetic, the same
+on CPU and CUDA, and the tick counter is the whole generator state, so a checkpoint needs no
+generator snapshot.
+
+The mixer is a 32-bit integer hash (the "hash32" finaliser of T. Mueller) computed in int64
+with every product below 2**63, so nothing overflows on any device.
+"""
+
+from __future__ import annotations
+
+import torch
+
+_MASK = 0xFFFFFFFF
+_MULT = 0x45D9F3B
+_TICK_SALT = 0x2545F491
+_PURPOSE_SALT = 0x68E31DA4
+
+
+def mix32(x: torch.Tensor) -> torch.Tensor:
+    """Hash int64 values in [0, 2**32) to int64 values in [0, 2**32)."""
+    x = x ^ (x >> 16)
+    x = (x * _MULT) & _MASK
+    x = x ^ (x >> 16)
+    x = (x * _MULT) & _MASK
+    return x ^ (x >> 16)
+
+
+def _mix_int(x: int) -> int:
+    """mix32 on a Python int, for scalars such as the tick (no tensor op per tick)."""
+    x &= _MASK
+    x ^= x >> 16
+    x = (x * _MULT) & _MASK
+    x ^= x >> 16
+    x = (x * _MULT) & _MASK
+    return x ^ (x >> 16)
+
+
+class Streams:
+    """The random streams of a batch of agents.
+
+    Args:
+        seed: the experiment seed.
+        run: [N] long, the run index of each agent row.
+        agent: [N] long, the agent index of each row within its run.
+        n_purposes: how many uniforms each row draws per tick.
+
+    Examples:
+        >>> s = Streams(0, torch.tensor([0, 0, 1]), torch.tensor([0, 1, 0]), n_purposes=3)
+        >>> u = s.uniforms(tick=0)  # [3, 3] in [0, 1)
+        >>> bool(((u >= 0) & (u < 1)).all())
+        True
+    """
+
+    def __init__(self, seed: int, run: torch.Tensor, agent: torch.Tensor, n_purposes: int):
+        key = mix32(torch.full_like(run, _mix_int(seed)) ^ (run & _MASK))
+        self.key = mix32(key ^ (agent & _MASK))  # [N]
+        purposes = torch.arange(n_purposes, device=run.device)
+        self.purpose_key = mix32((purposes * _PURPOSE_SALT + 1) & _MASK)  # [P]
+        self.n_purposes = n_purposes
+
+    def uniforms(self, tick: int) -> torch.Tensor:
+        """[N, P] float32 uniforms in [0, 1) for this tick (24 bits of resolution)."""
+        base = mix32(self.key ^ _mix_int(tick * _TICK_SALT + 7))  # [N]
+        bits = mix32(base[:, None] ^ self.purpose_key)  # [N, P]
+        return (bits >> 8).float() * (1.0 / (1 << 24))

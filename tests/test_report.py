@@ -1,0 +1,206 @@
+"""Figures, the optimality table and REPORT.md from synthetic runs."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import types
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from matplotlib.figure import Figure
+
+from envs.world import World
+from kshare_torch import figures, report, stats
+from kshare_torch.stats import make_synthetic_run
+
+W, H = 6, 5
+
+
+def _tiny_runs() -> dict:
+    def run(seed, n_agents=8):
+        return make_synthetic_run(n_runs=3, n_agents=n_agents, n_trials=60, width=W, height=H,
+                                  seed=seed, name=f"case{seed}")
+
+    runs = {f"case{i}": run(i) for i in range(1, 7)}
+    runs.update(case7=run(7, 2), case8=run(8, 2), case9=run(9, 4), case3_trial=run(13),
+                case6_trial=run(16))
+    return runs
+
+
+@pytest.fixture(scope="module")
+def tiny_runs():
+    return _tiny_runs()
+
+
+def _open_world(config) -> World:
+    return World.from_cells(np.zeros((config["height"], config["width"]), dtype=np.int8),
+                            slip=config["slip"])
+
+
+@pytest.mark.parametrize("name", [n for n in figures.FIGURES if n != "fig2_map"])
+def test_every_figure_function_draws_a_figure_from_tiny_synthetic_runs(tiny_runs, name):
+    fig = figures.FIGURES[name](tiny_runs)
+    assert isinstance(fig, Figure)
+    assert fig.axes
+    matplotlib.pyplot.close(fig)
+
+
+def test_the_map_figure_draws_the_world_of_the_runs_through_plot_map(tiny_runs):
+    pytest.importorskip("kshare_torch.plots")
+    fig = figures.fig2_map(tiny_runs, world_loader=_open_world)
+    assert isinstance(fig, Figure)
+    matplotlib.pyplot.close(fig)
+
+
+def test_figures_whose_cases_are_missing_are_skipped_not_raised(tiny_runs):
+    assert all(fn({}) is None for fn in figures.FIGURES.values())
+    only1 = {"case1": tiny_runs["case1"]}
+    assert figures.fig5_gain_cases_3_6(only1) is None
+    assert figures.fig12_cases_7_9(only1) is None
+    assert figures.fig_step_vs_trial({"case3": tiny_runs["case3"]}) is None
+    # Fig. 8 needs case 1 for its levels.
+    assert figures.fig8_trials_to_plateau({"case3": tiny_runs["case3"]}) is None
+
+
+def test_visits_heatmap_puts_row_y_up_from_the_flat_state_index(tiny_runs):
+    run = tiny_runs["case3"]
+    run = stats.SyntheticRun(run.path, run.config, run.trials, dict(run.final), run.summary)
+    visits = torch.zeros_like(run.final["visits"])
+    visits[:, 0, 1 * W + 4] = 7  # cell (x=4, y=1)
+    run.final["visits"] = visits
+    fig = figures.fig7_visits_agent1_case3({"case3": run})
+    img = fig.axes[0].images[0]
+    assert img.origin == "lower"
+    data = np.asarray(img.get_array())
+    assert data.shape == (H, W) and data[1, 4] == 7 * 3 and data.sum() == 7 * 3
+    matplotlib.pyplot.close(fig)
+
+
+def test_save_all_writes_one_png_per_drawn_figure(tiny_runs, tmp_path):
+    paths = figures.save_all(tiny_runs, tmp_path)
+    assert set(paths) >= set(figures.FIGURES) - {"fig2_map"}
+    for p in paths.values():
+        assert p.is_file() and p.read_bytes()[:4] == b"\x89PNG"
+
+
+# ----------------------------------------------------------------------------- report
+
+SECTIONS = ["# Reproduction report", "## Configuration", "## Time per part",
+            "## Figures and the numbers behind them", "### Fig. 4", "### Fig. 5", "### Fig. 6",
+            "### Fig. 7", "### Fig. 8", "### Fig. 12", "### Fig. 13",
+            "### Step mode vs trial mode", "## Claims of the paper",
+            "## Optimality of the learned policies"]
+
+
+def _fake_optimality(runs) -> pd.DataFrame:
+    rows = [{"case": c, "run": r, "agent": a, "v_pi": 9.0, "v_star": 10.0, "value_ratio": 0.9,
+             "gain_pi": 1.0, "gain_pi_se": 0.1, "gain_opt": 1.1, "gain_opt_se": 0.1,
+             "gain_ratio": 1 / 1.1}
+            for c in ("case1", "case3") for r in range(3) for a in range(8)]
+    return pd.DataFrame(rows)
+
+
+def test_write_report_has_every_section_and_is_identical_when_written_twice(tiny_runs,
+                                                                            tmp_path):
+    opt = _fake_optimality(tiny_runs)
+    p1 = report.write_report(tmp_path / "a", tiny_runs, {"optimality": 2.5}, opt)
+    p2 = report.write_report(tmp_path / "b", tiny_runs, {"optimality": 2.5}, opt)
+    text = p1.read_text()
+    assert text == p2.read_text()
+    for s in SECTIONS:
+        assert s in text, s
+    for label in ["1a", "1c", "2b", "3f", "4d", "5a", "5b"]:
+        assert f"| {label} |" in text
+    assert "figures/fig4_gain_cases_1_3.png" in text
+    assert (tmp_path / "a" / "figures" / "fig4_gain_cases_1_3.png").is_file()
+    assert "censored agent-runs" in text and "V_pi/V*" in text
+    assert "non-inferiority" in text
+    # The fake table's ratio 0.9 is below the 0.95 rule: claim 5 is computed, and fails.
+    assert "| 5 | does not hold |" in text
+
+
+def test_write_report_marks_claims_of_missing_cases_as_not_evaluated(tiny_runs, tmp_path):
+    runs = {"case1": tiny_runs["case1"], "case3": tiny_runs["case3"]}
+    text = report.write_report(tmp_path, runs, None, None).read_text()
+    assert "| 3 | not evaluated |" in text and "| 5 | not evaluated |" in text
+    assert "Not computed" in text
+    assert "## Claims of the paper" in text
+    assert report.write_report(tmp_path / "empty", {}, None, None).is_file()
+
+
+# ----------------------------------------------------------------------------- optimality
+
+
+def _optimal_and_random_run(world: World, seed: int = 0):
+    from kshare_torch import mdp
+
+    run = make_synthetic_run(n_runs=2, n_agents=2, n_trials=30, width=W, height=H, seed=seed)
+    run.config["step_cap"] = 300
+    q = run.final["q"].clone()
+    for a, (_sx, _sy, gx, gy) in enumerate(run.config["agents"]):
+        m = mdp.build_mdp(world, gy * W + gx)
+        q[0, a] = torch.as_tensor(mdp.value_iteration(m, 0.95))  # run 0: the optimum
+    run.final["q"] = q
+    return run
+
+
+def test_optimality_table_scores_the_optimal_q_one_and_a_random_q_lower():
+    pytest.importorskip("kshare_torch.mdp")
+    world = _open_world({"height": H, "width": W, "slip": 0.2})
+    run = _optimal_and_random_run(world)
+    table = report.optimality_table({"case3": run}, _open_world, episodes=200)
+    assert list(table.columns[:3]) == ["case", "run", "agent"] and len(table) == 4
+    best = table[table["run"] == 0]
+    np.testing.assert_allclose(best["value_ratio"], 1.0, atol=1e-9)
+    # The optimal policy itself, so only Monte Carlo noise (200 trials each) is left.
+    assert (abs(best["gain_ratio"] - 1.0) < 0.15).all()
+    assert (table[table["run"] == 1]["value_ratio"] < 0.999).all()
+    claims = {c.label: c for c in stats.evaluate_claims({"case3": run}, table)}
+    assert claims["5a"].holds is False  # one of two runs is a random policy
+
+
+# ----------------------------------------------------------------------------- render_report
+
+
+def _write_run_folder(run, path: Path) -> None:
+    """A run folder as docs/run_folder.md describes it."""
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(run.config))
+    run.trials.to_csv(path / "trials.csv", index=False)
+    torch.save(run.final, path / "final.pt")
+    (path / "summary.json").write_text(json.dumps(run.summary))
+
+
+def _fake_load_run(path):
+    path = Path(path)
+    return stats.SyntheticRun(path, json.loads((path / "config.json").read_text()),
+                              pd.read_csv(path / "trials.csv"),
+                              torch.load(path / "final.pt"),
+                              json.loads((path / "summary.json").read_text()))
+
+
+def test_render_report_loads_every_case_folder_and_rewrites_the_same_report(tiny_runs,
+                                                                           tmp_path,
+                                                                           monkeypatch):
+    try:
+        importlib.import_module("kshare_torch.runs")
+    except ImportError:
+        # The trainer's loader is not there yet: stand in with a reader of the same files.
+        fake = types.ModuleType("kshare_torch.runs")
+        fake.load_run = _fake_load_run
+        monkeypatch.setitem(sys.modules, "kshare_torch.runs", fake)
+    for name in ("case1", "case3", "case7", "case8", "case9"):
+        _write_run_folder(tiny_runs[name], tmp_path / name)
+    (tmp_path / "timings.json").write_text(json.dumps({"reproduce": 12.0}))
+    p = report.render_report(tmp_path, optimality=False)
+    first = p.read_text()
+    assert report.render_report(tmp_path, optimality=False).read_text() == first
+    assert "Cases loaded: case1, case3, case7, case8, case9." in first
+    assert "| reproduce | 12.0 |" in first
+    assert (tmp_path / "figures" / "fig12_cases_7_9.png").is_file()

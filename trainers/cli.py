@@ -1,0 +1,100 @@
+"""The `kshare` command: run, reproduce, report, map. Flags come from the config dataclasses."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from envs.maps import MapError
+from kshare_torch.runs import RunFolderError
+from trainers.config import ConfigError, TrainConfig
+from trainers.reproduce import ReproduceConfig
+
+
+@dataclass(frozen=True)
+class RunCommand(TrainConfig):
+    """Train one case (or any custom set-up) and write a run folder."""
+
+    out: Path | None = None
+    """Run folder to write (default: runs/{case}__seed{seed}__{time})."""
+    force: bool = False
+    """Overwrite a non-empty --out folder."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def execute(self) -> None:
+        from trainers.run import train
+
+        fields = {k: v for k, v in self.__dict__.items() if k not in ("out", "force", "progress")}
+        path = train(TrainConfig(**fields), self.out, self.progress, self.force)
+        print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
+
+
+@dataclass(frozen=True)
+class ReproduceCommand(ReproduceConfig):
+    """Run the paper's cases 1-9 and write figures and REPORT.md."""
+
+    def execute(self) -> None:
+        from trainers.reproduce import reproduce
+
+        reproduce(self)
+
+
+@dataclass(frozen=True)
+class ReportCommand:
+    """Rebuild the figures and REPORT.md of a results folder without training."""
+
+    results: tyro.conf.Positional[Path] = Path("results")
+    """The results folder written by kshare reproduce."""
+
+    def execute(self) -> None:
+        from kshare_torch.report import render_report
+
+        if not self.results.is_dir():
+            raise RunFolderError(f"{self.results}: no such folder; give the folder that "
+                                 "kshare reproduce wrote")
+        print(f"report: {render_report(self.results)}")
+
+
+@dataclass(frozen=True)
+class MapCommand:
+    """Print a map, check an agent set on it and draw each agent's optimal route."""
+
+    map: str = "puddle25"
+    """A shipped map name (puddle25, maze9) or a map file path."""
+    agents: str = "table1"
+    """An agent set (table1, case7, case8, case9) or 'sx,sy:gx,gy;...'."""
+    out: Path | None = None
+    """PNG file to draw the map and routes into."""
+    slip: float = 0.2
+    """Slip probability of the world used for the optimal routes."""
+
+    def execute(self) -> None:
+        from trainers.map_cmd import run_map
+
+        run_map(self.map, self.agents, str(self.out) if self.out else None, self.slip)
+
+
+COMMANDS = {"run": RunCommand, "reproduce": ReproduceCommand, "report": ReportCommand,
+            "map": MapCommand}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of `kshare`. Bad input ends with a message and exit status 2."""
+    command = tyro.extras.subcommand_cli_from_dict(
+        COMMANDS, args=argv, description="Multi-agent RL with knowledge sharing (kshare_torch)")
+    try:
+        command.execute()
+    except (ConfigError, MapError, RunFolderError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

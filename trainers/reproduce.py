@@ -1,0 +1,85 @@
+"""`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), figures, report."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from kshare_torch.runs import is_complete
+from trainers.config import ConfigError, TrainConfig
+from trainers.run import train_many
+
+QUICK_RUNS, QUICK_TRIALS = 4, 60
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
+
+    runs: int = 32
+    """Independent runs per case."""
+    trials: int = 500
+    """Real trials per agent."""
+    out: Path = Path("results")
+    """Results folder: one run folder per case, figures/, REPORT.md."""
+    seed: int = 0
+    """Seed of the random streams (run r of every case shares its streams: common numbers)."""
+    quick: bool = False
+    """A small version (4 runs x 60 trials) that shows every part working in a few minutes."""
+    trial_mode: bool = True
+    """Also run cases 3 and 6 in trial mode, for the step-against-trial figure."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    force: bool = False
+    """Retrain every case, even those whose folders are complete."""
+    optimality_episodes: int = 200
+    """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def sized(self) -> ReproduceConfig:
+        if not self.quick:
+            return self
+        return ReproduceConfig(**{**self.__dict__, "runs": QUICK_RUNS, "trials": QUICK_TRIALS})
+
+
+def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
+    """Folder name -> resolved config, for every case the report reads."""
+    base = dict(runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, device=cfg.device)
+    cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
+    if cfg.trial_mode:
+        for c in (3, 6):
+            cases[f"case{c}_trial"] = TrainConfig(case=c, mode="trial", **base)
+    return {name: c.resolved() for name, c in cases.items()}
+
+
+def reproduce(cfg: ReproduceConfig) -> Path:
+    """Train what is missing, then write figures and REPORT.md into cfg.out."""
+    from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
+
+    cfg = cfg.sized()
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
+    out.mkdir(parents=True, exist_ok=True)
+    configs = case_configs(cfg)
+    todo = {n: c for n, c in configs.items() if cfg.force or not is_complete(out / n)}
+    skipped = sorted(set(configs) - set(todo))
+    if skipped:
+        print(f"already complete, kept: {', '.join(skipped)} (pass --force to retrain)")
+    timings_path = out / TIMINGS_JSON
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+    if todo:
+        names = list(todo)
+        seconds = train_many([todo[n] for n in names], [out / n for n in names], cfg.progress,
+                             desc="reproduce")
+        for n in names:
+            timings[f"train {n} (its batch)"] = round(seconds[out / n], 1)
+        (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
+    t0 = time.perf_counter()
+    timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
+    path = render_report(out, episodes=cfg.optimality_episodes)
+    print(f"report: {path} (figures and report took {time.perf_counter() - t0:.0f} s)")
+    return path
