@@ -62,7 +62,7 @@ def ref_configs() -> dict[str, tuple[list[TrainConfig], int | None]]:
 def outputs(batch: TabularBatch) -> dict[str, torch.Tensor]:
     out = {"metrics": batch.metrics.clone(), "q": batch.q.clone(),
            "trials_done": batch.trials_done.clone(), "n_real": batch.n_real.clone(),
-           "n_imag": batch.n_imag.clone(), "visits": batch.visits.clone()}
+           "n_imag": batch.n_imag.clone(), "visits": batch.visits[:-1].clone()}  # not the dummy
     if batch.model is not None:
         if batch.model.n_pairs * batch.model.n_states < 10**8:  # the dense view fits
             out["counts"] = batch.model.counts().clone()

@@ -12,6 +12,7 @@ from envs.maps import MapError
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
 from trainers.reproduce import ReproduceConfig
+from trainers.run import Interrupted
 
 
 @dataclass(frozen=True)
@@ -24,12 +25,23 @@ class RunCommand(TrainConfig):
     """Overwrite a non-empty --out folder."""
     progress: bool = True
     """Show a progress bar."""
+    resume: Path | None = None
+    """Continue the interrupted run in this folder (its config.json; other flags ignored)."""
+    checkpoint_minutes: float = 5.0
+    """Write a checkpoint at least this often (0: never by time)."""
+    checkpoint_trials: int = 0
+    """Also write one every this many real trials per agent (0: off)."""
 
     def execute(self) -> None:
-        from trainers.run import train
+        from trainers.run import resume, train
 
-        fields = {k: v for k, v in self.__dict__.items() if k not in ("out", "force", "progress")}
-        path = train(TrainConfig(**fields), self.out, self.progress, self.force)
+        own = ("out", "force", "progress", "resume", "checkpoint_minutes", "checkpoint_trials")
+        every = (self.checkpoint_trials, self.checkpoint_minutes)
+        if self.resume is not None:
+            path = resume(self.resume, self.progress, *every)
+        else:
+            fields = {k: v for k, v in self.__dict__.items() if k not in own}
+            path = train(TrainConfig(**fields), self.out, self.progress, self.force, *every)
         print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
 
 
@@ -91,6 +103,9 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, MapError, RunFolderError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except Interrupted as err:
+        print(str(err), file=sys.stderr)
+        sys.exit(130)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)

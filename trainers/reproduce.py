@@ -9,9 +9,10 @@ from pathlib import Path
 
 from kshare_torch.runs import is_complete
 from trainers.config import ConfigError, TrainConfig
-from trainers.run import train_many
+from trainers.run import Checkpointing, Interrupted, train_many
 
 QUICK_RUNS, QUICK_TRIALS = 4, 60
+CHECKPOINT_MINUTES = 3.0
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class ReproduceConfig:
     """A small version (4 runs x 60 trials) that shows every part working in a few minutes."""
     trial_mode: bool = True
     """Also run cases 3 and 6 in trial mode, for the step-against-trial figure."""
+    step_cap: int = 5000
+    """Steps after which a trial is cut off (small values make a fast smoke test)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
     force: bool = False
@@ -47,7 +50,8 @@ class ReproduceConfig:
 
 def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
     """Folder name -> resolved config, for every case the report reads."""
-    base = dict(runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, device=cfg.device)
+    base = dict(runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, device=cfg.device,
+                step_cap=cfg.step_cap)
     cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
     if cfg.trial_mode:
         for c in (3, 6):
@@ -73,8 +77,13 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
     if todo:
         names = list(todo)
-        seconds = train_many([todo[n] for n in names], [out / n for n in names], cfg.progress,
-                             desc="reproduce")
+        try:
+            seconds = train_many([todo[n] for n in names], [out / n for n in names],
+                                 cfg.progress, desc="reproduce",
+                                 checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES))
+        except KeyboardInterrupt:
+            raise Interrupted("interrupted; finished cases and the last checkpoint are kept: "
+                              "run the same kshare reproduce command to continue") from None
         for n in names:
             timings[f"train {n} (its batch)"] = round(seconds[out / n], 1)
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 import kshare_torch
-from kshare_torch.runs import trials_frame, write_run
-from trainers.config import ConfigError, TrainConfig, config_dict
+from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
+from trainers import checkpoint
+from trainers.config import ConfigError, TrainConfig, config_dict, config_from_dict
 from trainers.tabular import TabularBatch, batch_key
 
 
@@ -63,15 +66,32 @@ class Progress:
         self.bar.update(self.base + done - self.bar.n)
         self.bar.set_postfix_str(f"real {real / dt:,.0f}/s imag {imag / dt:,.0f}/s")
 
+    def write(self, text: str) -> None:
+        self.bar.write(text)
+
     def close(self) -> None:
         self.bar.close()
 
 
+@dataclass(frozen=True)
+class Checkpointing:
+    """Where and how often a batch checkpoints; a matching checkpoint there is resumed."""
+
+    folder: Path | None = None
+    """Folder of the checkpoint files (none: no checkpoints)."""
+    every_trials: int = 0
+    """Checkpoint every this many real trials per agent (0: off)."""
+    minutes: float = 5.0
+    """Checkpoint at least this often (0: off)."""
+
+
 def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
-               desc: str = "training") -> dict[Path, float]:
+               desc: str = "training", checkpoints: Checkpointing = Checkpointing()
+               ) -> dict[Path, float]:
     """Train resolved configs, batching those that can share one tensor program.
 
-    Returns the wall seconds of the batch each folder was trained in.
+    Each batch resumes from its checkpoint in `checkpoints.folder` when one for the same
+    output folders is there. Returns the wall seconds of the batch each folder was trained in.
     """
     if all(torch.device(c.device).type == "cpu" for c in cfgs):
         # A tick is ~100 small ops: intra-op threads add barrier waits, never speed
@@ -83,12 +103,28 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     bar = Progress(sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs), desc, progress)
     seconds: dict[Path, float] = {}
     try:
-        for members in batches.values():
+        for n, members in enumerate(batches.values()):
             batch = TabularBatch([cfgs[i] for i in members])
+            names = [str(outs[i]) for i in members]
+            path = None
+            elapsed = 0.0
+            if checkpoints.folder is not None:
+                path = Path(checkpoints.folder) / f"checkpoint-{n}.pt"
+                if path.is_file():
+                    state = checkpoint.load(path)
+                    if state["extra"].get("outs") == names:
+                        checkpoint.restore(batch, state)
+                        elapsed = state["extra"].get("elapsed", 0.0)
+                        bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
             bar.start_batch()
             t0 = time.perf_counter()
-            batch.run(bar)
-            wall = time.perf_counter() - t0
+            def extra(names=names, elapsed=elapsed, t0=t0):
+                return {"outs": names, "elapsed": elapsed + time.perf_counter() - t0}
+
+            saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
+                                            checkpoints.minutes, extra)
+            batch.run(saver)
+            wall = elapsed + time.perf_counter() - t0
             for i, m in zip(members, batch.members, strict=True):
                 cols, final = batch.member_results(m)
                 summary = {"wall_seconds": wall, "batch_rows": batch.n_rows,
@@ -98,6 +134,8 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
                 write_run(outs[i], run_config_dict(cfgs[i], batch), trials_frame(cols), final,
                           summary)
                 seconds[outs[i]] = wall
+            if path is not None:
+                path.unlink(missing_ok=True)
     finally:
         bar.close()
     return seconds
@@ -109,8 +147,11 @@ def default_out(cfg: TrainConfig) -> Path:
 
 
 def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True,
-          force: bool = False) -> Path:
+          force: bool = False, every_trials: int = 0, minutes: float = 5.0) -> Path:
     """Train one config and write its run folder; returns the folder.
+
+    The folder gets config.json at once and `checkpoint.pt` while training, so an
+    interrupted run continues with `resume(folder)`.
 
     Examples:
         >>> from trainers.config import TrainConfig
@@ -120,5 +161,42 @@ def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True
     cfg = cfg.resolved()
     out = Path(out) if out is not None else default_out(cfg)
     check_out(out, force)
-    train_many([cfg], [out], progress, desc=cfg.label())
+    if force and out.is_dir():
+        for name in (*FILES, "checkpoint-0.pt"):
+            (out / name).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config_dict(cfg), indent=2, sort_keys=True))
+    return _train_folder(cfg, out, progress, every_trials, minutes)
+
+
+def resume(out: str | Path, progress: bool = True, every_trials: int = 0,
+           minutes: float = 5.0) -> Path:
+    """Continue an interrupted `train` in its folder; the result equals an uninterrupted run."""
+    out = Path(out)
+    if is_complete(out):
+        raise ConfigError(f"--resume {out}: that run is already complete")
+    try:
+        cfg = config_from_dict(json.loads((out / "config.json").read_text())).resolved()
+    except (OSError, ValueError, TypeError) as err:
+        raise ConfigError(f"--resume {out}: no readable config.json there ({err}); give the "
+                          "folder of an interrupted kshare run") from None
+    if not (out / "checkpoint-0.pt").is_file():
+        print(f"{out}: no checkpoint yet; starting the run from the beginning")
+    return _train_folder(cfg, out, progress, every_trials, minutes)
+
+
+def _train_folder(cfg: TrainConfig, out: Path, progress: bool, every_trials: int,
+                  minutes: float) -> Path:
+    try:
+        train_many([cfg], [out], progress, desc=cfg.label(),
+                   checkpoints=Checkpointing(out, every_trials, minutes))
+    except KeyboardInterrupt:
+        kept = (out / "checkpoint-0.pt").is_file()
+        state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"
+        raise Interrupted(f"interrupted; {state}: continue with kshare run --resume {out}"
+                          ) from None
     return out
+
+
+class Interrupted(RuntimeError):
+    """Ctrl-C during training; the message says how to resume."""

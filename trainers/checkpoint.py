@@ -1,0 +1,89 @@
+"""Checkpoints of a whole batch: every tensor of the trainer and its models, plus the tick.
+
+The random streams are counter based, so the tick is their whole state: a batch restored
+from a checkpoint continues exactly as if it had never stopped (a test kills a run with
+SIGKILL, resumes it and compares the files byte for byte).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from trainers.tabular import TabularBatch
+
+OWNERS = ("batch", "model", "dyna_model", "streams")
+FORMAT = 1
+
+
+def _owners(batch: TabularBatch) -> dict[str, object]:
+    found = {"batch": batch, "model": batch.model, "dyna_model": batch.dyna_model,
+             "streams": batch.streams}
+    return {k: v for k, v in found.items() if v is not None}
+
+
+def batch_state(batch: TabularBatch) -> dict:
+    """Every tensor attribute of the batch and its models, and the tick."""
+    state: dict = {"format": FORMAT, "tick": batch.tick}
+    for name, owner in _owners(batch).items():
+        for key, value in vars(owner).items():
+            if isinstance(value, torch.Tensor):
+                state[f"{name}.{key}"] = value.cpu()
+    return state
+
+
+def restore(batch: TabularBatch, state: dict) -> None:
+    """Load `batch_state` output into a batch built from the same configs."""
+    if state.get("format") != FORMAT:
+        raise ValueError("checkpoint written by another version of kshare_torch")
+    owners = _owners(batch)
+    for key, value in state.items():
+        if "." not in key:
+            continue
+        name, attr = key.split(".", 1)
+        current = getattr(owners[name], attr)
+        if current.shape != value.shape:
+            raise ValueError(f"checkpoint does not fit this config ({key}: "
+                             f"{tuple(value.shape)} against {tuple(current.shape)})")
+        current.copy_(value)  # in place, so views between attributes stay views
+    batch.tick = state["tick"]
+
+
+def save(batch: TabularBatch, path: Path, extra: dict | None = None) -> None:
+    """Write atomically: a temporary file, then a rename, so no crash leaves a torn file."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({**batch_state(batch), "extra": extra or {}}, tmp)
+    os.replace(tmp, path)
+
+
+def load(path: Path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+class Checkpointer:
+    """A progress callback that also checkpoints every `every_trials` trials per agent (on
+    average) or every `minutes`, whichever comes first; 0 turns a rule off. Checkpoints
+    fall on the batch's sync points, so a resumed batch meets the same ticks."""
+
+    def __init__(self, batch: TabularBatch, path: Path | None, progress,
+                 every_trials: int = 0, minutes: float = 5.0, extra=dict):
+        self.batch, self.path, self.progress = batch, path, progress
+        self.every = every_trials * batch.n_rows
+        self.seconds = minutes * 60
+        self.extra = extra  # called at each save: what else the checkpoint records
+        self.last_done = int(batch.trials_done.sum())
+        self.last_time = time.monotonic()
+
+    def __call__(self, done: int, real: int, imag: int) -> None:
+        if self.progress is not None:
+            self.progress(done, real, imag)
+        if self.path is None or not bool(self.batch.active.any()):
+            return
+        due_trials = self.every and done - self.last_done >= self.every
+        due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
+        if due_trials or due_time:
+            save(self.batch, self.path, self.extra())
+            self.last_done, self.last_time = done, time.monotonic()
