@@ -21,7 +21,7 @@ def epsilon_greedy(q_rows: torch.Tensor, u_explore: torch.Tensor, u_action: torc
             random action is floor(4 u_action); otherwise u_tie picks one of the tied maxima.
     Returns: [N] long actions.
     """
-    ties = q_rows == q_rows.max(1, keepdim=True).values
+    ties = q_rows == q_rows.amax(1, keepdim=True)
     n_ties = ties.sum(1)
     k = (u_tie * n_ties).long()  # which of the tied actions, 0-based
     greedy = (ties.cumsum(1) <= k[:, None]).sum(1)
@@ -39,13 +39,27 @@ def q_update(q: torch.Tensor, s: torch.Tensor, a: torch.Tensor, reward: torch.Te
         stop: [N] bool, no bootstrap (s' is terminal).  valid: [N] bool, rows to update.
     """
     n_rows, n_states, _ = q.shape
-    flat = q.view(-1)
     row_base = torch.arange(n_rows, device=q.device) * n_states
-    idx = (row_base + s) * N_ACTIONS + a
-    best_next = q.view(-1, N_ACTIONS)[row_base + s_next].max(1).values
+    q_update_flat(q, (row_base + s) * N_ACTIONS + a, reward, row_base + s_next, stop, valid,
+                  alpha, gamma)
+
+
+def q_update_flat(q: torch.Tensor, idx: torch.Tensor, reward: torch.Tensor,
+                  rs_next: torch.Tensor, stop: torch.Tensor, valid: torch.Tensor, alpha: float,
+                  gamma: float) -> None:
+    """`q_update` on precomputed indices (the trainer's hot path; same arithmetic).
+
+    Args:
+        idx: [N] long, the flat index of Q(s, a) in q.view(-1): (row * S + s) * 4 + a.
+        rs_next: [N] long, row * S + s', the row of Q(s', .) in q.view(-1, 4).
+        Others as in `q_update`.
+    """
+    flat = q.view(-1)
+    best_next = q.view(-1, N_ACTIONS).index_select(0, rs_next).amax(1)
     target = reward + gamma * torch.where(stop, 0.0, best_next)
-    old = flat[idx]
-    flat[idx] = torch.where(valid, (1 - alpha) * old + alpha * target, old)
+    old = flat.index_select(0, idx)
+    # Rows are distinct, so the indices are too: index_copy_ needs no accumulation.
+    flat.index_copy_(0, idx, torch.where(valid, (1 - alpha) * old + alpha * target, old))
 
 
 class LastObservationModel:
@@ -68,6 +82,7 @@ class LastObservationModel:
                                    device=device)
         self.n_visited = torch.zeros(n_rows, dtype=torch.long, device=device)
         self.rows = torch.arange(n_rows, device=device)
+        self.row_base4 = self.rows * n_states * N_ACTIONS
 
     def observe(self, s, a, s_next, reward, terminal, valid) -> None:
         """Record one real step per row. All [N]; rows with valid False are ignored."""
@@ -92,6 +107,18 @@ class LastObservationModel:
         idx = self.rows * self.n_states * N_ACTIONS + pair
         return (pair // N_ACTIONS, pair % N_ACTIONS, self.next_state[idx], self.reward[idx],
                 self.terminal[idx], self.n_visited > 0)
+
+    def draw_flat(self, u: torch.Tensor):
+        """`draw` for K draws per row at once, as flat indices: u [N, K] ->
+        idx [N, K] (row * S * 4 + pair, the flat Q index too), s_next, reward, terminal.
+
+        Rows with no visited pair get garbage (the trainer masks them).
+        """
+        n = self.n_visited[:, None]
+        k = (u * n).long().clamp_(max=(n - 1).clamp(min=0))
+        pair = self.visited.gather(1, k)
+        idx = self.row_base4[:, None] + pair
+        return idx, self.next_state[idx], self.reward[idx], self.terminal[idx]
 
     def coverage(self, valid_pairs: int) -> torch.Tensor:
         return self.n_visited.float() / valid_pairs

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import torch
 
-from kshare_torch.sharing import CombinedRows, apply_ema, combine_rows
+from kshare_torch.sharing import CombinedRows, _arange, apply_ema, combine_rows
 
 N_ACTIONS = 4
 
@@ -60,6 +60,11 @@ class _ModelBase:
             powers.append(powers[-1] * torch.tensor(eta, dtype=torch.float32))
         self.eta_powers = torch.stack(powers).to(dev)
         self.agent_index = torch.arange(self.n_agents, device=dev)
+        self.group_base4 = group * (n_states * N_ACTIONS)
+
+    def pair_of(self, sa: torch.Tensor) -> torch.Tensor:
+        """[N] pair index from sa = s * 4 + a (the trainer has sa already)."""
+        return self.group_base4 + sa
 
     def pair_index(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return (self.group * self.n_states + s) * N_ACTIONS + a
@@ -84,7 +89,8 @@ class _ModelBase:
         apply_ema(self.common, rows)
         # The task kinds: each agent writes only its own row, so no two rows collide.
         task_cell = torch.where(valid, task_cell, self.task.shape[0] - 1)
-        self.task[task_cell] = self.eta * self.task[task_cell] + (1 - self.eta) * r_task
+        self.task[task_cell] = (self.eta * self.task.index_select(0, task_cell)
+                                + (1 - self.eta) * r_task)
 
     def coverage(self) -> torch.Tensor:
         """[N] share of (s, a) pairs (s not a wall) observed in each agent's model."""
@@ -118,6 +124,19 @@ class DenseModel(_ModelBase):
         cell = pair * self.n_states + s_next
         task_cell = self.agent_pair_index(s, a) * self.n_states + s_next
         self._apply(cell, pair, task_cell, r_common, r_task, valid)
+
+    def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, extra=None):
+        """`observe` with pair = pair_index(s, a), agent_pair = agent_pair_index(s, a)."""
+        self._apply(pair * self.n_states + s_next, pair, agent_pair * self.n_states + s_next,
+                    r_common, r_task, valid)
+
+    def sample_pairs(self, pair, agent_pair, u):
+        """`sample` from precomputed pair indices; also returns None (see SlotModel)."""
+        row = self.count[:-1].view(-1, self.n_states)[pair.clamp(max=self.n_pairs - 1)]
+        s_next = draw_successor(row.cumsum(1), u).clamp(max=self.n_states - 1)
+        reward = (self.common[pair * self.n_states + s_next].sum(1)
+                  + self.task[agent_pair * self.n_states + s_next].sum(1))
+        return s_next, reward, self.pair_count[pair] > 0, None
 
     def counts(self) -> torch.Tensor:
         """[G, S, 4, S] counts."""
@@ -162,11 +181,16 @@ class SlotModel(_ModelBase):
     def _count_add(self, cell, valid):
         self.count.index_put_((cell,), valid.long(), accumulate=True)
 
-    def _slot_of(self, pair, s_next, valid):
-        """The slot of s_next in each row's pair, allocating new slots (duplicates agree)."""
-        n = pair.shape[0]
-        pos = torch.arange(n, device=pair.device)
-        match = self.successor[pair] == s_next[:, None]  # [N, slots]
+    def _slot_of(self, pair, s_next, valid, succ=None):
+        """The slot of s_next in each row's pair, allocating new slots (duplicates agree).
+
+        succ: [N, slots] successor rows of the pairs if the caller has them; rows with valid
+        False may carry any pair's row (their result is masked).
+        """
+        pos = _arange(pair.shape[0], pair.device)
+        if succ is None:
+            succ = self.successor.index_select(0, pair)
+        match = succ == s_next[:, None]  # [N, slots]
         hit = match.any(1)
         new = valid & ~hit
         big = (self.n_pairs + 1) * self.n_states
@@ -225,16 +249,29 @@ class SlotModel(_ModelBase):
 
         Returns s_next [N], reward [N] float32, observed [N] bool (False: nothing to imagine).
         """
-        pair = self.pair_index(s, a)
-        succ = self.successor[pair]  # [N, slots]
+        return self.sample_pairs(self.pair_index(s, a), self.agent_pair_index(s, a), u)[:3]
+
+    def sample_pairs(self, pair, agent_pair, u):
+        """`sample` from precomputed pair indices (all [N], pair < n_pairs).
+
+        Also returns the [N, slots] successor rows, which `observe_pairs` reuses.
+        """
+        succ = self.successor.index_select(0, pair)  # [N, slots]
         order = torch.argsort(torch.where(succ >= 0, succ, self.n_states), dim=1)
-        cnt = self.count[:-1].view(-1, self.slots)[pair.clamp(max=self.n_pairs - 1)]
+        cnt = self.count[:-1].view(-1, self.slots).index_select(0, pair)
         k = draw_successor(cnt.gather(1, order).cumsum(1), u).clamp(max=self.slots - 1)
         slot = order.gather(1, k[:, None])[:, 0]
         s_next = succ.gather(1, slot[:, None])[:, 0].clamp(min=0)
-        reward = (self.common[pair * self.slots + slot].sum(1)
-                  + self.task[self.agent_pair_index(s, a) * self.slots + slot].sum(1))
-        return s_next, reward, self.pair_count[pair] > 0
+        reward = (self.common.index_select(0, pair * self.slots + slot).sum(1)
+                  + self.task.index_select(0, agent_pair * self.slots + slot).sum(1))
+        return s_next, reward, self.pair_count.index_select(0, pair) > 0, succ
+
+    def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, succ=None):
+        """`observe` from precomputed pair indices; succ: the rows `sample_pairs` returned."""
+        pair = torch.where(valid, pair, self.n_pairs)
+        slot, valid = self._slot_of(pair, s_next, valid, succ)
+        self._apply(pair * self.slots + slot, pair, agent_pair * self.slots + slot, r_common,
+                    r_task, valid)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {"successor": self.successor[:-1].cpu(), "count": self.count[:-1].cpu(),

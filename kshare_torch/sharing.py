@@ -40,10 +40,21 @@ class CombinedRows:
     valid: torch.Tensor
 
 
+_ARANGE: dict[tuple[int, torch.device], torch.Tensor] = {}
+
+
+def _arange(n: int, device: torch.device) -> torch.Tensor:
+    """arange(n), made once per (n, device): the same N rows come every tick."""
+    key = (n, device)
+    if key not in _ARANGE:
+        _ARANGE[key] = torch.arange(n, device=device)
+    return _ARANGE[key]
+
+
 def _run_bounds(sorted_key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Start and end positions of the run of equal keys that each position belongs to."""
     n = sorted_key.shape[0]
-    pos = torch.arange(n, device=sorted_key.device)
+    pos = _arange(n, sorted_key.device)
     is_start = torch.ones_like(sorted_key, dtype=torch.bool)
     is_start[1:] = sorted_key[1:] != sorted_key[:-1]
     is_end = torch.ones_like(is_start)
@@ -64,13 +75,13 @@ def combine_rows(cell: torch.Tensor, pair: torch.Tensor, values: torch.Tensor,
         eta_powers: [N + 1] float32, eta_powers[m] = eta^m.
     """
     n = cell.shape[0]
-    order = torch.arange(n, device=cell.device)
+    order = _arange(n, cell.device)
     # Sorting by cell then agent order gives eq. 4's sequential order inside each cell;
     # cells of one pair are contiguous because cell = pair * slots + slot.
     perm = torch.argsort(cell * n + order)
     cell_s, pair_s, values_s, valid_s = cell[perm], pair[perm], values[perm], valid[perm]
     start, end = _run_bounds(cell_s)
-    pos = torch.arange(n, device=cell.device)
+    pos = order
     m = end - start + 1
     weight = (1.0 - eta) * eta_powers[end - pos]  # (1-eta) eta^(m-1-j)
     ema_sum = torch.zeros_like(values_s).index_put_((start,), weight[:, None] * values_s,
@@ -84,4 +95,6 @@ def apply_ema(table: torch.Tensor, rows: CombinedRows) -> None:
 
     table: [cells + 1, C], the last row a dummy for the rows of agents that did not act.
     """
-    table[rows.cell] = rows.decay[:, None] * table[rows.cell] + rows.ema_sum
+    # Rows of one cell carry equal values, so duplicate indices write the same thing.
+    table.index_copy_(0, rows.cell,
+                      rows.decay[:, None] * table.index_select(0, rows.cell) + rows.ema_sum)

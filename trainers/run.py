@@ -13,6 +13,7 @@ import torch
 from tqdm import tqdm
 
 import kshare_torch
+from envs.maps import load_map, validate_agents
 from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
 from trainers import checkpoint
 from trainers.config import ConfigError, TrainConfig, config_dict, config_from_dict
@@ -33,6 +34,11 @@ def check_out(out: Path, force: bool) -> None:
 
 def _writable(folder: Path) -> bool:
     return os.access(folder, os.W_OK | os.X_OK)
+
+
+def check_world(cfg: TrainConfig) -> None:
+    """Load the config's map and check its agents on it (raises MapError with the reason)."""
+    validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.agent_specs())
 
 
 def run_config_dict(cfg: TrainConfig, batch: TabularBatch) -> dict:
@@ -161,6 +167,7 @@ def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True
     cfg = cfg.resolved()
     out = Path(out) if out is not None else default_out(cfg)
     check_out(out, force)
+    check_world(cfg)  # before anything is written: no half-made folder for a bad map
     if force and out.is_dir():
         for name in (*FILES, "checkpoint-0.pt"):
             (out / name).unlink(missing_ok=True)

@@ -20,7 +20,7 @@ import torch
 
 from envs import World, agent_tensors, load_map, transition, validate_agents
 from envs.world import COMMON_KINDS, N_DRAWS
-from kshare_torch.learners import LastObservationModel, epsilon_greedy, q_update
+from kshare_torch.learners import LastObservationModel, epsilon_greedy, q_update_flat
 from kshare_torch.models import DenseModel, SlotModel
 from kshare_torch.rng import Streams
 from trainers.config import ConfigError, TrainConfig
@@ -40,6 +40,24 @@ BATCH_FIELDS = ("learner", "map", "slip", "alpha", "gamma", "eta", "epsilon", "s
 def batch_key(cfg: TrainConfig) -> tuple:
     learner = "dyna" if cfg.learner == "dyna" else "tabular"
     return (learner,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
+
+
+@dataclass
+class _Constants:
+    """Index tensors the tick uses every time, made once (see TabularBatch.__init__)."""
+
+    rowT: torch.Tensor
+    row_dummy: torch.Tensor
+    visit_base: torch.Tensor
+    row4: torch.Tensor
+    common_idx: torch.Tensor
+    task_idx: torch.Tensor
+    one: torch.Tensor
+    no_model: torch.Tensor
+
+
+U_BLOCK = 64
+"""Ticks of uniforms drawn per Streams call (the hash costs ~25 tensor ops per call)."""
 
 
 @dataclass
@@ -118,25 +136,48 @@ class TabularBatch:
         self.valid_pairs = int((~self.world.is_wall).sum()) * 4
         self.common_kinds = torch.tensor(COMMON_KINDS, device=dev)
         self.tick = 0
+        self.visit_base = self.rows * self.n_bands * S  # band 0
 
         self.q = torch.zeros(n_rows, S, 4, device=dev)
         self.s = self.start.clone()
         self.im_s = self.start.clone()
         self.im_len = torch.zeros(n_rows, dtype=torch.long, device=dev)
-        self.in_imag_trial = torch.zeros(n_rows, dtype=torch.bool, device=dev)
+        # Trial mode: the current trial is real (the first one is: an empty model has nothing
+        # to imagine). Stored positively so `real` needs no negation per tick.
+        self.trial_real = torch.ones(n_rows, dtype=torch.bool, device=dev)
         self.known_goal = torch.zeros(n_rows * S + 1, dtype=torch.bool, device=dev)
-        self.steps = torch.zeros(n_rows, dtype=torch.long, device=dev)
-        self.ret = torch.zeros(n_rows, dtype=torch.float64, device=dev)
-        self.puddles = torch.zeros(n_rows, dtype=torch.long, device=dev)
-        self.im_count = torch.zeros(n_rows, dtype=torch.long, device=dev)
+        # The running record of each row's current trial, in METRICS order: steps, return,
+        # puddle hits, reached goal, imaginary steps, coverage. float64 holds the counts
+        # exactly; one [N, 6] tensor is written to `metrics` by one index_copy_ per tick.
+        self.trial_acc = torch.zeros(n_rows, len(METRICS), dtype=torch.float64, device=dev)
         self.trials_done = torch.zeros(n_rows, dtype=torch.long, device=dev)
         self.active = self.trials_done < self.budget
         self.max_trials = int(self.budget.max())
-        self.metrics = torch.zeros(n_rows, self.max_trials + 1, len(METRICS),
-                                   dtype=torch.float64, device=dev)
+        T1 = self.max_trials + 1
+        self.metrics = torch.zeros(n_rows, T1, len(METRICS), dtype=torch.float64, device=dev)
         self.visits = torch.zeros(n_rows * self.n_bands * S + 1, dtype=torch.long, device=dev)
-        self.n_real = torch.zeros((), dtype=torch.long, device=dev)
-        self.n_imag = torch.zeros((), dtype=torch.long, device=dev)
+        self.real_steps = torch.zeros(n_rows, dtype=torch.long, device=dev)
+        self.imag_steps = torch.zeros(n_rows, dtype=torch.long, device=dev)
+
+        # Constants of the tick, made once (not tensors of the batch itself, so checkpoints
+        # skip them). rowT: a row's first metrics entry; column max_trials is a dummy that
+        # the rows whose trial did not end write to.
+        trial = torch.arange(T1, device=dev)
+        band = (trial[None, :, None] >= self.snapshots[:, None, :]).sum(2)  # [N, T+1]
+        self._c = _Constants(
+            rowT=self.rows * T1,
+            row_dummy=self.rows * T1 + self.max_trials,
+            # visit_base[rowT + trials_done] = (row * n_bands + band) * S: a row's visit counts
+            # for the snapshot band its trial count is in.
+            visit_base=((self.rows[:, None] * self.n_bands + band) * S).reshape(-1),
+            row4=self.row_base * 4,
+            common_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if c], device=dev),
+            task_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if not c],
+                                  device=dev),
+            one=torch.ones((), dtype=torch.long, device=dev),
+            no_model=~self.uses_model,
+        )
+        self._u_block: tuple[int, torch.Tensor] | None = None
 
         self.model = None
         self.dyna_model = None
@@ -151,91 +192,126 @@ class TabularBatch:
 
     # --- one tick -------------------------------------------------------------------------
 
+    @property
+    def n_real(self) -> torch.Tensor:
+        """[] long, real steps taken so far (all rows)."""
+        return self.real_steps.sum()
+
+    @property
+    def n_imag(self) -> torch.Tensor:
+        """[] long, imaginary steps (kshare) or planning updates (Dyna-Q) so far."""
+        return self.imag_steps.sum()
+
+    def _uniforms(self) -> torch.Tensor:
+        """[N, P] this tick's uniforms, sliced from a block of U_BLOCK ticks drawn at once.
+
+        Blocks start at multiples of U_BLOCK, so a batch restored at any tick meets the same
+        values; the block is kept in a tuple so that checkpoints do not store it.
+        """
+        t0 = self.tick - self.tick % U_BLOCK
+        if self._u_block is None or self._u_block[0] != t0:
+            self._u_block = (t0, self.streams.uniforms_block(t0, U_BLOCK))
+        return self._u_block[1][self.tick - t0]
+
     def step(self) -> None:
         """Advance every active agent by one step (real or imaginary)."""
-        cfg = self.cfg
-        u = self.streams.uniforms(self.tick)
+        cfg, c = self.cfg, self._c
+        u = self._uniforms()
         self.tick += 1
         active = self.active
-        if self.model is not None:
-            real = torch.where(self.trial_mode, ~self.in_imag_trial, u[:, U_CHOICE] < self.p)
-            real = real | ~self.uses_model
-            fresh = self.im_len == 0
-            im_s = torch.where(fresh, torch.where(self.trial_mode, self.start, self.s), self.im_s)
+        model = self.model
+        if model is not None:
+            # p is 1 for rows without a model (u < 1 always), so they are always real.
+            choice = u[:, U_CHOICE] < self.p
+            real = torch.where(self.trial_mode, self.trial_real, choice)
+            # A fresh rollout starts from the real state (step mode) or the start (trial).
+            im_s = torch.where(self.im_len == 0, torch.where(self.trial_mode, self.start,
+                                                             self.s), self.im_s)
             x = torch.where(real, self.s, im_s)
+            real_act = active & real
         else:
-            real = torch.ones_like(active)
             x = self.s
-        real_act = active & real
-        q_rows = self.q.view(-1, 4)[self.row_base + x]
-        a = epsilon_greedy(q_rows, u[:, U_EXPLORE], u[:, U_ACTION], u[:, U_TIE], cfg.epsilon)
+            real_act = active
+        rx = self.row_base + x  # the row-state index into q.view(-1, 4)
+        a = epsilon_greedy(self.q.view(-1, 4).index_select(0, rx), u[:, U_EXPLORE],
+                           u[:, U_ACTION], u[:, U_TIE], cfg.epsilon)
+        qi = rx * 4 + a  # the flat index of Q(x, a) in each row's table
         s_real, rewards, term = transition(self.world, x, a, self.goal,
                                            u[:, U_WORLD:U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
-        if self.model is not None:
+        if model is not None:
             imag = active & ~real
-            s_im, r_im, observed = self.model.sample(x, a, u[:, U_MODEL])
+            pair = model.pair_of(qi - c.row4)
+            s_im, r_im, observed, seen = model.sample_pairs(pair, qi, u[:, U_MODEL])
             stop_im = self.known_goal[self.row_base + s_im]
             imag_ok = imag & observed
-            q_update(self.q, x, a, torch.where(real, r_real, r_im),
-                     torch.where(real, s_real, s_im), torch.where(real, term, stop_im),
-                     real_act | imag_ok, cfg.alpha, cfg.gamma)
-            self.model.observe(x, a, s_real, rewards[:, self.common_kinds],
-                               rewards[:, ~self.common_kinds], real_act & self.uses_model)
+            q_update_flat(self.q, qi, torch.where(real, r_real, r_im),
+                          self.row_base + torch.where(real, s_real, s_im),
+                          torch.where(real, term, stop_im), real_act | imag_ok, cfg.alpha,
+                          cfg.gamma)
+            model.observe_pairs(pair, qi, s_real, rewards.index_select(1, c.common_idx),
+                                rewards.index_select(1, c.task_idx),
+                                real_act & self.uses_model, seen)
             # Rollouts end at a known own goal, an unobserved pair, or after the horizon.
             length = torch.where(imag_ok, self.im_len + 1, 0)
             rollout_end = imag & (~observed | stop_im | (length >= self.horizon))
             self.im_len = torch.where(imag, torch.where(rollout_end, 0, length), self.im_len)
             self.im_s = torch.where(imag_ok, s_im, im_s)
-            self.im_count += imag_ok
-            self.n_imag += imag_ok.sum()
+            self.trial_acc[:, 4] += imag_ok
+            self.imag_steps += imag_ok
         else:
-            q_update(self.q, x, a, r_real, s_real, term, real_act, cfg.alpha, cfg.gamma)
+            q_update_flat(self.q, qi, r_real, self.row_base + s_real, term, real_act,
+                          cfg.alpha, cfg.gamma)
             if self.dyna:
                 self._plan(x, a, s_real, r_real, term, real_act, u)
         self.known_goal[torch.where(real_act & term, self.row_base + s_real,
                                     self.known_goal.shape[0] - 1)] = True
-        band = (self.trials_done[:, None] >= self.snapshots).sum(1)
-        visit = (self.rows * self.n_bands + band) * self.n_states + x
-        self.visits.index_put_((torch.where(real_act, visit, self.visits.shape[0] - 1),),
-                               real_act.long(), accumulate=True)
-        self.n_real += real_act.sum()
+        # Rows that did not act count in the dummy entry (never read).
+        self.visits.index_put_((torch.where(real_act, self.visit_base + x,
+                                            self.visits.shape[0] - 1),), c.one, accumulate=True)
+        self.real_steps += real_act
 
-        self.steps += real_act
-        self.ret += torch.where(real_act, r_real, 0.0)
-        self.puddles += real_act & (rewards[:, 1] != 0)
-        ended = real_act & (term | (self.steps >= cfg.step_cap))
-        coverage = (self.model.coverage() if self.model is not None
-                    else self.dyna_model.coverage(self.valid_pairs) if self.dyna
-                    else torch.zeros_like(self.p))
-        record = torch.stack([self.steps.double(), self.ret, self.puddles.double(),
-                              term.double(), self.im_count.double(), coverage.double()], 1)
-        self.metrics[self.rows, torch.where(ended, self.trials_done, self.max_trials)] = record
+        acc = self.trial_acc
+        acc[:, 0] += real_act
+        acc[:, 1] += torch.where(real_act, r_real, 0.0)
+        acc[:, 2] += real_act & (rewards[:, 1] != 0)
+        acc[:, 3] = term
+        acc[:, 5] = (model.coverage() if model is not None
+                     else self.dyna_model.coverage(self.valid_pairs) if self.dyna else 0.0)
+        ended = real_act & (term | (acc[:, 0] >= cfg.step_cap))
+        # Every row writes its record; rows whose trial goes on write to the dummy column.
+        self.metrics.view(-1, len(METRICS)).index_copy_(
+            0, torch.where(ended, c.rowT + self.trials_done, c.row_dummy), acc)
         self.trials_done += ended
+        self.visit_base = c.visit_base.index_select(0, c.rowT + self.trials_done)
         self.s = torch.where(ended, self.start, torch.where(real_act, s_real, self.s))
-        keep = ~ended
-        self.steps *= keep
-        self.ret *= keep
-        self.puddles *= keep
-        self.im_count *= keep
-        if self.model is not None:
+        acc *= ~ended[:, None]
+        if model is not None:
             # Trial mode: a new trial (after a real one, or an imaginary one that ended) is
-            # real w.p. p. The first trial is real: an empty model has nothing to imagine.
+            # real w.p. p.
             new_trial = self.trial_mode & (ended | (imag & rollout_end))
-            self.in_imag_trial = torch.where(new_trial, u[:, U_CHOICE] >= self.p,
-                                             self.in_imag_trial)
+            self.trial_real = torch.where(new_trial, choice, self.trial_real)
         self.active = self.trials_done < self.budget
 
     def _plan(self, s, a, s_next, reward, term, real_act, u) -> None:
-        """Dyna-Q: record the real step, then n planning updates from visited pairs."""
-        model = self.dyna_model
+        """Dyna-Q: record the real step, then n planning updates from visited pairs.
+
+        Only acting rows plan, and each has at least the pair just observed, so every
+        planning update of an acting row is valid: the counters move by n at once.
+        The draws of all n updates depend on u only, so they are gathered together; the
+        Q updates themselves stay sequential.
+        """
+        model, n = self.dyna_model, self.cfg.planning_steps
         model.observe(s, a, s_next, reward, term, real_act)
-        for i in range(self.cfg.planning_steps):
-            ps, pa, ps_next, pr, pterm, ok = model.draw(u[:, U_PLAN + i])
-            ok = ok & real_act
-            q_update(self.q, ps, pa, pr, ps_next, pterm, ok, self.cfg.alpha, self.cfg.gamma)
-            self.im_count += ok
-            self.n_imag += ok.sum()
+        if n == 0:
+            return
+        idx, ps_next, pr, pterm = model.draw_flat(u[:, U_PLAN:U_PLAN + n])  # [N, n] each
+        rs_next = self.row_base[:, None] + ps_next
+        for i in range(n):
+            q_update_flat(self.q, idx[:, i], pr[:, i], rs_next[:, i], pterm[:, i], real_act,
+                          self.cfg.alpha, self.cfg.gamma)
+        self.trial_acc[:, 4] += real_act * n
+        self.imag_steps += real_act * n
 
     # --- the loop ----------------------------------------------------------------------------
 
