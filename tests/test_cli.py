@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -65,6 +66,7 @@ def test_same_seed_gives_byte_identical_trials_csv(tmp_path):
     (["--map", "nosuchmap"], "nosuchmap"),
     (["--agents", "0,0:30,30"], "agent 1"),
     (["--device", "cuda:0"] if not torch.cuda.is_available() else ["--p", "-1"], "--"),
+    (["--out", "/proc/kshare/run"], "cannot create"),
 ])
 def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args, message):
     with pytest.raises(SystemExit) as exit_info:
@@ -75,6 +77,7 @@ def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args,
     assert message in err
     assert "Traceback" not in err
     assert not (tmp_path / "o").exists()
+    assert not Path("/proc/kshare").exists()
 
 
 def test_bad_input_in_a_real_process_prints_no_traceback(tmp_path):
@@ -112,6 +115,9 @@ def test_load_run_names_the_problem_of_a_damaged_folder(tmp_path):
         load_run(tmp_path)
     with pytest.raises(SystemExit):
         main(["report", str(tmp_path / "nothing")])
+    (tmp_path / "foreign").mkdir()
+    with pytest.raises(SystemExit):
+        main(["report", str(tmp_path / "foreign")])
 
 
 def test_map_command_prints_the_map_and_routes(tmp_path, capsys):
@@ -119,3 +125,19 @@ def test_map_command_prints_the_map_and_routes(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert printed.count("\n") >= 25 + 8
     assert (tmp_path / "map.png").stat().st_size > 10_000
+
+
+def test_training_in_two_processes_gives_the_same_folders_as_one(tmp_path):
+    from trainers.config import TrainConfig
+    from trainers.run import split_lanes, train_many
+
+    base = dict(map="maze9", agents="0,0:8,8;8,8:0,0", runs=2, trials=2, step_cap=60)
+    cfgs = [TrainConfig(learner=learner, **base).resolved() for learner in ("q", "kshare")]
+    cfgs.append(TrainConfig(learner="kshare", groups="all", **base).resolved())
+    assert sorted(i for lane in split_lanes(cfgs, 2) for i in lane) == [0, 1, 2]
+    one = [tmp_path / "one" / str(i) for i in range(3)]
+    two = [tmp_path / "two" / str(i) for i in range(3)]
+    train_many(cfgs, one, progress=False)
+    train_many(cfgs, two, progress=False, workers=2)
+    for a, b in zip(one, two, strict=True):
+        assert (a / "trials.csv").read_bytes() == (b / "trials.csv").read_bytes()

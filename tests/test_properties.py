@@ -10,8 +10,13 @@ from hypothesis import strategies as st
 from envs import World
 from envs.maps import reachable
 from envs.world import FREE, PUDDLE, WALL
-from kshare_torch.mdp import (build_mdp, epsilon_greedy_policy, evaluate_policy,
-                              monte_carlo_return, value_iteration)
+from kshare_torch.mdp import (
+    build_mdp,
+    epsilon_greedy_policy,
+    evaluate_policy,
+    monte_carlo_return,
+    value_iteration,
+)
 from trainers.config import TrainConfig
 from trainers.tabular import TabularBatch
 

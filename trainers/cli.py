@@ -68,6 +68,9 @@ class ReportCommand:
         if not self.results.is_dir():
             raise RunFolderError(f"{self.results}: no such folder; give the folder that "
                                  "kshare reproduce wrote")
+        if not any((p / "config.json").is_file() for p in self.results.iterdir()):
+            raise RunFolderError(f"{self.results}: holds no run folders (case1, case2, ...); "
+                                 "give the folder that kshare reproduce wrote")
         print(f"report: {render_report(self.results)}")
 
 
@@ -102,6 +105,9 @@ def main(argv: list[str] | None = None) -> None:
         command.execute()
     except (ConfigError, MapError, RunFolderError) as err:
         print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as err:  # a file the user named could not be read or written
+        print(f"error: {err.filename or ''}: {err.strerror or err}", file=sys.stderr)
         sys.exit(2)
     except Interrupted as err:
         print(str(err), file=sys.stderr)

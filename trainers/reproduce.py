@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from kshare_torch.runs import is_complete
 from trainers.config import ConfigError, TrainConfig
-from trainers.run import Checkpointing, Interrupted, train_many
+from trainers.run import Checkpointing, Interrupted, make_folder, train_many
 
 QUICK_RUNS, QUICK_TRIALS = 4, 60
 CHECKPOINT_MINUTES = 3.0
@@ -35,6 +36,8 @@ class ReproduceConfig:
     """Steps after which a trial is cut off (small values make a fast smoke test)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
+    workers: int = 0
+    """Processes that train cases side by side (0: one per CPU core, at most 4)."""
     force: bool = False
     """Retrain every case, even those whose folders are complete."""
     optimality_episodes: int = 200
@@ -67,7 +70,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     configs = case_configs(cfg)
     todo = {n: c for n, c in configs.items() if cfg.force or not is_complete(out / n)}
     skipped = sorted(set(configs) - set(todo))
@@ -78,9 +81,11 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     if todo:
         names = list(todo)
         try:
+            workers = cfg.workers or min(os.cpu_count() or 1, 4)
             seconds = train_many([todo[n] for n in names], [out / n for n in names],
                                  cfg.progress, desc="reproduce",
-                                 checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES))
+                                 checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES),
+                                 workers=workers)
         except KeyboardInterrupt:
             raise Interrupted("interrupted; finished cases and the last checkpoint are kept: "
                               "run the same kshare reproduce command to continue") from None

@@ -32,6 +32,15 @@ def check_out(out: Path, force: bool) -> None:
         raise ConfigError(f"--out {out}: {probe} is not writable; choose another folder")
 
 
+def make_folder(out: Path) -> None:
+    """mkdir -p, with a ConfigError that names the folder when it cannot be made."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot create it ({err.strerror}); choose another "
+                          "folder") from None
+
+
 def _writable(folder: Path) -> bool:
     return os.access(folder, os.W_OK | os.X_OK)
 
@@ -92,13 +101,29 @@ class Checkpointing:
 
 
 def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
-               desc: str = "training", checkpoints: Checkpointing = Checkpointing()
-               ) -> dict[Path, float]:
+               desc: str = "training", checkpoints: Checkpointing = Checkpointing(),
+               workers: int = 1) -> dict[Path, float]:
     """Train resolved configs, batching those that can share one tensor program.
 
-    Each batch resumes from its checkpoint in `checkpoints.folder` when one for the same
-    output folders is there. Returns the wall seconds of the batch each folder was trained in.
+    workers > 1 splits the configs into that many lanes of about equal estimated cost and
+    trains each lane in its own process (one core each); results do not depend on the split,
+    since every row's random streams depend on its seed, run and agent only. Each batch
+    resumes from its checkpoint in `checkpoints.folder` when one for the same output folders
+    is there. Returns the wall seconds of the batch each folder was trained in.
     """
+    total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
+    bar = Progress(total, desc, progress)
+    try:
+        if workers <= 1 or len(cfgs) == 1:
+            return _train_lane(cfgs, outs, bar, checkpoints, "")
+        return _train_lanes(cfgs, outs, bar, checkpoints, workers)
+    finally:
+        bar.close()
+
+
+def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Checkpointing,
+                tag: str) -> dict[Path, float]:
+    """Train configs one batch after another in this process."""
     if all(torch.device(c.device).type == "cpu" for c in cfgs):
         # A tick is ~100 small ops: intra-op threads add barrier waits, never speed
         # (measured 9x slower with 2 threads on a loaded 2-core machine). See BENCHMARKS.md.
@@ -106,44 +131,119 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     batches: dict[tuple, list[int]] = defaultdict(list)
     for i, cfg in enumerate(cfgs):
         batches[batch_key(cfg)].append(i)
-    bar = Progress(sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs), desc, progress)
     seconds: dict[Path, float] = {}
-    try:
-        for n, members in enumerate(batches.values()):
-            batch = TabularBatch([cfgs[i] for i in members])
-            names = [str(outs[i]) for i in members]
-            path = None
-            elapsed = 0.0
-            if checkpoints.folder is not None:
-                path = Path(checkpoints.folder) / f"checkpoint-{n}.pt"
-                if path.is_file():
-                    state = checkpoint.load(path)
-                    if state["extra"].get("outs") == names:
-                        checkpoint.restore(batch, state)
-                        elapsed = state["extra"].get("elapsed", 0.0)
-                        bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
-            bar.start_batch()
-            t0 = time.perf_counter()
-            def extra(names=names, elapsed=elapsed, t0=t0):
-                return {"outs": names, "elapsed": elapsed + time.perf_counter() - t0}
+    for n, members in enumerate(batches.values()):
+        batch = TabularBatch([cfgs[i] for i in members])
+        names = [str(outs[i]) for i in members]
+        path = None
+        elapsed = 0.0
+        if checkpoints.folder is not None:
+            path = Path(checkpoints.folder) / f"checkpoint-{tag}{n}.pt"
+            if path.is_file():
+                state = checkpoint.load(path)
+                if state["extra"].get("outs") == names:
+                    checkpoint.restore(batch, state)
+                    elapsed = state["extra"].get("elapsed", 0.0)
+                    bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
+        bar.start_batch()
+        t0 = time.perf_counter()
 
-            saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
-                                            checkpoints.minutes, extra)
-            batch.run(saver)
-            wall = elapsed + time.perf_counter() - t0
-            for i, m in zip(members, batch.members, strict=True):
-                cols, final = batch.member_results(m)
-                summary = {"wall_seconds": wall, "batch_rows": batch.n_rows,
-                           "ticks": batch.tick,
-                           "real_steps": int(cols["steps"].sum()),
-                           "imaginary_steps": int(cols["imaginary_steps"].sum())}
-                write_run(outs[i], run_config_dict(cfgs[i], batch), trials_frame(cols), final,
-                          summary)
-                seconds[outs[i]] = wall
-            if path is not None:
-                path.unlink(missing_ok=True)
+        def extra(names=names, elapsed=elapsed, t0=t0):
+            return {"outs": names, "elapsed": elapsed + time.perf_counter() - t0}
+
+        saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
+                                        checkpoints.minutes, extra)
+        batch.run(saver)
+        wall = elapsed + time.perf_counter() - t0
+        for i, m in zip(members, batch.members, strict=True):
+            cols, final = batch.member_results(m)
+            summary = {"wall_seconds": wall, "batch_rows": batch.n_rows, "ticks": batch.tick,
+                       "real_steps": int(cols["steps"].sum()),
+                       "imaginary_steps": int(cols["imaginary_steps"].sum())}
+            write_run(outs[i], run_config_dict(cfgs[i], batch), trials_frame(cols), final,
+                      summary)
+            seconds[outs[i]] = wall
+        if path is not None:
+            path.unlink(missing_ok=True)
+    return seconds
+
+
+def estimated_cost(cfg: TrainConfig) -> float:
+    """Relative cost of a config: rows x trials x ticks per real step (a planning guess)."""
+    per_step = {"kshare": 1 / cfg.p, "q": 1.0, "dyna": 1.0 + cfg.planning_steps / 4}
+    return cfg.runs * len(cfg.agent_specs()) * cfg.trials * per_step[cfg.learner]
+
+
+def split_lanes(cfgs: list[TrainConfig], lanes: int) -> list[list[int]]:
+    """Config indices per lane, greedily balancing `estimated_cost` (largest first)."""
+    load = [0.0] * lanes
+    out: list[list[int]] = [[] for _ in range(lanes)]
+    for i in sorted(range(len(cfgs)), key=lambda i: -estimated_cost(cfgs[i])):
+        lane = load.index(min(load))
+        out[lane].append(i)
+        load[lane] += estimated_cost(cfgs[i])
+    return [sorted(lane) for lane in out if lane]
+
+
+class _QueueProgress:
+    """Progress calls of a worker, sent to the parent as its lane's running totals."""
+
+    def __init__(self, queue, lane: int):
+        self.queue, self.lane, self.base, self.done = queue, lane, 0, 0
+
+    def start_batch(self) -> None:
+        self.base = self.done
+
+    def __call__(self, done: int, real: int, imag: int) -> None:
+        self.done = self.base + done
+        self.queue.put(("progress", self.lane, self.done, real, imag))
+
+    def write(self, text: str) -> None:
+        self.queue.put(("write", self.lane, text))
+
+
+def _lane_worker(cfgs, outs, checkpoints, lane, queue) -> None:
+    try:
+        seconds = _train_lane(cfgs, outs, _QueueProgress(queue, lane), checkpoints, f"{lane}-")
+        queue.put(("done", lane, {str(k): v for k, v in seconds.items()}))
+    except BaseException as err:  # report everything, Ctrl-C included, to the parent
+        queue.put(("error", lane, f"{type(err).__name__}: {err}"))
+
+
+def _train_lanes(cfgs, outs, bar: Progress, checkpoints: Checkpointing, workers: int
+                 ) -> dict[Path, float]:
+    import multiprocessing as mp
+
+    lanes = split_lanes(cfgs, workers)
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_lane_worker, daemon=True,
+                         args=([cfgs[i] for i in lane], [outs[i] for i in lane], checkpoints,
+                               n, queue)) for n, lane in enumerate(lanes)]
+    for p in procs:
+        p.start()
+    done = [0] * len(lanes)
+    rates = [(0, 0)] * len(lanes)
+    seconds: dict[Path, float] = {}
+    finished = 0
+    try:
+        while finished < len(lanes):
+            kind, lane, *rest = queue.get()
+            if kind == "progress":
+                done[lane], rates[lane] = rest[0], (rest[1], rest[2])
+                bar(sum(done), sum(r for r, _ in rates), sum(i for _, i in rates))
+            elif kind == "write":
+                bar.write(rest[0])
+            elif kind == "done":
+                seconds.update({Path(k): v for k, v in rest[0].items()})
+                finished += 1
+            else:
+                raise RuntimeError(f"training lane {lane} failed: {rest[0]}")
     finally:
-        bar.close()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
     return seconds
 
 
@@ -171,7 +271,7 @@ def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True
     if force and out.is_dir():
         for name in (*FILES, "checkpoint-0.pt"):
             (out / name).unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     (out / "config.json").write_text(json.dumps(config_dict(cfg), indent=2, sort_keys=True))
     return _train_folder(cfg, out, progress, every_trials, minutes)
 
