@@ -29,7 +29,6 @@ import torch  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
 from trainers.tabular import TabularBatch  # noqa: E402
 
-
 MAZE_AGENTS = "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8"
 
 

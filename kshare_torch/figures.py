@@ -315,8 +315,11 @@ def fig2_map(runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None
         return None
     agents = [((sx, sy), (gx, gy)) for sx, sy, gx, gy in runs[case].config["agents"]]
     fig, ax = plt.subplots(figsize=(6, 6))
-    plot_map(world, agents, routes=None, ax=ax)
-    ax.set_title("Fig. 2: puddle world and the agents of Table 1")
+    from kshare_torch.mdp import optimal_routes
+
+    routes = [route for route, _ in optimal_routes(world, agents)]
+    plot_map(world, agents, routes=routes, ax=ax)
+    ax.set_title("Fig. 2: puddle world, the agents of Table 1, optimal routes")
     fig.tight_layout()
     return fig
 

@@ -167,3 +167,14 @@ def monte_carlo_return(world: World, policy: np.ndarray | torch.Tensor, start: i
     """(mean discounted return, its standard error) over `episodes` trials from `start`."""
     _, _, disc = simulate(world, policy, start, goal, episodes, step_cap, seed, gamma)
     return float(disc.mean()), float(disc.std() / episodes**0.5)
+
+
+def optimal_routes(world: World, agents, gamma: float = 0.95
+                   ) -> list[tuple[list[int], np.ndarray]]:
+    """Per agent ((sx, sy), (gx, gy)): its greedy route under Q* and Q* itself [S, 4]."""
+    out = []
+    for start, goal in agents:
+        g = world.state(*goal)
+        q = value_iteration(build_mdp(world, g), gamma)
+        out.append((greedy_route(world, q, world.state(*start), g), q))
+    return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from envs.agents import parse_agents
 from envs.maps import load_map, validate_agents
-from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
+from kshare_torch.mdp import optimal_routes
 from kshare_torch.plots import map_text, plot_map
 
 
@@ -24,11 +24,9 @@ def run_map(map: str = "puddle25", agents: str = "table1", out: str | None = Non
     print(map_text(world, specs))
     puddle = world.is_puddle.cpu().numpy()
     routes = []
-    for i, (start, goal) in enumerate(specs, start=1):
-        g = world.state(*goal)
-        q = value_iteration(build_mdp(world, g))
-        s = world.state(*start)
-        route = greedy_route(world, q, s, g)
+    solved = optimal_routes(world, specs)
+    for i, ((start, goal), (route, q)) in enumerate(zip(specs, solved, strict=True), start=1):
+        g, s = world.state(*goal), world.state(*start)
         routes.append(route)
         reached = "reaches goal" if route[-1] == g else "does NOT reach goal"
         print(f"agent {i} {start}->{goal}: route {len(route) - 1} steps, {reached}, "

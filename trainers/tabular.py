@@ -202,6 +202,11 @@ class TabularBatch:
         """[] long, imaginary steps (kshare) or planning updates (Dyna-Q) so far."""
         return self.imag_steps.sum()
 
+    def world_step(self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor):
+        """The real step of every row: the world's kernel. A subclass may route it elsewhere
+        (the benchmark drives it through PuddleWorldEnv.step to time the TorchRL path)."""
+        return transition(self.world, s, a, self.goal, u)
+
     def _uniforms(self) -> torch.Tensor:
         """[N, P] this tick's uniforms, sliced from a block of U_BLOCK ticks drawn at once.
 
@@ -236,8 +241,7 @@ class TabularBatch:
         a = epsilon_greedy(self.q.view(-1, 4).index_select(0, rx), u[:, U_EXPLORE],
                            u[:, U_ACTION], u[:, U_TIE], cfg.epsilon)
         qi = rx * 4 + a  # the flat index of Q(x, a) in each row's table
-        s_real, rewards, term = transition(self.world, x, a, self.goal,
-                                           u[:, U_WORLD:U_WORLD + N_DRAWS])
+        s_real, rewards, term = self.world_step(x, a, u[:, U_WORLD:U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
         if model is not None:
             imag = active & ~real
