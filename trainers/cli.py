@@ -11,6 +11,7 @@ import tyro
 from envs.maps import MapError
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
+from trainers.dqn import DQNCommand, DQNExperimentCommand
 from trainers.reproduce import ReproduceConfig
 from trainers.run import Interrupted
 
@@ -94,7 +95,7 @@ class MapCommand:
 
 
 COMMANDS = {"run": RunCommand, "reproduce": ReproduceCommand, "report": ReportCommand,
-            "map": MapCommand}
+            "map": MapCommand, "dqn": DQNCommand, "dqn-experiment": DQNExperimentCommand}
 
 
 def main(argv: list[str] | None = None) -> None:

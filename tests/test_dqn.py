@@ -1,0 +1,192 @@
+"""The DQN learner (issue #7): batched networks, the shared model, the run folder."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from envs import load_map
+from kshare_torch import load_run
+from kshare_torch.dqn import BatchedQNet, DQNLearner
+from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
+from kshare_torch.models import SlotModel
+from trainers.config import ConfigError
+from trainers.dqn import DQNBatch, DQNConfig, train_dqn
+
+TINY_MAP = """\
+.....
+.~~~.
+.....
+"""
+
+
+@pytest.fixture
+def tiny_map(tmp_path: Path) -> str:
+    path = tmp_path / "tiny.txt"
+    path.write_text(TINY_MAP)
+    return str(path)
+
+
+def test_networks_are_batched_over_runs_and_agents_with_the_stated_shapes():
+    net = BatchedQNet(n_nets=6, n_states=15, width=5, hidden=(8, 8))
+    s = torch.randint(0, 15, (6, 7))
+    assert net(s).shape == (6, 7, 4)
+    assert net.all_states().shape == (6, 15, 4)
+    assert net.w0.shape == (6, 15, 8) and net.w2.shape == (6, 8, 4)
+    xy = BatchedQNet(6, 15, 5, (8,), encoding="xy")
+    assert xy(s).shape == (6, 7, 4) and xy.w0.shape == (6, 2, 8)
+
+
+def test_the_onehot_layer_equals_a_one_hot_matmul():
+    net = BatchedQNet(3, 15, 5, (8,))
+    s = torch.randint(0, 15, (3, 4))
+    onehot = torch.nn.functional.one_hot(s, 15).float()
+    h = torch.relu(torch.bmm(onehot, net.w0) + net.b0)
+    expected = torch.baddbmm(net.b1, h, net.w1)
+    torch.testing.assert_close(net(s), expected)
+
+
+@pytest.mark.parametrize("encoding", ["onehot", "xy"])
+def test_perturbing_one_agents_loss_changes_only_that_agents_gradients(encoding):
+    # R = 2 runs x A = 3 agents = 6 networks; agent (run 1, agent 2) is row 5.
+    torch.manual_seed(0)
+    net = BatchedQNet(6, 15, 5, (16,), encoding=encoding)
+    s = torch.randint(0, 15, (6, 8))
+    a = torch.randint(0, 4, (6, 8))
+    target = torch.randn(6, 8)
+
+    def grads(perturb: float) -> dict[str, torch.Tensor]:
+        net.zero_grad()
+        q = net(s).gather(-1, a[..., None])[..., 0]
+        err = (q - target) ** 2
+        err = err + perturb * torch.zeros(6, 1).index_fill(0, torch.tensor([5]), 1.0) * q
+        err.mean(1).sum().backward()
+        return {k: p.grad.clone() for k, p in net.named_parameters()}
+
+    base, bumped = grads(0.0), grads(3.0)
+    for name in base:
+        diff = (bumped[name] - base[name]).flatten(1).abs().sum(1)  # [6]
+        assert diff[5] > 0, name
+        assert torch.all(diff[:5] == 0), name
+    # And a loss on one agent alone gives zero gradients to every other network.
+    net.zero_grad()
+    net(s)[5].sum().backward()
+    for name, p in net.named_parameters():
+        assert torch.all(p.grad[:5] == 0), name
+
+
+def test_a_dqn_update_through_torchrl_moves_only_the_networks_with_samples():
+    net = BatchedQNet(6, 15, 5, (8,))
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    learner = DQNLearner(net, gamma=0.9, lr=1e-2)
+    s = torch.randint(0, 15, (6, 4))
+    weight = torch.zeros(6, 4, dtype=torch.bool)
+    weight[2] = True
+    learner.update(s, torch.randint(0, 4, (6, 4)), torch.ones(6, 4), s,
+                   torch.zeros(6, 4, dtype=torch.bool), weight)
+    for k, v in net.state_dict().items():
+        if k == "xy":
+            continue
+        moved = (v - before[k]).flatten(1).abs().sum(1)
+        assert moved[2] > 0 and torch.all(moved[[0, 1, 3, 4, 5]] == 0), k
+
+
+def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(tiny_map):
+    # Deterministic 5 x 3 world, agent (0,0) -> (4,0) under a puddle row: the optimal route
+    # runs along the bottom. Budget: 60 trials, 2 runs, p = 1, under 20 s on one CPU thread.
+    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0", slip=0.0, runs=2, trials=60, step_cap=200,
+                    p=1.0, epsilon=0.1)
+    batch = DQNBatch(cfg)
+    batch.run()
+    world = load_map(tiny_map, slip=0.0)
+    start, goal = world.state(0, 0), world.state(4, 0)
+    q_star = value_iteration(build_mdp(world, goal), gamma=cfg.gamma)
+    best = greedy_route(world, q_star, start, goal)
+    q = batch.greedy_q().numpy()
+    for r in range(cfg.runs):
+        assert greedy_route(world, q[r, 0], start, goal) == best
+
+
+def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny_map):
+    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
+                    trials=3, step_cap=40, p=0.3)
+    batch = DQNBatch(cfg)
+    batch.run()
+    ring, model = batch.imag_ring, batch.model
+    S = batch.n_states
+    held = torch.arange(ring.capacity)[None, :] < ring.size[:, None]  # [N, C]
+    rows = torch.arange(batch.n_rows)[:, None].expand_as(held)[held]
+    idx = (ring.base[:, None] + torch.arange(ring.capacity)[None, :])[held]
+    assert idx.numel() > 0
+    s, a, s_next = ring.s[idx], ring.a[idx], ring.s_next[idx]
+    counts = model.counts().view(-1, S, 4, S)  # [G, S, 4, S]
+    g = batch.group[rows]
+    assert torch.all(counts[g, s, a].sum(-1) > 0)  # the pair was observed in the group
+    assert torch.all(counts[g, s, a, s_next] > 0)  # and so was the successor
+
+
+def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabular_does(
+        tiny_map):
+    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
+                    trials=3, step_cap=40, p=0.5)
+    batch = DQNBatch(cfg)
+    batch.run()
+    ring, S = batch.real_ring, batch.n_states
+    assert int(ring.count.max()) <= ring.capacity
+    # Feed the same real transitions, one tick at a time, to a fresh model with the tabular
+    # learner's group layout; the counts must agree exactly.
+    fresh = SlotModel(batch.group, S, batch.valid_pairs, cfg.eta, 1, 1, cfg.model_slots)
+    n_steps = int(ring.count.max())
+    for t in range(n_steps):
+        idx = ring.base + t
+        valid = ring.count > t
+        fresh.observe(ring.s[idx], ring.a[idx], ring.s_next[idx], torch.zeros(batch.n_rows, 1),
+                      torch.zeros(batch.n_rows, 1), valid)
+    assert torch.equal(fresh.counts(), batch.model.counts())
+    # Groups (1,2) of each run share one model, agent 3 has its own; runs never share.
+    counts = batch.model.counts().sum((1, 2, 3))  # [G]
+    per_agent = ring.count.view(cfg.runs, 3)
+    expected = torch.stack([per_agent[:, :2].sum(1), per_agent[:, 2]], 1).reshape(-1)
+    assert torch.equal(counts, expected)
+
+
+def test_a_tiny_dqn_run_writes_a_run_folder_that_load_run_reads(tiny_map, tmp_path):
+    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,2:0,2", groups="all", runs=2, trials=3,
+                    step_cap=20, p=0.5, hidden=(8,))
+    run = load_run(train_dqn(cfg, tmp_path / "run"))
+    assert run.shape == (2, 2, 3)
+    assert run.final["q"].shape == (2, 2, 15, 4)
+    assert run.final["weights"]["w0"].shape == (4, 15, 8)
+    assert run.final["visits"].shape == (2, 2, 15)
+    assert run.final["visits_at"].shape == (2, 2, len(run.final["snapshot_trials"]), 15)
+    assert run.final["model"]["count"].shape[:2] == (2, 1)
+    assert run.config["learner"] == "dqn" and run.summary["complete"]
+    assert (run.trials["imaginary_steps"] > 0).any()
+    assert np.isfinite(run.trials["gain"]).all()
+
+
+def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
+    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0", runs=1, trials=3, step_cap=20, p=0.5,
+                    hidden=(8,))
+    a = load_run(train_dqn(cfg, tmp_path / "a")).trials
+    b = load_run(train_dqn(cfg, tmp_path / "b")).trials
+    assert a.equals(b)
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("p", 0.0, "--p"), ("lr", -1.0, "--lr"), ("encoding", "pixels", "--encoding"),
+    ("hidden", (0,), "--hidden"), ("target", "lazy", "--target"), ("groups", "1;1", "--groups"),
+    ("batch_size", 0, "--batch-size"), ("tau", 0.0, "--tau"), ("loss", "l1", "--loss"),
+])
+def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, words):
+    with pytest.raises(ConfigError, match=words):
+        DQNConfig(agents="0,0:4,0", **{field: value}).resolved()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_the_same_code_runs_on_cuda(tiny_map):
+    batch = DQNBatch(DQNConfig(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50,
+                               device="cuda"))
+    batch.run()
+    assert batch.greedy_q().shape == (2, 1, 15, 4)
