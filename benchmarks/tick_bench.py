@@ -143,7 +143,6 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
     ap.add_argument("--root", default=None, help="import trainers/ and kshare_torch/ from here")
-    ap.add_argument("--compile", action="store_true", help="TabularBatch(compile=True)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -157,11 +156,10 @@ def main() -> None:
         if not check(args.ref, args.only):
             sys.exit(1)
     if args.what in ("time", "all"):
-        kw = {"compile": True} if args.compile else {}
         for name, cfgs in bench_configs().items():
             if args.only and name not in args.only:
                 continue
-            us, n, setup = time_config(cfgs, args.ticks, args.warmup, args.repeat, **kw)
+            us, n, setup = time_config(cfgs, args.ticks, args.warmup, args.repeat)
             print(f"  {name:10s} rows={n:5d}  {us:8.1f} us/tick  (setup+warmup {setup:.1f} s)",
                   flush=True)
 
