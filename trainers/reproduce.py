@@ -12,7 +12,8 @@ from kshare_torch.runs import is_complete
 from trainers.config import ConfigError, TrainConfig
 from trainers.run import Checkpointing, Interrupted, make_folder, train_many
 
-QUICK_RUNS, QUICK_TRIALS = 4, 60
+QUICK = {"runs": 4, "trials": 30, "step_cap": 500}
+"""--quick: enough to see every part work; its numbers are not the paper's experiment."""
 CHECKPOINT_MINUTES = 3.0
 
 
@@ -29,7 +30,7 @@ class ReproduceConfig:
     seed: int = 0
     """Seed of the random streams (run r of every case shares its streams: common numbers)."""
     quick: bool = False
-    """A small version (4 runs x 60 trials) that shows every part working in a few minutes."""
+    """A small version (4 runs x 30 trials, step cap 500) that shows every part working."""
     trial_mode: bool = True
     """Also run cases 3 and 6 in trial mode, for the step-against-trial figure."""
     step_cap: int = 5000
@@ -48,7 +49,7 @@ class ReproduceConfig:
     def sized(self) -> ReproduceConfig:
         if not self.quick:
             return self
-        return ReproduceConfig(**{**self.__dict__, "runs": QUICK_RUNS, "trials": QUICK_TRIALS})
+        return ReproduceConfig(**{**self.__dict__, **QUICK})
 
 
 def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:

@@ -1,0 +1,418 @@
+"""The benchmark of issue 5: throughput, baselines, memory and scaling of the tabular trainer.
+
+    python benchmarks/bench.py            # the full bench (a few minutes on the 2-core box)
+    python benchmarks/bench.py --quick    # fewer R values, world sizes and ticks (~1 min)
+    python benchmarks/bench.py --out benchmarks/results.md
+
+Every configuration runs one after another in this process (each is built, timed and
+freed); its peak resident memory is the kernel's VmHWM mark, reset before it is built
+(/proc/self/clear_refs), so it includes what the process already held (torch, torchrl; the
+`rss_before` figure). The 4 GiB target runs in a fresh subprocess (its ru_maxrss), and
+`--isolate` does that for every configuration. Every ratio comes from one invocation on the
+same machine state. Throughput is learning updates per second, real plus imaginary:
+(delta batch.n_real + delta batch.n_imag) / seconds over a fixed number of ticks after a
+warm-up; imaginary updates are Dyna-Q's planning updates and the proposed method's imaginary
+steps that made an update.
+
+Baselines:
+- A, `benchmarks/plain_loop.py`: a plain per-agent NumPy loop (dense model). Its cost per
+  update does not depend on R (it loops over every agent), so it is timed at R = 1 (and,
+  in the full bench, Q-learning at R = 8 to show it), and the ratios divide by its best
+  updates/s for the same learner.
+- B, `EnvBatch` below: the library's trainer with its real step driven through
+  `PuddleWorldEnv.step` (TorchRL EnvBase) instead of the kernel; bitwise the same results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+_ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, _ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from plain_loop import PlainLoop, time_plain  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from envs import PuddleWorldEnv, World, load_map, validate_agents  # noqa: E402
+from envs.world import FREE, PUDDLE  # noqa: E402
+from trainers.config import TrainConfig  # noqa: E402
+from trainers.tabular import TabularBatch  # noqa: E402
+
+CASE_NAMES = {1: "Q-learning (case 1)", 2: "Dyna-Q (case 2)", 6: "proposed, full sharing (6)"}
+LEARNER_OF_CASE = {1: "q", 2: "dyna", 6: "kshare"}
+TRIALS = 400
+"""Real-trial budget of the timed configs: large enough that no agent finishes while timed."""
+
+
+# --- baseline B: the trainer through TorchRL's EnvBase ---------------------------------------
+
+class EnvBatch(TabularBatch):
+    """TabularBatch whose real step goes through `PuddleWorldEnv.step` (batch [R, A]).
+
+    One config only (rows are its runs x agents). The kernel's uniforms go in as "noise",
+    so the results are bitwise those of TabularBatch.
+    """
+
+    def __init__(self, cfgs, world=None):
+        super().__init__(cfgs, world)
+        if len(self.members) != 1:
+            raise ValueError("EnvBatch takes one config")
+        m = self.members[0]
+        self.shape = (m.cfg.runs, m.n_agents)
+        self.env = PuddleWorldEnv(world=self.world, agents=m.cfg.agent_specs(),
+                                  runs=m.cfg.runs, step_cap=m.cfg.step_cap,
+                                  device=self.world.device, seed=0)
+        # The trainer keeps its own step counts; the env only needs a valid input.
+        self._step_count = torch.zeros((*self.shape, 1), dtype=torch.long,
+                                       device=self.world.device)
+
+    def world_step(self, s, a, u):
+        R, A = self.shape
+        td = TensorDict(observation=s.view(R, A), action=a.view(R, A),
+                        noise=u.reshape(R, A, -1), step_count=self._step_count,
+                        batch_size=[R, A], device=self.world.device)
+        nxt = self.env.step(td)["next"]
+        return (nxt["observation"].reshape(-1), nxt["reward_kinds"].reshape(R * A, -1),
+                nxt["terminated"].reshape(-1))
+
+
+# --- worlds of any size ------------------------------------------------------------------------
+
+def blob_world(size: int, seed: int = 0, fraction: float = 0.2) -> World:
+    """A size x size world with round puddle blobs (radius 1..size/10) at seeded random
+    centres, added until `fraction` of the cells are puddle."""
+    rng = np.random.default_rng(seed)
+    cells = np.full((size, size), FREE, dtype=np.int8)
+    ys, xs = np.mgrid[0:size, 0:size]
+    while (cells == PUDDLE).mean() < fraction:
+        cx, cy = rng.integers(size, size=2)
+        r = rng.integers(1, max(2, size // 10) + 1)
+        cells[(xs - cx) ** 2 + (ys - cy) ** 2 <= r * r] = PUDDLE
+    return World.from_cells(cells, name=f"blobs{size}")
+
+
+def place_agents(world: World, n: int, seed: int = 1) -> tuple:
+    """n agents with start and goal on distinct free cells (seeded), checked by validate_agents."""
+    rng = np.random.default_rng(seed)
+    free = np.flatnonzero(world.cells.cpu().numpy() == FREE)
+    picks = rng.choice(free, size=2 * n, replace=False)
+    agents = tuple((world.xy(int(picks[2 * i])), world.xy(int(picks[2 * i + 1])))
+                   for i in range(n))
+    validate_agents(world, agents)
+    return agents
+
+
+def agents_text(agents) -> str:
+    return ";".join(f"{s[0]},{s[1]}:{g[0]},{g[1]}" for s, g in agents)
+
+
+def groups_text(n_agents: int, n_groups: int) -> str:
+    size = n_agents // n_groups
+    return ";".join(",".join(str(g * size + i + 1) for i in range(size)) for g in range(n_groups))
+
+
+# --- one measurement ----------------------------------------------------------------------------
+
+def _rss_now_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _peak_rss_mib() -> float:
+    """The peak RSS since the last `_reset_peak` (VmHWM), else since the process began."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's peak-RSS mark of this process (Linux >= 4.0: clear_refs 5)."""
+    gc.collect()
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _tensor_bytes(obj) -> int:
+    return sum(v.nbytes for v in vars(obj).values() if isinstance(v, torch.Tensor))
+
+
+def _world_and_cfg(spec: dict) -> tuple[World, TrainConfig]:
+    kw = dict(runs=spec["runs"], trials=spec.get("trials", TRIALS), seed=spec.get("seed", 0))
+    if spec.get("size"):
+        world = blob_world(spec["size"])
+        agents = place_agents(world, spec.get("agents", 8))
+        n_groups = spec.get("groups", 1)
+        groups = "all" if n_groups == 1 else groups_text(len(agents), n_groups)
+        if LEARNER_OF_CASE[spec["case"]] != "kshare":
+            groups = "none"
+        cfg = TrainConfig(learner=LEARNER_OF_CASE[spec["case"]], agents=agents_text(agents),
+                          groups=groups, **kw)
+    else:
+        world = load_map("puddle25")
+        cfg = TrainConfig(case=spec["case"], **kw)
+    return world, cfg.resolved()
+
+
+def measure(spec: dict) -> dict:
+    """Run one configuration in this process. spec keys: impl (library, env, plain), case,
+    runs, ticks, warmup, optionally size / agents / groups (a blob world), trials."""
+    torch.set_num_threads(1)
+    reset = _reset_peak()
+    rss0 = _rss_now_mib()
+    world, cfg = _world_and_cfg(spec)
+    ticks, warmup = spec["ticks"], spec["warmup"]
+    out = dict(spec)
+    t_build = time.perf_counter()
+    if spec["impl"] == "plain":
+        loop = PlainLoop(world, cfg.agent_specs(), cfg.group_index(), cfg.learner,
+                         runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, alpha=cfg.alpha,
+                         gamma=cfg.gamma, eta=cfg.eta, epsilon=cfg.epsilon, p=cfg.p,
+                         horizon=cfg.horizon, step_cap=cfg.step_cap,
+                         planning_steps=cfg.planning_steps)
+        out.update(time_plain(loop, ticks, warmup))
+        rows = len(loop.agents)
+        out["model_bytes_per_agent"] = loop.model_bytes() / rows
+        out["q_bytes_per_agent"] = loop.q_bytes() / rows
+        out["all_active"] = not any(len(ag.trials) >= ag.budget for ag in loop.agents)
+    else:
+        cls = EnvBatch if spec["impl"] == "env" else TabularBatch
+        batch = cls([cfg], world=world)
+        for _ in range(warmup):
+            batch.step()
+        n0 = int(batch.n_real + batch.n_imag)
+        t0 = time.perf_counter()
+        for _ in range(ticks):
+            batch.step()
+        n1 = int(batch.n_real + batch.n_imag)  # also a sync point
+        seconds = time.perf_counter() - t0
+        rows = batch.n_rows
+        model = batch.model if batch.model is not None else batch.dyna_model
+        out.update(updates=n1 - n0, seconds=seconds, ups=(n1 - n0) / seconds,
+                   model_bytes_per_agent=(_tensor_bytes(model) / rows if model else 0.0),
+                   q_bytes_per_agent=batch.q.nbytes / rows,
+                   batch_bytes_per_agent=_tensor_bytes(batch) / rows,
+                   all_active=bool(batch.active.all()))
+    out.update(rows=rows, states=world.n_states, us_per_tick=out["seconds"] / ticks * 1e6,
+               ns_per_update=out["seconds"] / max(out["updates"], 1) * 1e9,
+               rss_before_mib=rss0, peak_rss_mib=_peak_rss_mib(), peak_reset=reset,
+               build_and_run_s=time.perf_counter() - t_build)
+    return out
+
+
+def run_isolated(spec: dict, inline: bool = False) -> dict:
+    """`measure(spec)` in a fresh subprocess (its own ru_maxrss), or here if inline (the
+    peak is then the VmHWM mark reset before the config, which includes what the process
+    already held: rss_before_mib)."""
+    if inline:
+        out = measure(spec)
+        gc.collect()
+        return out
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", json.dumps(spec)],
+                          capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{spec}: failed\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# --- the plan ----------------------------------------------------------------------------------
+
+def plan(quick: bool) -> dict[str, list[dict]]:
+    """The specs of every section. Ticks shrink with R so each config takes ~1-4 s."""
+    r_values = (1, 8, 64) if quick else (1, 8, 64, 512)
+    # One window for every R and for the plain loop: the proposed method's updates per tick
+    # grow as its model fills (fewer rollouts end at unobserved pairs), so comparing
+    # different windows would favour the longer one.
+    window = 400 if quick else 1500
+    ticks_of = {R: window for R in (1, 8, 64, 512)}
+    warmup = 200
+    thr = []
+    for case in (1, 2, 6):
+        for R in r_values:
+            ticks = ticks_of[R] // (2 if case == 2 else 1)
+            thr.append(dict(impl="library", case=case, runs=R, ticks=ticks, warmup=warmup))
+    plain = [dict(impl="plain", case=case, runs=1, warmup=warmup,
+                  ticks=ticks_of[1] // (2 if case == 2 else 1)) for case in (1, 2, 6)]
+    if not quick:
+        plain.append(dict(impl="plain", case=1, runs=8, ticks=ticks_of[8], warmup=warmup))
+    env = [dict(impl=impl, case=case, runs=8, ticks=ticks_of[8], warmup=warmup)
+           for case in (1, 6) for impl in ("library", "env")]
+    sizes = (25, 50, 100) if quick else (25, 50, 100, 200)
+    world = [dict(impl="library", case=case, runs=8, size=n, ticks=ticks_of[8] // 2,
+                  warmup=warmup) for case in ((6,) if quick else (1, 6)) for n in sizes]
+    target = [dict(impl="library", case=6, runs=16, size=100, agents=64, groups=8,
+                   ticks=100 if quick else 300, warmup=50, trials=100)]
+    return {"throughput": thr, "plain": plain, "env": env, "world": world, "target": target}
+
+
+# --- the report --------------------------------------------------------------------------------
+
+def _fmt(x: float) -> str:
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+def _mib(b: float) -> str:
+    return f"{b / 2**20:.2f}" if b < 2**30 else f"{b / 2**30:.2f} Gi"
+
+
+def report(res: dict[str, list[dict]], quick: bool, wall: float) -> str:
+    lines = []
+    add = lines.append
+    plain_best = {}
+    for r in res["plain"]:
+        plain_best[r["case"]] = max(plain_best.get(r["case"], 0.0), r["ups"])
+    add("## The issue-5 benchmark (`benchmarks/bench.py" + (" --quick" if quick else "") + "`)")
+    add("")
+    add(f"torch {torch.__version__}, 1 intra-op thread, {os.cpu_count()} cores shared with "
+        f"other jobs (expect +-10% or more); every figure below comes from one invocation "
+        f"({wall:.0f} s), configurations one after another. Updates = real steps + "
+        "imaginary updates (Dyna-Q planning updates, imaginary steps that made an update); "
+        "map puddle25 with Table 1's agents unless a size is given; every throughput row "
+        "times the same window of ticks (after a 200-tick warm-up) whatever R, so the "
+        "proposed method's rows are at the same stage of learning.")
+    add("")
+    add("### Throughput (updates per second) and memory")
+    add("")
+    add("| learner | impl | R | rows | ticks | us/tick | updates/s | ns/update | x plain | "
+        "peak RSS MiB | growth MiB | model B/agent | Q B/agent |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in res["throughput"] + res["plain"]:
+        ratio = r["ups"] / plain_best[r["case"]]
+        add(f"| {CASE_NAMES[r['case']]} | {'plain loop' if r['impl'] == 'plain' else 'library'}"
+            f" | {r['runs']} | {r['rows']} | {r['ticks']} | {_fmt(r['us_per_tick'])} | "
+            f"{_fmt(r['ups'])} | {_fmt(r['ns_per_update'])} | {ratio:.1f} | "
+            f"{r['peak_rss_mib']:.0f} | {r['peak_rss_mib'] - r['rss_before_mib']:.0f} | "
+            f"{_fmt(r['model_bytes_per_agent'])} | {_fmt(r['q_bytes_per_agent'])} |")
+    add("")
+    add("The plain loop's cost per update does not depend on R; `x plain` divides by its best "
+        "updates/s for the same learner. Peak RSS is the process's peak while the "
+        "configuration was built and run; it includes the interpreter, torch and torchrl "
+        "and what earlier configurations left allocated (`growth` = peak minus the RSS "
+        "before the configuration was built). Model B/agent: the model's tensors (slot "
+        "model, Dyna-Q's last-observation model; the plain loop's dense counts and R_hat "
+        "arrays) divided by the agents.")
+    add("")
+    add("### Baseline B: the kernel against the TorchRL EnvBase path (R = 8)")
+    add("")
+    add("| learner | kernel updates/s | EnvBase updates/s | kernel us/tick | EnvBase us/tick | "
+        "ratio |")
+    add("|---|---|---|---|---|---|")
+    env_ratio = {}
+    for case in sorted({r["case"] for r in res["env"]}):
+        k = next(r for r in res["env"] if r["case"] == case and r["impl"] == "library")
+        e = next(r for r in res["env"] if r["case"] == case and r["impl"] == "env")
+        env_ratio[case] = k["ups"] / e["ups"]
+        add(f"| {CASE_NAMES[case]} | {_fmt(k['ups'])} | {_fmt(e['ups'])} | "
+            f"{_fmt(k['us_per_tick'])} | {_fmt(e['us_per_tick'])} | {env_ratio[case]:.2f} |")
+    add("")
+    add("### Scaling with the world (R = 8 runs of 8 seeded agents, blob puddles)")
+    add("")
+    add("| learner | world | states | us/tick | ns/update | peak RSS MiB | growth MiB | "
+        "model per agent |")
+    add("|---|---|---|---|---|---|---|---|")
+    for r in res["world"]:
+        add(f"| {CASE_NAMES[r['case']]} | {r['size']}x{r['size']} | {r['states']:,} | "
+            f"{_fmt(r['us_per_tick'])} | {_fmt(r['ns_per_update'])} | "
+            f"{r['peak_rss_mib']:.0f} | {r['peak_rss_mib'] - r['rss_before_mib']:.0f} | "
+            f"{_mib(r['model_bytes_per_agent'])} MiB |")
+    add("")
+    add("Scaling with R is the ns/update column of the throughput table.")
+    add("")
+    t = res["target"][0]
+    ok = t["peak_rss_mib"] <= 4096
+    add("### Target: 100x100 world, 64 agents in 8 groups, 16 runs")
+    add("")
+    add(f"{t['rows']} rows, {t['warmup'] + t['ticks']} ticks, {_fmt(t['us_per_tick'])} us/tick, "
+        f"{_fmt(t['ups'])} updates/s; peak RSS **{t['peak_rss_mib']:.0f} MiB** "
+        f"({'within' if ok else 'OVER'} the 4 GiB target; a fresh process, of which "
+        f"{t['rss_before_mib']:.0f} MiB were resident before the batch was built); model "
+        f"{_mib(t['model_bytes_per_agent'])} MiB per agent, the trainer's other tensors (Q, "
+        f"visit counts, trial records) {_mib(t['batch_bytes_per_agent'])} MiB per agent.")
+    add("")
+    add("### Ratios against the targets")
+    add("")
+    add("| ratio | measured | target | met |")
+    add("|---|---|---|---|")
+
+    def lib(case, R):
+        return next((r for r in res["throughput"] if r["case"] == case and r["runs"] == R), None)
+
+    for R, goal in ((64, 20), (512, 100)):
+        r = lib(6, R)
+        if r is None:
+            add(f"| case 6 at R = {R} vs the plain loop | not run (--quick) | {goal}x | - |")
+            continue
+        x = r["ups"] / plain_best[6]
+        add(f"| case 6 at R = {R} vs the plain loop | {x:.1f}x | {goal}x | "
+            f"{'yes' if x >= goal else 'NO'} |")
+    for case, x in env_ratio.items():
+        add(f"| kernel vs EnvBase path, {CASE_NAMES[case]}, R = 8 | {x:.2f}x | 3x | "
+            f"{'yes' if x >= 3 else 'NO'} |")
+    add(f"| peak RSS of the 100x100 target | {t['peak_rss_mib']:.0f} MiB | 4096 MiB | "
+        f"{'yes' if ok else 'NO'} |")
+    inactive = [r for sec in res.values() for r in sec if not r.get("all_active", True)]
+    if inactive:
+        add("")
+        add(f"Note: in {len(inactive)} configuration(s) some agent finished its budget while "
+            "timed, so the batch had idle rows.")
+    add("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer R values, sizes and ticks")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                                  "results.md"))
+    ap.add_argument("--only", nargs="*", help="sections: throughput plain env world target")
+    ap.add_argument("--isolate", action="store_true",
+                    help="run every configuration in its own subprocess (the target always is)")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    if args.one:
+        print(json.dumps(measure(json.loads(args.one))))
+        return
+    t0 = time.perf_counter()
+    res: dict[str, list[dict]] = {}
+    for section, specs in plan(args.quick).items():
+        if args.only and section not in args.only:
+            continue
+        res[section] = []
+        for spec in specs:
+            r = run_isolated(spec, inline=not (args.isolate or section == "target"))
+            res[section].append(r)
+            print(f"  {section:10s} {r['impl']:7s} case {r['case']} R={r['runs']:3d}"
+                  + (f" {r['size']}x{r['size']}" if r.get("size") else "")
+                  + f"  {r['ups']:12,.0f} updates/s  {r['us_per_tick']:9.0f} us/tick"
+                  f"  peak {r['peak_rss_mib']:6.0f} MiB", flush=True)
+    if args.only:
+        return
+    text = report(res, args.quick, time.perf_counter() - t0)
+    print()
+    print(text)
+    with open(args.out, "w") as f:
+        f.write(text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

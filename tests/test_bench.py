@@ -1,0 +1,108 @@
+"""The benchmark's baselines do the same work as the library (issue 5).
+
+1. Baseline A (benchmarks/plain_loop.py, its own numpy random streams) learns like the
+   library: per-run mean gain and mean steps per trial agree within 4 standard errors of the
+   difference (16 / 12 runs, fixed seeds), for Q-learning and the proposed method.
+2. Baseline B (bench.EnvBatch, the real step through PuddleWorldEnv.step) gives bitwise the
+   trainer's results.
+3. bench.py's measurement and report functions run on a tiny plan.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+
+import bench  # noqa: E402
+from plain_loop import PlainLoop  # noqa: E402
+
+from envs import World  # noqa: E402
+from envs.maps import parse_map  # noqa: E402
+from trainers.config import TrainConfig  # noqa: E402
+from trainers.tabular import TabularBatch  # noqa: E402
+
+SMALL7 = ".......\n.......\n..~~~..\n..~~~..\n..~~~..\n.......\n.......\n"
+"""A 7 x 7 world with a 3 x 3 puddle in the middle; agents go corner to corner across it."""
+
+
+def _per_run(values: np.ndarray, runs: int) -> np.ndarray:
+    return values.reshape(runs, -1).mean(1)
+
+
+def _agree(lib: np.ndarray, plain: np.ndarray, what: str, k: float = 4.0) -> None:
+    se = np.sqrt(lib.var(ddof=1) / len(lib) + plain.var(ddof=1) / len(plain))
+    diff = lib.mean() - plain.mean()
+    assert abs(diff) <= k * se, (f"{what}: library {lib.mean():.3f} vs plain loop "
+                                 f"{plain.mean():.3f}, difference {diff:.3f} > {k} x {se:.3f}")
+
+
+@pytest.mark.parametrize("learner,p,trials,runs", [("q", 1 / 11, 30, 16),
+                                                   ("kshare", 0.25, 20, 12)])
+def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
+    world = World.from_cells(parse_map(SMALL7), name="small7")
+    cfg = TrainConfig(learner=learner, agents="0,0:6,6;6,6:0,0", groups="all", runs=runs,
+                      trials=trials, step_cap=300, p=p, seed=3).resolved()
+    batch = TabularBatch([cfg], world=world)
+    batch.run(sync_every=64)
+    m = batch.metrics[:, :trials].numpy()
+    loop = PlainLoop(world, cfg.agent_specs(), cfg.group_index(), learner, runs=runs,
+                     trials=trials, seed=3, p=p, step_cap=300)
+    loop.run()
+    assert loop.done()
+    _agree(_per_run(m[..., 1] / m[..., 0], runs), _per_run(loop.gains(), runs), "mean gain")
+    _agree(_per_run(m[..., 0], runs), _per_run(loop.steps_per_trial(), runs),
+           "mean steps per trial")
+    if learner == "kshare":
+        # The same imaginary work per real step (rollouts end at the same places).
+        lib_ratio = int(batch.n_imag) / int(batch.n_real)
+        plain_ratio = loop.n_imag / loop.n_real
+        assert abs(lib_ratio - plain_ratio) <= 0.15 * lib_ratio, (lib_ratio, plain_ratio)
+
+
+@pytest.mark.parametrize("case", [1, 6])
+def test_envbase_path_is_bitwise_the_kernel_path(case):
+    cfg = TrainConfig(case=case, runs=2, trials=3, step_cap=100, seed=1).resolved()
+    kernel, env = TabularBatch([cfg]), bench.EnvBatch([cfg])
+    kernel.run(sync_every=64)
+    env.run(sync_every=64)
+    assert kernel.tick == env.tick
+    for name in ("metrics", "q", "visits", "trials_done", "real_steps", "imag_steps"):
+        assert torch.equal(getattr(kernel, name), getattr(env, name)), name
+    if case == 6:
+        assert torch.equal(kernel.model.count, env.model.count)
+        assert torch.equal(kernel.model.common, env.model.common)
+
+
+def test_bench_functions_run_on_a_tiny_plan():
+    world = bench.blob_world(30)
+    assert 0.2 <= float(world.is_puddle.float().mean()) < 0.35
+    agents = bench.place_agents(world, 8)
+    assert len(set(agents)) == 8
+    assert bench.groups_text(8, 2) == "1,2,3,4;5,6,7,8"
+    tiny = dict(ticks=20, warmup=5, runs=1)
+    res = {
+        "throughput": [bench.run_isolated(dict(impl="library", case=c, **tiny), inline=True)
+                       for c in (1, 2, 6)],
+        "plain": [bench.run_isolated(dict(impl="plain", case=c, **tiny), inline=True)
+                  for c in (1, 2, 6)],
+        "env": [bench.run_isolated(dict(impl=i, case=1, **tiny), inline=True)
+                for i in ("library", "env")],
+        "world": [bench.run_isolated(dict(impl="library", case=6, size=30, **tiny),
+                                     inline=True)],
+        "target": [bench.run_isolated(dict(impl="library", case=6, size=30, agents=8,
+                                           groups=2, **tiny), inline=True)],
+    }
+    for sec in res.values():
+        for r in sec:
+            assert r["updates"] > 0 and r["ups"] > 0 and r["peak_rss_mib"] > 0
+    assert res["plain"][2]["model_bytes_per_agent"] > res["throughput"][2][
+        "model_bytes_per_agent"]  # dense against slots
+    text = bench.report(res, quick=True, wall=1.0)
+    assert "### Ratios against the targets" in text and "| case 6 at R = 64" in text
+    assert len(bench.plan(quick=True)["throughput"]) == 9
