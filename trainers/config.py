@@ -98,39 +98,11 @@ class TrainConfig:
         return cfg
 
     def validate(self) -> None:
-        checks = [
-            (0 < self.p <= 1, f"--p {self.p}: must be in (0, 1]; 1 gives plain Q-learning"),
+        check_shared_fields(self, "1 gives plain Q-learning")
+        raise_failed([
             (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
-            (0 <= self.gamma < 1, f"--gamma {self.gamma}: must be in [0, 1)"),
-            (0 < self.eta < 1, f"--eta {self.eta}: must be in (0, 1) (eq. 4)"),
-            (0 <= self.epsilon <= 1, f"--epsilon {self.epsilon}: must be in [0, 1]"),
-            (0 <= self.slip <= 1, f"--slip {self.slip}: must be in [0, 1]"),
-            (self.runs >= 1, f"--runs {self.runs}: need at least 1 run"),
-            (self.trials >= 1, f"--trials {self.trials}: need at least 1 trial"),
-            (self.first_run >= 0, f"--first-run {self.first_run}: must be >= 0"),
-            (self.horizon >= 1, f"--horizon {self.horizon}: H must be at least 1"),
-            (self.step_cap >= 1, f"--step-cap {self.step_cap}: must be at least 1"),
             (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
-            (self.model_slots >= 1, f"--model-slots {self.model_slots}: must be at least 1"),
-            (all(1 <= t <= self.trials for t in self.snapshot_trials),
-             f"--snapshot-trials {self.snapshot_trials}: each must be in 1..{self.trials}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ConfigError(message)
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"--device {self.device}: CUDA is not available on this machine; "
-                              "use --device cpu")
-        try:
-            torch.device(self.device)
-        except RuntimeError:
-            raise ConfigError(f"--device {self.device}: not a torch device; use cpu or cuda"
-                              ) from None
-        try:
-            agents = parse_agents(self.agents)
-        except ValueError as err:
-            raise ConfigError(f"--agents: {err}") from None
-        parse_groups(self.groups, len(agents))
+        ])
 
     def agent_specs(self) -> tuple[AgentSpec, ...]:
         return parse_agents(self.agents)
@@ -140,6 +112,46 @@ class TrainConfig:
 
     def label(self) -> str:
         return f"case{self.case}" if self.case is not None else f"{self.learner}"
+
+
+def raise_failed(checks: list[tuple[bool, str]]) -> None:
+    """Raise a ConfigError with the message of the first failed (ok, message) check."""
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+
+
+def check_shared_fields(cfg, p_note: str) -> None:
+    """Validate the fields every trainer config shares (world, budget, schedule, model,
+    device, agents, groups); `p_note` says what p = 1 means for that trainer."""
+    raise_failed([
+        (0 < cfg.p <= 1, f"--p {cfg.p}: must be in (0, 1]; {p_note}"),
+        (0 <= cfg.gamma < 1, f"--gamma {cfg.gamma}: must be in [0, 1)"),
+        (0 < cfg.eta < 1, f"--eta {cfg.eta}: must be in (0, 1) (eq. 4)"),
+        (0 <= cfg.epsilon <= 1, f"--epsilon {cfg.epsilon}: must be in [0, 1]"),
+        (0 <= cfg.slip <= 1, f"--slip {cfg.slip}: must be in [0, 1]"),
+        (cfg.runs >= 1, f"--runs {cfg.runs}: need at least 1 run"),
+        (cfg.trials >= 1, f"--trials {cfg.trials}: need at least 1 trial"),
+        (cfg.first_run >= 0, f"--first-run {cfg.first_run}: must be >= 0"),
+        (cfg.horizon >= 1, f"--horizon {cfg.horizon}: H must be at least 1"),
+        (cfg.step_cap >= 1, f"--step-cap {cfg.step_cap}: must be at least 1"),
+        (cfg.model_slots >= 1, f"--model-slots {cfg.model_slots}: must be at least 1"),
+        (all(1 <= t <= cfg.trials for t in cfg.snapshot_trials),
+         f"--snapshot-trials {cfg.snapshot_trials}: each must be in 1..{cfg.trials}"),
+    ])
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; "
+                          "use --device cpu")
+    try:
+        torch.device(cfg.device)
+    except RuntimeError:
+        raise ConfigError(f"--device {cfg.device}: not a torch device; use cpu or cuda"
+                          ) from None
+    try:
+        agents = parse_agents(cfg.agents)
+    except ValueError as err:
+        raise ConfigError(f"--agents: {err}") from None
+    parse_groups(cfg.groups, len(agents))
 
 
 def default_snapshots(trials: int) -> tuple[int, ...]:

@@ -45,7 +45,13 @@ from kshare_torch.learners import epsilon_greedy
 from kshare_torch.models import SlotModel
 from kshare_torch.rng import Streams
 from kshare_torch.runs import trials_frame, write_run
-from trainers.config import ConfigError, default_snapshots, parse_groups
+from trainers.config import (
+    ConfigError,
+    check_shared_fields,
+    default_snapshots,
+    parse_groups,
+    raise_failed,
+)
 from trainers.tabular import METRICS
 
 U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
@@ -128,18 +134,8 @@ class DQNConfig:
         return cfg
 
     def validate(self) -> None:
-        checks = [
-            (0 < self.p <= 1, f"--p {self.p}: must be in (0, 1]; 1 gives DQN without a model"),
-            (0 <= self.gamma < 1, f"--gamma {self.gamma}: must be in [0, 1)"),
-            (0 < self.eta < 1, f"--eta {self.eta}: must be in (0, 1) (eq. 4)"),
-            (0 <= self.epsilon <= 1, f"--epsilon {self.epsilon}: must be in [0, 1]"),
-            (0 <= self.slip <= 1, f"--slip {self.slip}: must be in [0, 1]"),
-            (self.runs >= 1, f"--runs {self.runs}: need at least 1 run"),
-            (self.trials >= 1, f"--trials {self.trials}: need at least 1 trial"),
-            (self.first_run >= 0, f"--first-run {self.first_run}: must be >= 0"),
-            (self.horizon >= 1, f"--horizon {self.horizon}: H must be at least 1"),
-            (self.step_cap >= 1, f"--step-cap {self.step_cap}: must be at least 1"),
-            (self.model_slots >= 1, f"--model-slots {self.model_slots}: must be at least 1"),
+        check_shared_fields(self, "1 gives DQN without a model")
+        raise_failed([
             (self.encoding in ENCODINGS,
              f"--encoding {self.encoding!r}: choose one of {', '.join(ENCODINGS)}"),
             (all(h >= 1 for h in self.hidden),
@@ -157,25 +153,7 @@ class DQNConfig:
              f"--target-interval {self.target_interval}: must be at least 1"),
             (self.loss in ("smooth_l1", "l2"), f"--loss {self.loss!r}: choose smooth_l1 or l2"),
             (self.reward_scale > 0, f"--reward-scale {self.reward_scale}: must be > 0"),
-            (all(1 <= t <= self.trials for t in self.snapshot_trials),
-             f"--snapshot-trials {self.snapshot_trials}: each must be in 1..{self.trials}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ConfigError(message)
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"--device {self.device}: CUDA is not available on this machine; "
-                              "use --device cpu")
-        try:
-            torch.device(self.device)
-        except RuntimeError:
-            raise ConfigError(f"--device {self.device}: not a torch device; use cpu or cuda"
-                              ) from None
-        try:
-            agents = parse_agents(self.agents)
-        except ValueError as err:
-            raise ConfigError(f"--agents: {err}") from None
-        parse_groups(self.groups, len(agents))
+        ])
 
     @property
     def uses_model(self) -> bool:
