@@ -94,8 +94,27 @@ class MapCommand:
         run_map(self.map, self.agents, str(self.out) if self.out else None, self.slip)
 
 
+@dataclass(frozen=True)
+class BenchCommand:
+    """Run the benchmark (benchmarks/bench.py of a source checkout) and write its table."""
+
+    quick: bool = False
+    """Fewer batch sizes, worlds and ticks (about 20 s instead of about a minute)."""
+
+    def execute(self) -> None:
+        import runpy
+
+        script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
+        if not script.is_file():
+            raise ConfigError(f"{script}: not found; kshare bench runs from a source checkout "
+                              "(pip install -e .)")
+        sys.argv = [str(script)] + (["--quick"] if self.quick else [])
+        runpy.run_path(str(script), run_name="__main__")
+
+
 COMMANDS = {"run": RunCommand, "reproduce": ReproduceCommand, "report": ReportCommand,
-            "map": MapCommand, "dqn": DQNCommand, "dqn-experiment": DQNExperimentCommand}
+            "map": MapCommand, "bench": BenchCommand, "dqn": DQNCommand,
+            "dqn-experiment": DQNExperimentCommand}
 
 
 def main(argv: list[str] | None = None) -> None:
