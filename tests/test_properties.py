@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -126,3 +127,22 @@ def test_exact_policy_evaluation_agrees_with_monte_carlo(case, seed):
     mean, se = monte_carlo_return(world, policy, start, goal, gamma=0.95, episodes=3000,
                                   step_cap=400, seed=seed)
     assert abs(mean - exact) <= 4 * se + 1e-6, (mean, exact, se)
+
+
+def test_random_streams_do_not_depend_on_the_batch_around_a_row():
+    from kshare_torch.rng import Streams
+
+    run, agent = torch.arange(16).repeat_interleave(3), torch.arange(3).repeat(16)
+    many = Streams(7, run, agent, 5).uniforms_block(40, 8)
+    alone = Streams(7, run[30:33], agent[30:33], 5).uniforms_block(40, 8)
+    assert torch.equal(many[:, 30:33], alone)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_random_streams_are_the_same_on_cuda_as_on_cpu():
+    from kshare_torch.rng import Streams
+
+    run, agent = torch.arange(4).repeat_interleave(8), torch.arange(8).repeat(4)
+    cpu = Streams(3, run, agent, 7).uniforms_block(0, 16)
+    gpu = Streams(3, run.cuda(), agent.cuda(), 7).uniforms_block(0, 16)
+    assert torch.equal(cpu, gpu.cpu())
