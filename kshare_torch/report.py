@@ -186,11 +186,16 @@ def _timing(runs: Mapping[str, Any], cases: list[str], timings: Mapping[str, flo
         rows.append([c, _f(s.get("wall_seconds", math.nan), 1), s.get("real_steps", "n/a"),
                      s.get("imaginary_steps", "n/a"), s.get("ticks", "n/a"),
                      s.get("complete", "n/a")])
-    total = sum(float((runs[c].summary or {}).get("wall_seconds", 0.0)) for c in cases)
+    # Cases trained in one batch share its wall time: count each batch once.
+    batches = {(s.get("wall_seconds"), s.get("ticks"), s.get("batch_rows"))
+               for s in ((runs[c].summary or {}) for c in cases)}
+    total = sum(float(w or 0.0) for w, _, _ in batches)
     out = ["## Time per part", "",
-           "Training time of each case, from its `summary.json`:", "",
+           "Training time of each case, from its `summary.json` (cases trained together in one "
+           "batch share its wall time and ticks):", "",
            _table(["case", "wall seconds", "real steps", "imaginary steps", "ticks",
-                   "complete"], rows), "", f"Training total: {total:.1f} s."]
+                   "complete"], rows), "",
+           f"Training total: {total:.1f} s over {len(batches)} batches."]
     if timings:
         out += ["", "Other parts:", "",
                 _table(["part", "seconds"], [[k, _f(float(v), 1)] for k, v in

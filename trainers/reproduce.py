@@ -81,17 +81,18 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
     if todo:
         names = list(todo)
+        t_train = time.perf_counter()
         try:
             workers = cfg.workers or min(os.cpu_count() or 1, 4)
-            seconds = train_many([todo[n] for n in names], [out / n for n in names],
+            train_many([todo[n] for n in names], [out / n for n in names],
                                  cfg.progress, desc="reproduce",
                                  checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES),
                                  workers=workers)
         except KeyboardInterrupt:
             raise Interrupted("interrupted; finished cases and the last checkpoint are kept: "
                               "run the same kshare reproduce command to continue") from None
-        for n in names:
-            timings[f"train {n} (its batch)"] = round(seconds[out / n], 1)
+        timings[f"training {len(names)} cases, wall clock ({workers} workers)"] = round(
+            time.perf_counter() - t_train, 1)
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
