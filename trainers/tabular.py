@@ -13,7 +13,6 @@ Rows are agents, flat over (config, run, agent); no Python loop runs over them.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import torch
@@ -331,9 +330,6 @@ class TabularBatch:
             if not bool(self.active.any()):
                 break
 
-    def total_trials(self) -> int:
-        return int(self.budget.sum())
-
     # --- results ---------------------------------------------------------------------------
 
     def member_results(self, m: Member) -> tuple[dict[str, torch.Tensor], dict]:
@@ -381,10 +377,3 @@ class TabularBatch:
         out["count"] = md.count[g0 * w:g1 * w].view(R, G, S, 4, w).to(torch.int32).cpu()
         return out
 
-
-def train_batch(cfgs: list[TrainConfig], progress=None) -> tuple[TabularBatch, float]:
-    """Train resolved configs that share a batch; returns the batch and its wall seconds."""
-    batch = TabularBatch(cfgs)
-    t0 = time.perf_counter()
-    batch.run(progress)
-    return batch, time.perf_counter() - t0
