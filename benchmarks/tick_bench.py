@@ -59,7 +59,9 @@ def ref_configs() -> dict[str, tuple[list[TrainConfig], int | None]]:
 
 
 def outputs(batch: TabularBatch) -> dict[str, torch.Tensor]:
-    out = {"metrics": batch.metrics.clone(), "q": batch.q.clone(),
+    # Dummy entries (the metrics column max_trials, the models' last rows) take the writes
+    # of rows that did not act; they are never read, so they are not compared.
+    out = {"metrics": batch.metrics[:, :-1].clone(), "q": batch.q.clone(),
            "trials_done": batch.trials_done.clone(), "n_real": batch.n_real.clone(),
            "n_imag": batch.n_imag.clone(), "visits": batch.visits[:-1].clone()}  # not the dummy
     if batch.model is not None:
@@ -67,8 +69,8 @@ def outputs(batch: TabularBatch) -> dict[str, torch.Tensor]:
             out["counts"] = batch.model.counts().clone()
         for k, v in batch.model.state_dict().items():
             out["model_" + k] = v.clone()
-        out["common"] = batch.model.common.clone()
-        out["task"] = batch.model.task.clone()
+        out["common"] = batch.model.common[:-1].clone()
+        out["task"] = batch.model.task[:-1].clone()
     if batch.dyna_model is not None:
         for k, v in batch.dyna_model.state_dict().items():
             out["dyna_" + k] = v.clone()

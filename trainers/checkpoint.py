@@ -26,7 +26,12 @@ def _owners(batch: TabularBatch) -> dict[str, object]:
 
 
 def batch_state(batch: TabularBatch) -> dict:
-    """Every tensor attribute of the batch and its models, and the tick."""
+    """Every tensor attribute of the batch and its models, and the tick.
+
+    A compacted batch is expanded first, so a checkpoint always holds every row and fits a
+    batch freshly built from the same configs.
+    """
+    batch.expand()
     state: dict = {"format": FORMAT, "tick": batch.tick}
     for name, owner in _owners(batch).items():
         for key, value in vars(owner).items():
@@ -74,7 +79,7 @@ class Checkpointer:
         self.every = every_trials * batch.n_rows
         self.seconds = minutes * 60
         self.extra = extra  # called at each save: what else the checkpoint records
-        self.last_done = int(batch.trials_done.sum())
+        self.last_done = int(batch.n_trials)
         self.last_time = time.monotonic()
 
     def __call__(self, done: int, real: int, imag: int) -> None:

@@ -9,6 +9,11 @@ One tick = every agent that still has real trials to do takes one step (SPEC 4):
 6. model and sharing updates from the real rows only;
 7. trial bookkeeping into preallocated tensors.
 Rows are agents, flat over (config, run, agent); no Python loop runs over them.
+
+The tables (Q, visits, trial records, models) are indexed by batch row. The per-row vectors
+of the tick (ROW_STATE) may cover only the rows that still act: `run` drops finished rows
+from them as they finish (`compact`), so stragglers do not pay for the whole batch, and puts
+every row back at the end (`expand`). Results do not depend on it (tested bitwise).
 """
 
 from __future__ import annotations
@@ -52,8 +57,16 @@ class _Constants:
     common_idx: torch.Tensor
     task_idx: torch.Tensor
     one: torch.Tensor
-    no_model: torch.Tensor
 
+
+ROW_STATE = ("start", "goal", "group", "p", "trial_mode", "horizon", "budget", "uses_model",
+             "run_index", "agent_index", "rows", "row_base", "visit_base", "s", "im_s",
+             "im_len", "trial_real", "trial_acc", "trials_done", "active", "real_steps",
+             "imag_steps")
+"""The tick's per-row vectors: `compact` keeps the acting rows' entries of each."""
+
+COMPACT_BELOW = 0.75
+"""`run` compacts at a sync once at most this share of the working rows still acts."""
 
 U_BLOCK = 64
 """Ticks of uniforms drawn per Streams call (the hash costs ~25 tensor ops per call)."""
@@ -136,6 +149,9 @@ class TabularBatch:
         self.common_kinds = torch.tensor(COMMON_KINDS, device=dev)
         self.tick = 0
         self.visit_base = self.rows * self.n_bands * S  # band 0
+        # Trials, real and imaginary steps of the rows that `compact` left out.
+        self.retired = torch.zeros(3, dtype=torch.long, device=dev)
+        self._full: dict[str, torch.Tensor] | None = None  # every row's vectors, if compacted
 
         self.q = torch.zeros(n_rows, S, 4, device=dev)
         self.s = self.start.clone()
@@ -174,7 +190,6 @@ class TabularBatch:
             task_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if not c],
                                   device=dev),
             one=torch.ones((), dtype=torch.long, device=dev),
-            no_model=~self.uses_model,
         )
         self._u_block: tuple[int, torch.Tensor] | None = None
 
@@ -194,12 +209,73 @@ class TabularBatch:
     @property
     def n_real(self) -> torch.Tensor:
         """[] long, real steps taken so far (all rows)."""
-        return self.real_steps.sum()
+        return self.real_steps.sum() + self.retired[1]
 
     @property
     def n_imag(self) -> torch.Tensor:
         """[] long, imaginary steps (kshare) or planning updates (Dyna-Q) so far."""
-        return self.imag_steps.sum()
+        return self.imag_steps.sum() + self.retired[2]
+
+    @property
+    def n_trials(self) -> torch.Tensor:
+        """[] long, real trials completed so far (all rows)."""
+        return self.trials_done.sum() + self.retired[0]
+
+    # --- the working set of rows -------------------------------------------------------------
+
+    def _row_views(self) -> list[tuple[object, str]]:
+        """(owner, attribute) of every per-row vector outside ROW_STATE: constants of the
+        tick and of the model, which a subset of rows selects from but never changes."""
+        views = [(self._c, "rowT"), (self._c, "row_dummy"), (self._c, "row4"),
+                 (self.streams, "key")]
+        if self.model is not None:
+            views += [(self.model, "group"), (self.model, "group_base4"),
+                      (self.model, "agent_index")]
+        return views
+
+    def compact(self) -> None:
+        """Keep only the rows that still act in the tick's per-row vectors.
+
+        Rows that finished are inert (every write of theirs goes to a dummy entry), so
+        dropping them changes no result, only the cost of a tick. Dyna-Q's batch is not
+        compacted (its model keeps per-row lists by position).
+        """
+        if self.dyna_model is not None:
+            return
+        keep = self.active.nonzero()[:, 0]
+        if keep.numel() == self.rows.numel():
+            return
+        if self._full is None:
+            self._full = {f"{id(o)}.{k}": getattr(o, k) for o, k in self._row_views()}
+            self._full.update({k: getattr(self, k).clone() for k in ROW_STATE})
+        self._write_back()
+        rows = self.rows[keep]
+        for k in ROW_STATE:
+            setattr(self, k, getattr(self, k)[keep])
+        for owner, k in self._row_views():
+            setattr(owner, k, self._full[f"{id(owner)}.{k}"][rows])
+        full = self._full
+        self.retired = torch.stack([full["trials_done"].sum(), full["real_steps"].sum(),
+                                    full["imag_steps"].sum()]) - torch.stack(
+            [self.trials_done.sum(), self.real_steps.sum(), self.imag_steps.sum()])
+        self._u_block = None  # its rows were the old working set
+
+    def expand(self) -> None:
+        """Put every row back into the per-row vectors (undoes `compact`)."""
+        if self._full is None:
+            return
+        self._write_back()
+        for k in ROW_STATE:
+            setattr(self, k, self._full[k])
+        for owner, k in self._row_views():
+            setattr(owner, k, self._full[f"{id(owner)}.{k}"])
+        self._full = None
+        self.retired = torch.zeros_like(self.retired)
+        self._u_block = None
+
+    def _write_back(self) -> None:
+        for k in ROW_STATE:
+            self._full[k][self.rows] = getattr(self, k)
 
     def world_step(self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor):
         """The real step of every row: the world's kernel. A subclass may route it elsewhere
@@ -318,17 +394,27 @@ class TabularBatch:
 
     # --- the loop ----------------------------------------------------------------------------
 
-    def run(self, progress=None, sync_every: int = 256) -> None:
-        """Tick until every agent has its trials; `progress(done, real, imag)` runs at syncs."""
-        while True:
-            for _ in range(sync_every):
-                self.step()
-            if self.model is not None and hasattr(self.model, "check"):
-                self.model.check()
-            if progress is not None:
-                progress(int(self.trials_done.sum()), int(self.n_real), int(self.n_imag))
-            if not bool(self.active.any()):
-                break
+    def run(self, progress=None, sync_every: int = 256, compact: bool = True) -> None:
+        """Tick until every agent has its trials; `progress(done, real, imag)` runs at syncs.
+
+        compact: at syncs, drop finished rows from the tick (see `compact`); every row is
+        back when `run` returns.
+        """
+        try:
+            while True:
+                for _ in range(sync_every):
+                    self.step()
+                if self.model is not None and hasattr(self.model, "check"):
+                    self.model.check()
+                if progress is not None:  # may checkpoint, which expands the batch
+                    progress(int(self.n_trials), int(self.n_real), int(self.n_imag))
+                n_active = int(self.active.sum())
+                if not n_active:
+                    break
+                if compact and n_active <= COMPACT_BELOW * self.rows.numel():
+                    self.compact()
+        finally:
+            self.expand()
 
     # --- results ---------------------------------------------------------------------------
 
