@@ -61,6 +61,12 @@ class _ModelBase:
         self.eta_powers = torch.stack(powers).to(dev)
         self.agent_index = torch.arange(self.n_agents, device=dev)
         self.group_base4 = group * (n_states * N_ACTIONS)
+        # The (1 - eta) eta^0 weight of eq. 4 for a cell hit by one row, as combine_rows
+        # computes it, so the fast path below rounds exactly as the general one.
+        self.single_weight = (1.0 - eta) * self.eta_powers[0]
+        self.fast_paths = dev.type == "cpu"
+        """Skip the general duplicate and allocation steps when a check shows they have
+        nothing to do. Each check is a host sync: cheap on CPU, costly on CUDA, so off there."""
 
     def pair_of(self, sa: torch.Tensor) -> torch.Tensor:
         """[N] pair index from sa = s * 4 + a (the trainer has sa already)."""
@@ -78,15 +84,25 @@ class _ModelBase:
         dummy_cell = self.common.shape[0] - 1
         cell = torch.where(valid, cell, dummy_cell)
         pair = torch.where(valid, pair, self.n_pairs)
-        rows: CombinedRows = combine_rows(cell, pair, r_common, valid, self.eta_powers,
-                                          self.eta)
-        new_pair = rows.first_of_pair & rows.valid & (self.pair_count[rows.pair] == 0)
-        self.pairs_seen.index_put_((torch.where(new_pair, rows.pair // (self.n_states * 4),
-                                                self.n_groups),), new_pair.long(),
-                                   accumulate=True)
+        if self.fast_paths and not _repeats(pair, self.n_pairs):
+            # No two rows share a pair (the usual case): every row is the first and only
+            # one of its cell, and eq. 4 is one step per row, rounded as combine_rows does.
+            new_pair = valid & (self.pair_count.index_select(0, pair) == 0)
+            self.pairs_seen.index_put_((torch.where(new_pair, pair // (self.n_states * 4),
+                                                    self.n_groups),), new_pair.long(),
+                                       accumulate=True)
+            self.common.index_copy_(0, cell, self.eta_powers[1] * self.common.index_select(
+                0, cell) + self.single_weight * r_common)
+        else:
+            rows: CombinedRows = combine_rows(cell, pair, r_common, valid, self.eta_powers,
+                                              self.eta)
+            new_pair = rows.first_of_pair & rows.valid & (self.pair_count[rows.pair] == 0)
+            self.pairs_seen.index_put_((torch.where(new_pair, rows.pair // (self.n_states * 4),
+                                                    self.n_groups),), new_pair.long(),
+                                       accumulate=True)
+            apply_ema(self.common, rows)
         self.pair_count.index_put_((pair,), valid.long(), accumulate=True)
         self._count_add(cell, valid)
-        apply_ema(self.common, rows)
         # The task kinds: each agent writes only its own row, so no two rows collide.
         task_cell = torch.where(valid, task_cell, self.task.shape[0] - 1)
         self.task[task_cell] = (self.eta * self.task.index_select(0, task_cell)
@@ -99,6 +115,12 @@ class _ModelBase:
     def observed(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """[N] bool: the agent's model has seen (s[n], a[n])."""
         return self.pair_count[self.pair_index(s, a)] > 0
+
+
+def _repeats(pair: torch.Tensor, dummy: int) -> bool:
+    """Whether two rows hit the same pair (rows at the dummy pair aside). A host sync."""
+    s = torch.sort(pair).values
+    return bool(((s[1:] == s[:-1]) & (s[1:] != dummy)).any())
 
 
 class DenseModel(_ModelBase):
@@ -193,6 +215,9 @@ class SlotModel(_ModelBase):
         match = succ == s_next[:, None]  # [N, slots]
         hit = match.any(1)
         new = valid & ~hit
+        if self.fast_paths and not bool(new.any()):
+            # Every successor seen this step has its slot (the usual case): none to allocate.
+            return match.long().argmax(1), valid
         big = (self.n_pairs + 1) * self.n_states
         key = torch.where(new, pair * self.n_states + s_next, big)
         key_s, perm = torch.sort(key)

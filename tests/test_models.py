@@ -58,6 +58,31 @@ def test_slot_model_equals_dense_model_exactly_on_random_rows_with_duplicates():
     slot.check()
 
 
+@pytest.mark.parametrize("storage", ["slot", "dense"])
+def test_the_fast_paths_give_bitwise_the_same_model_as_the_general_steps(storage, monkeypatch):
+    import kshare_torch.models as models
+
+    seen = []
+    repeats = models._repeats
+    monkeypatch.setattr(models, "_repeats", lambda *a: seen.append(repeats(*a)) or seen[-1])
+    group = [0, 0, 1, 0, 1, 2]
+    fast, general = (make_models(group)[storage == "dense"] for _ in range(2))
+    general.fast_paths = False
+    assert fast.fast_paths  # the CPU default
+    gen = torch.Generator().manual_seed(3)
+    for step in range(60):
+        s, a, s_next, r_common, r_task, valid = random_rows(gen, len(group))
+        valid &= torch.rand(len(group), generator=gen) < (0.2 if step % 2 else 1.0)
+        for model in (fast, general):
+            model.observe(s, a, s_next, r_common, r_task, valid)
+    assert True in seen and False in seen  # both branches of the pair check ran
+    for name in ("pair_count", "pairs_seen", "count", "common", "task"):
+        assert torch.equal(getattr(fast, name)[:-1], getattr(general, name)[:-1]), name
+    if storage == "slot":
+        assert torch.equal(fast.successor, general.successor)
+        assert torch.equal(fast.used, general.used)
+
+
 def test_models_equal_sequential_eq4_over_rows_in_agent_order():
     group = [0, 0, 1, 0, 1, 2]
     gen = torch.Generator().manual_seed(1)
