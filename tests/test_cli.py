@@ -67,6 +67,8 @@ def test_same_seed_gives_byte_identical_trials_csv(tmp_path):
     (["--agents", "0,0:30,30"], "agent 1"),
     (["--device", "cuda:0"] if not torch.cuda.is_available() else ["--p", "-1"], "--"),
     (["--out", "/proc/kshare/run"], "cannot create"),
+    (["--case", "2", "--learner", "dqn"], "--case 2 --learner dqn: Dyna-Q has no DQN variant"),
+    (["--learner", "dqn", "--dqn.lr", "0"], "--dqn.lr 0.0: must be > 0"),
 ])
 def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args, message):
     with pytest.raises(SystemExit) as exit_info:

@@ -1,5 +1,6 @@
 """The DQN learner (issue #7): batched networks, the shared model, the run folder."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,17 @@ from kshare_torch import load_run
 from kshare_torch.dqn import BatchedQNet, DQNLearner
 from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
 from kshare_torch.models import SlotModel
-from trainers.config import ConfigError
-from trainers.dqn import DQNBatch, DQNConfig, train_dqn
+from trainers.cli import main
+from trainers.config import ConfigError, config_dict
+from trainers.dqn import (
+    CHECKPOINT_NAME,
+    DQNBatch,
+    _config_text,
+    dqn_config,
+    save_checkpoint,
+    train_dqn,
+)
+from trainers.run import run_config_dict
 
 TINY_MAP = """\
 .....
@@ -95,7 +105,7 @@ def test_a_dqn_update_through_torchrl_moves_only_the_networks_with_samples():
 def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(tiny_map):
     # Deterministic 5 x 3 world, agent (0,0) -> (4,0) under a puddle row: the optimal route
     # runs along the bottom. Budget: 60 trials, 2 runs, p = 1, under 20 s on one CPU thread.
-    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0", slip=0.0, runs=2, trials=60, step_cap=200,
+    cfg = dqn_config(map=tiny_map, agents="0,0:4,0", slip=0.0, runs=2, trials=60, step_cap=200,
                     p=1.0, epsilon=0.1)
     batch = DQNBatch(cfg)
     batch.run()
@@ -109,7 +119,7 @@ def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(ti
 
 
 def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny_map):
-    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
+    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
                     trials=3, step_cap=40, p=0.3)
     batch = DQNBatch(cfg)
     batch.run()
@@ -128,7 +138,7 @@ def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny
 
 def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabular_does(
         tiny_map):
-    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
+    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
                     trials=3, step_cap=40, p=0.5)
     batch = DQNBatch(cfg)
     batch.run()
@@ -152,7 +162,7 @@ def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabul
 
 
 def test_a_tiny_dqn_run_writes_a_run_folder_that_load_run_reads(tiny_map, tmp_path):
-    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0;4,2:0,2", groups="all", runs=2, trials=3,
+    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,2:0,2", groups="all", runs=2, trials=3,
                     step_cap=20, p=0.5, hidden=(8,))
     run = load_run(train_dqn(cfg, tmp_path / "run"))
     assert run.shape == (2, 2, 3)
@@ -167,7 +177,7 @@ def test_a_tiny_dqn_run_writes_a_run_folder_that_load_run_reads(tiny_map, tmp_pa
 
 
 def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
-    cfg = DQNConfig(map=tiny_map, agents="0,0:4,0", runs=1, trials=3, step_cap=20, p=0.5,
+    cfg = dqn_config(map=tiny_map, agents="0,0:4,0", runs=1, trials=3, step_cap=20, p=0.5,
                     hidden=(8,))
     a = load_run(train_dqn(cfg, tmp_path / "a")).trials
     b = load_run(train_dqn(cfg, tmp_path / "b")).trials
@@ -175,18 +185,161 @@ def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
 
 
 @pytest.mark.parametrize("field, value, words", [
-    ("p", 0.0, "--p"), ("lr", -1.0, "--lr"), ("encoding", "pixels", "--encoding"),
-    ("hidden", (0,), "--hidden"), ("target", "lazy", "--target"), ("groups", "1;1", "--groups"),
-    ("batch_size", 0, "--batch-size"), ("tau", 0.0, "--tau"), ("loss", "l1", "--loss"),
+    ("p", 0.0, "--p"), ("lr", -1.0, "--dqn.lr"), ("encoding", "pixels", "--dqn.encoding"),
+    ("hidden", (0,), "--dqn.hidden"), ("hidden", (), "--dqn.hidden"),
+    ("target", "lazy", "--dqn.target"), ("groups", "1;1", "--groups"),
+    ("batch_size", 0, "--dqn.batch-size"), ("tau", 0.0, "--dqn.tau"),
+    ("loss", "l1", "--dqn.loss"), ("buffer_size", 0, "--dqn.buffer-size"),
+    ("imag_buffer_size", 0, "--dqn.imag-buffer-size"), ("train_every", 0, "--dqn.train-every"),
+    ("warmup", -1, "--dqn.warmup"), ("target_interval", 0, "--dqn.target-interval"),
+    ("reward_scale", 0.0, "--dqn.reward-scale"), ("mode", "trial", "--mode trial"),
+    ("model", "dense", "--model dense"),
 ])
 def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, words):
     with pytest.raises(ConfigError, match=words):
-        DQNConfig(agents="0,0:4,0", **{field: value}).resolved()
+        dqn_config(agents="0,0:4,0", **{field: value})
+
+
+# --- kshare run --learner dqn -------------------------------------------------------------
+
+MAZE = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--dqn.hidden", "8",
+        "--no-progress"]
+
+
+def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(tmp_path):
+    out = tmp_path / "c6"
+    main(["run", "--case", "6", "--learner", "dqn", "--runs", "2", "--trials", "2", *MAZE,
+          "--step-cap", "60", "--dqn.train-every", "2", "--out", str(out)])
+    run = load_run(out)
+    assert run.shape == (2, 3, 2)
+    assert run.final["q"].shape == (2, 3, 81, 4) and run.final["q"].dtype == torch.float32
+    assert torch.isfinite(run.final["q"]).all()
+    assert run.final["weights"]["w0"].shape == (6, 81, 8)
+    assert run.final["model"]["count"].shape[:2] == (2, 1)  # case 6: one group per run
+    assert int(run.final["visits"].sum()) == int(run.trials.steps.sum())
+    cfg = run.config
+    assert (cfg["learner"], cfg["case"], cfg["groups"]) == ("dqn", 6, [0, 0, 0])
+    assert cfg["dqn"]["train_every"] == 2 and cfg["dqn"]["hidden"] == [8]
+    assert run.summary["complete"] and run.summary["gradient_steps"] == run.summary["ticks"] // 2
+    assert (run.trials["imaginary_steps"] > 0).any()
+    assert not (out / "checkpoint-0.pt").exists()
+    # The optimality check reads the folder as it reads a tabular one.
+    from kshare_torch.report import optimality_table
+
+    table = optimality_table({"case6": run}, episodes=3)
+    assert len(table) == 2 * 3 and table["v_star"].notna().all()
+
+
+def test_case_1_with_the_dqn_learner_is_neural_q_learning_without_a_model(tmp_path):
+    out = tmp_path / "c1"
+    main(["dqn", "--case", "1", "--runs", "1", "--trials", "2", *MAZE, "--step-cap", "60",
+          "--out", str(out)])
+    run = load_run(out)
+    assert run.config["learner"] == "dqn" and run.config["p"] == 1.0
+    assert run.final["model"] == {}
+    assert (run.trials["imaginary_steps"] == 0).all() and (run.trials["coverage"] == 0).all()
+
+
+def test_case_2_with_the_dqn_learner_is_refused_with_the_fix(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--case", "2", "--learner", "dqn", "--out", str(tmp_path / "o"),
+              "--no-progress"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "Traceback" not in err
+    assert "--case 2 --learner dqn" in err and "--case 1" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
+    # An interruption is simulated by the state a checkpoint at tick 256 would hold: the
+    # folder of `kshare run` (config.json) plus checkpoint-0.pt, then kshare run --resume.
+    cfg = dqn_config(map="maze9", agents="0,0:8,8;8,8:0,0;0,8:8,0", groups="all", runs=2,
+                     trials=4, step_cap=60, p=0.5, hidden=(8,))
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train_dqn(cfg, whole)
+    cut.mkdir()
+    (cut / "config.json").write_text(json.dumps(config_dict(cfg), indent=2, sort_keys=True))
+    batch = DQNBatch(cfg)
+    for _ in range(256):
+        batch.step()
+    assert 0 < int(batch.trials_done.sum()) < batch.n_rows * cfg.trials
+    save_checkpoint(batch, cut / CHECKPOINT_NAME,
+                    {"config": _config_text(run_config_dict(cfg, batch)), "elapsed": 0.0})
+    main(["run", "--resume", str(cut), "--no-progress"])
+    assert (cut / "trials.csv").read_bytes() == (whole / "trials.csv").read_bytes()
+    assert (cut / "config.json").read_bytes() == (whole / "config.json").read_bytes()
+    a, b = torch.load(cut / "final.pt"), torch.load(whole / "final.pt")
+    assert torch.equal(a["q"], b["q"])
+    assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])
+    assert not (cut / CHECKPOINT_NAME).exists()
+
+
+def test_a_dqn_run_writes_checkpoints_while_it_trains(tmp_path, monkeypatch):
+    import trainers.dqn as dqn
+
+    saved = []
+    real_save = dqn.save_checkpoint
+    monkeypatch.setattr(dqn, "save_checkpoint",
+                        lambda b, path, extra: (saved.append(b.tick), real_save(b, path, extra)))
+    out = tmp_path / "ck"
+    main(["run", "--learner", "dqn", "--runs", "1", "--trials", "4", *MAZE, "--groups", "all",
+          "--p", "0.5", "--step-cap", "60", "--checkpoint-trials", "1",
+          "--checkpoint-minutes", "0", "--out", str(out)])
+    assert saved and all(t % 256 == 0 for t in saved)  # at sync points only
+    assert load_run(out).summary["complete"] and not (out / CHECKPOINT_NAME).exists()
+
+
+def test_resume_of_a_complete_dqn_run_is_refused(tmp_path, capsys):
+    out = tmp_path / "done"
+    main(["run", "--learner", "dqn", "--runs", "1", "--trials", "1", *MAZE, "--p", "1",
+          "--step-cap", "30", "--out", str(out)])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--resume", str(out)])
+    assert exit_info.value.code == 2 and "already complete" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_the_same_code_runs_on_cuda(tiny_map):
-    batch = DQNBatch(DQNConfig(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50,
+    batch = DQNBatch(dqn_config(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50,
                                device="cuda"))
     batch.run()
     assert batch.greedy_q().shape == (2, 1, 15, 4)
+
+
+def test_the_sharing_verdicts_follow_the_intervals():
+    from trainers.dqn import sharing_section
+
+    runs = np.arange(8.0)
+    base = {"early": runs, "plateau": 100 + runs, "steps": 1000 + runs}
+    measures = {
+        "dqn_q": base,
+        "dqn_model": {k: v + (0.1 * (-1) ** runs) for k, v in base.items()},  # no difference
+        "dqn_shared": {"early": runs + 2, "plateau": 90 + runs, "steps": 1000 + runs},
+    }
+    text = "\n".join(sharing_section(measures))
+    assert "**dqn_shared learns faster than dqn_model** (2 of 3 measures significant)" in text
+    assert "**no significant difference** between dqn_model and dqn_q" in text
+    row = next(x for x in text.splitlines() if x.startswith("| dqn_shared vs dqn_q | early"))
+    assert "+2.000 [+2.000, +2.000]" in row and "| faster |" in row
+    slower = {**measures, "dqn_shared": {k: v + 5 for k, v in base.items()}}
+    text = "\n".join(sharing_section(slower))
+    assert "**mixed**: dqn_shared is faster on 1 and slower on 2 of 3 measures" in text
+
+
+def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(tiny_map):
+    # Agent 1 alone, and agent 1 batched with a second agent that needs many more steps:
+    # the batch trains every network until the slow agent is done, yet final.pt's q and
+    # weights of agent 1 are its network at the end of its own last trial.
+    kw = dict(map=tiny_map, slip=0.0, runs=1, trials=4, step_cap=30, p=1.0, hidden=(8,),
+              train_every=1)
+    alone = DQNBatch(dqn_config(agents="0,0:1,0", **kw))
+    alone.run()
+    both = DQNBatch(dqn_config(agents="0,0:1,0;0,2:4,0", **kw))
+    both.run()
+    a, b = alone.results(), both.results()
+    assert torch.equal(a[0]["steps"][0], b[0]["steps"][0])
+    assert both.tick > alone.tick
+    torch.testing.assert_close(b[1]["q"][0, 0], a[1]["q"][0, 0])
+    torch.testing.assert_close(b[1]["weights"]["w1"][0], a[1]["weights"]["w1"][0])
+    live = both.learner.net.all_states()[0] / 0.01
+    assert not torch.allclose(live, b[1]["q"][0, 0])  # it did train on after finishing

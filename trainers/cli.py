@@ -5,13 +5,14 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
 from envs.maps import MapError
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
-from trainers.dqn import DQNCommand, DQNExperimentCommand
+from trainers.dqn import DQNExperimentCommand
 from trainers.reproduce import ReproduceConfig
 from trainers.run import Interrupted
 
@@ -44,6 +45,14 @@ class RunCommand(TrainConfig):
             fields = {k: v for k, v in self.__dict__.items() if k not in own}
             path = train(TrainConfig(**fields), self.out, self.progress, self.force, *every)
         print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
+
+
+@dataclass(frozen=True)
+class DQNCommand(RunCommand):
+    """kshare run with --learner dqn as the default: a Q-network per agent (docs/dqn.md)."""
+
+    learner: Literal["q", "dyna", "kshare", "dqn"] | None = "dqn"
+    """dqn (default here): a Q-network per agent; with --case 1 no model, with 3-9 the model."""
 
 
 @dataclass(frozen=True)

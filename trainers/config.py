@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -30,13 +31,79 @@ CASES: dict[int, dict[str, str]] = {
 
 
 @dataclass(frozen=True)
+class DQNSettings:
+    """The DQN learner's network, replay and optimiser settings (docs/dqn.md).
+
+    On the command line they are `--dqn.FIELD`, e.g. `kshare run --case 6 --learner dqn
+    --dqn.train-every 4`. The world, budget, p, gamma, eta, epsilon, H, step cap and model
+    slots are the TrainConfig fields the tabular learners use too; alpha and planning_steps
+    do not apply to the DQN learner.
+    """
+
+    encoding: Literal["onehot", "xy"] = "onehot"
+    """State encoding: onehot (the cell, S inputs) or xy (the cell's x, y scaled to [-1, 1])."""
+    hidden: tuple[int, ...] = (64,)
+    """Hidden layer sizes of each agent's MLP (ReLU)."""
+    lr: float = 3e-3
+    """Adam step size."""
+    batch_size: int = 32
+    """Samples per agent per gradient step."""
+    buffer_size: int = 20000
+    """Real transitions kept per agent (the replay ring)."""
+    imag_buffer_size: int = 2000
+    """Imaginary transitions kept per agent (recent ones only: the model keeps improving)."""
+    train_every: int = 4
+    """Ticks between gradient steps (4: as good as 1 and 3.7x faster; docs/dqn.md)."""
+    warmup: int = 32
+    """Transitions an agent must hold (real plus imaginary) before its samples count."""
+    target: Literal["soft", "hard"] = "soft"
+    """Target network update: soft (Polyak averaging, rate tau) or hard (copy)."""
+    tau: float = 0.01
+    """Soft target update rate per gradient step."""
+    target_interval: int = 200
+    """Gradient steps between hard target copies."""
+    loss: Literal["smooth_l1", "l2"] = "smooth_l1"
+    """TD loss: smooth_l1 (Huber) or l2."""
+    reward_scale: float = 0.01
+    """Rewards are multiplied by this in the loss (final.pt's q is divided back)."""
+
+    def validate(self) -> None:
+        raise_failed([
+            (self.encoding in ("onehot", "xy"),
+             f"--dqn.encoding {self.encoding!r}: choose onehot or xy"),
+            (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+             f"--dqn.hidden {self.hidden}: give at least one layer, each of at least 1 unit"),
+            (self.lr > 0 and math.isfinite(self.lr), f"--dqn.lr {self.lr}: must be > 0"),
+            (self.batch_size >= 1, f"--dqn.batch-size {self.batch_size}: must be at least 1"),
+            (self.buffer_size >= 1,
+             f"--dqn.buffer-size {self.buffer_size}: must be at least 1"),
+            (self.imag_buffer_size >= 1,
+             f"--dqn.imag-buffer-size {self.imag_buffer_size}: must be at least 1"),
+            (self.train_every >= 1,
+             f"--dqn.train-every {self.train_every}: must be at least 1"),
+            (self.warmup >= 0, f"--dqn.warmup {self.warmup}: must be >= 0"),
+            (self.target in ("soft", "hard"),
+             f"--dqn.target {self.target!r}: choose soft or hard"),
+            (0 < self.tau <= 1, f"--dqn.tau {self.tau}: must be in (0, 1]"),
+            (self.target_interval >= 1,
+             f"--dqn.target-interval {self.target_interval}: must be at least 1"),
+            (self.loss in ("smooth_l1", "l2"),
+             f"--dqn.loss {self.loss!r}: choose smooth_l1 or l2"),
+            (self.reward_scale > 0 and math.isfinite(self.reward_scale),
+             f"--dqn.reward-scale {self.reward_scale}: must be > 0"),
+        ])
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One experiment: R independent runs of A agents, all trained in one tensor batch."""
 
     case: int | None = None
     """A paper case 1-9 (SPEC 2): sets learner, agents and groups unless those are given."""
-    learner: Literal["q", "dyna", "kshare"] | None = None
-    """q: Q-learning; dyna: Dyna-Q; kshare: the proposed method (default: the case's, or kshare)."""
+    learner: Literal["q", "dyna", "kshare", "dqn"] | None = None
+    """q: Q-learning; dyna: Dyna-Q; kshare: the proposed method (default: the case's, or kshare);
+    dqn: a Q-network per agent in place of the Q-table (docs/dqn.md): with case 1 neural
+    Q-learning (p = 1, no model), with cases 3-9 the proposed method's model and groups."""
     agents: str | None = None
     """Agent set (table1, case7, case8, case9) or 'sx,sy:gx,gy;...' (default: the case's)."""
     groups: str | None = None
@@ -79,6 +146,8 @@ class TrainConfig:
     """Trials at which visit counts are snapshot (Fig. 13). Default: 5%, 20% and 100% of trials."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
+    dqn: DQNSettings = DQNSettings()
+    """The Q-network learner's own settings; used with --learner dqn only."""
 
     def resolved(self) -> TrainConfig:
         """Fill the case preset and defaults, and validate every field."""
@@ -87,9 +156,21 @@ class TrainConfig:
             if self.case not in CASES:
                 raise ConfigError(f"--case {self.case}: unknown case; choose one of 1-9")
             preset = CASES[self.case]
+        learner = self.learner or preset.get("learner", "kshare")
+        p = self.p
+        if learner == "dqn":
+            base = preset.get("learner", "kshare")
+            if base == "dyna":
+                raise ConfigError(
+                    f"--case {self.case} --learner dqn: Dyna-Q has no DQN variant here (the "
+                    "network learns from replay, not from planning sweeps); use --case 1 for "
+                    "neural Q-learning without a model, or a case 3-9 for the shared model")
+            if base == "q":
+                p = 1.0  # case 1: Q-learning, real steps only, no model
         cfg = dataclasses.replace(
             self,
-            learner=self.learner or preset.get("learner", "kshare"),
+            learner=learner,
+            p=p,
             agents=self.agents or preset.get("agents", "table1"),
             groups=self.groups or preset.get("groups", "none"),
             snapshot_trials=self.snapshot_trials or default_snapshots(self.trials),
@@ -103,6 +184,14 @@ class TrainConfig:
             (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
             (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
         ])
+        if self.learner == "dqn":
+            raise_failed([
+                (self.mode == "step", f"--mode {self.mode}: the DQN learner runs step mode "
+                 "only; use --mode step"),
+                (self.model == "slot", f"--model {self.model}: the DQN learner uses the slot "
+                 "model; use --model slot"),
+            ])
+            self.dqn.validate()
 
     def agent_specs(self) -> tuple[AgentSpec, ...]:
         return parse_agents(self.agents)
@@ -111,7 +200,9 @@ class TrainConfig:
         return parse_groups(self.groups, len(self.agent_specs()))
 
     def label(self) -> str:
-        return f"case{self.case}" if self.case is not None else f"{self.learner}"
+        if self.case is None:
+            return f"{self.learner}"
+        return f"case{self.case}" + ("-dqn" if self.learner == "dqn" else "")
 
 
 def raise_failed(checks: list[tuple[bool, str]]) -> None:
@@ -190,8 +281,13 @@ def parse_groups(text: str, n_agents: int) -> list[int]:
 
 
 def config_dict(cfg: TrainConfig) -> dict:
+    """Every field; the `dqn` settings only for the DQN learner (the others ignore them)."""
     out = dataclasses.asdict(cfg)
     out["snapshot_trials"] = list(cfg.snapshot_trials)
+    if cfg.learner == "dqn":
+        out["dqn"]["hidden"] = list(cfg.dqn.hidden)
+    else:
+        del out["dqn"]
     return out
 
 
@@ -199,4 +295,10 @@ def config_from_dict(data: dict) -> TrainConfig:
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     kwargs = {k: v for k, v in data.items() if k in fields}
     kwargs["snapshot_trials"] = tuple(kwargs.get("snapshot_trials", ()))
+    if isinstance(kwargs.get("dqn"), dict):
+        net = {f.name for f in dataclasses.fields(DQNSettings)}
+        settings = {k: v for k, v in kwargs["dqn"].items() if k in net}
+        if "hidden" in settings:
+            settings["hidden"] = tuple(settings["hidden"])
+        kwargs["dqn"] = DQNSettings(**settings)
     return TrainConfig(**kwargs)

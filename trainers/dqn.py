@@ -20,38 +20,36 @@ Rows are agents, flat over (run, agent); no Python loop runs over them.
 
 Rewards enter the loss multiplied by `reward_scale` (the goal's +200 would otherwise give
 Q targets of ~200 and very large early gradients); the Q-values written to final.pt are
-divided back, so they are in the units of the tabular Q-table.
+divided back, so they are in the units of the tabular Q-table. final.pt holds each agent's
+network as it was when the agent finished its last trial (the batch trains on until the
+slowest agent is done). Checkpoints (`batch_state`, `restore`) hold everything the batch
+changes, so `kshare run --resume` continues a DQN run to the same files.
+
+The config is trainers.config.TrainConfig with learner "dqn" and its `dqn` settings
+(trainers.config.DQNSettings); `dqn_config(**fields)` builds one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 
-import kshare_torch
 from envs import agent_tensors, load_map, transition, validate_agents
-from envs.agents import parse_agents
 from envs.world import COMMON_KINDS, N_DRAWS
-from kshare_torch.dqn import ENCODINGS, AgentRing, BatchedQNet, DQNLearner
+from kshare_torch.dqn import AgentRing, BatchedQNet, DQNLearner
 from kshare_torch.learners import epsilon_greedy
 from kshare_torch.models import SlotModel
 from kshare_torch.rng import Streams
 from kshare_torch.runs import trials_frame, write_run
-from trainers.config import (
-    ConfigError,
-    check_shared_fields,
-    default_snapshots,
-    parse_groups,
-    raise_failed,
-)
+from trainers.config import ConfigError, DQNSettings, TrainConfig
+from trainers.run import Checkpointing, Progress, run_config_dict
 from trainers.tabular import METRICS
 
 U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
@@ -60,118 +58,35 @@ N_TICK_PURPOSES = U_MODEL + 1
 _BATCH_SEED_SALT = 0x5DEECE66
 
 
-@dataclass(frozen=True)
-class DQNConfig:
-    """One DQN experiment: R runs of A agents, each agent with its own Q-network."""
+DQN_FIELDS = frozenset(f.name for f in dataclasses.fields(DQNSettings))
 
-    agents: str = "table1"
-    """Agent set (table1, case7, case8, case9) or 'sx,sy:gx,gy;...'."""
-    groups: str = "none"
-    """Model-sharing groups: none (each agent alone), all, or 1-based agents like '1,2;3,4'."""
-    map: str = "puddle25"
-    """A shipped map name (puddle25, maze9) or the path of a map file."""
-    slip: float = 0.2
-    """Probability that a move slips to one of the two perpendicular directions (0.1 each)."""
-    runs: int = 4
-    """Independent runs, batched together."""
-    trials: int = 100
-    """Real trials each agent completes (the budget T)."""
-    seed: int = 0
-    """Seed of the counter-based random streams and of the network initialisation."""
-    first_run: int = 0
-    """Index of the first run: --first-run 5 --runs 1 replays run 5 of a sweep."""
-    p: float = 1 / 11
-    """Probability of a real step, and the share of real samples in each minibatch; 1: no model."""
-    gamma: float = 0.95
-    """Discount rate (Table 3)."""
-    eta: float = 0.9
-    """Model learning rate of the reward averages, eq. 4 (Table 3)."""
-    epsilon: float = 0.1
-    """Exploration rate of the epsilon-greedy policy (Table 3)."""
-    horizon: int = 50
-    """H: steps per imaginary rollout."""
-    step_cap: int = 5000
-    """Steps after which a real trial is cut off; it still counts as a trial."""
-    model_slots: int = 4
-    """Successors kept per (s, a) by the slot model (a move here reaches at most 3 cells)."""
-    encoding: Literal["onehot", "xy"] = "onehot"
-    """State encoding: onehot (the cell, S inputs) or xy (the cell's x, y scaled to [-1, 1])."""
-    hidden: tuple[int, ...] = (64,)
-    """Hidden layer sizes of each agent's MLP (ReLU)."""
-    lr: float = 3e-3
-    """Adam step size."""
-    batch_size: int = 32
-    """Samples per agent per gradient step."""
-    buffer_size: int = 20000
-    """Real transitions kept per agent (the replay ring)."""
-    imag_buffer_size: int = 2000
-    """Imaginary transitions kept per agent (recent ones only: the model keeps improving)."""
-    train_every: int = 1
-    """Ticks between gradient steps."""
-    warmup: int = 32
-    """Transitions an agent must hold (real plus imaginary) before its samples count."""
-    target: Literal["soft", "hard"] = "soft"
-    """Target network update: soft (Polyak averaging, rate tau) or hard (copy)."""
-    tau: float = 0.01
-    """Soft target update rate per gradient step."""
-    target_interval: int = 200
-    """Gradient steps between hard target copies."""
-    loss: Literal["smooth_l1", "l2"] = "smooth_l1"
-    """TD loss: smooth_l1 (Huber) or l2."""
-    reward_scale: float = 0.01
-    """Rewards are multiplied by this in the loss (Q is reported unscaled)."""
-    snapshot_trials: tuple[int, ...] = ()
-    """Trials at which visit counts are snapshot. Default: 5%, 20% and 100% of trials."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda (the same code runs on both)."""
 
-    def resolved(self) -> DQNConfig:
-        """Fill defaults and validate every field."""
-        cfg = dataclasses.replace(
-            self, hidden=tuple(int(h) for h in self.hidden),
-            snapshot_trials=tuple(self.snapshot_trials) or default_snapshots(self.trials))
-        cfg.validate()
-        return cfg
+def dqn_config(**fields) -> TrainConfig:
+    """A resolved TrainConfig for the DQN learner; DQNSettings fields may be given flat.
 
-    def validate(self) -> None:
-        check_shared_fields(self, "1 gives DQN without a model")
-        raise_failed([
-            (self.encoding in ENCODINGS,
-             f"--encoding {self.encoding!r}: choose one of {', '.join(ENCODINGS)}"),
-            (all(h >= 1 for h in self.hidden),
-             f"--hidden {self.hidden}: every hidden layer needs at least 1 unit"),
-            (self.lr > 0 and math.isfinite(self.lr), f"--lr {self.lr}: must be > 0"),
-            (self.batch_size >= 1, f"--batch-size {self.batch_size}: must be at least 1"),
-            (self.buffer_size >= 1, f"--buffer-size {self.buffer_size}: must be at least 1"),
-            (self.imag_buffer_size >= 1,
-             f"--imag-buffer-size {self.imag_buffer_size}: must be at least 1"),
-            (self.train_every >= 1, f"--train-every {self.train_every}: must be at least 1"),
-            (self.warmup >= 0, f"--warmup {self.warmup}: must be >= 0"),
-            (self.target in ("soft", "hard"), f"--target {self.target!r}: choose soft or hard"),
-            (0 < self.tau <= 1, f"--tau {self.tau}: must be in (0, 1]"),
-            (self.target_interval >= 1,
-             f"--target-interval {self.target_interval}: must be at least 1"),
-            (self.loss in ("smooth_l1", "l2"), f"--loss {self.loss!r}: choose smooth_l1 or l2"),
-            (self.reward_scale > 0, f"--reward-scale {self.reward_scale}: must be > 0"),
-        ])
+    The DQN learner has no config class of its own: it reads the TrainConfig fields every
+    learner shares (world, budget, p, gamma, eta, epsilon, H, step cap, model slots) and its
+    network settings from `cfg.dqn` (trainers.config.DQNSettings).
 
-    @property
-    def uses_model(self) -> bool:
-        return self.p < 1
-
-    def agent_specs(self):
-        return parse_agents(self.agents)
-
-    def group_index(self) -> list[int]:
-        return parse_groups(self.groups, len(self.agent_specs()))
+    Examples:
+        >>> dqn_config(case=6, runs=2, hidden=(32,)).dqn.hidden
+        (32,)
+    """
+    net = {k: fields.pop(k) for k in list(fields) if k in DQN_FIELDS}
+    if net:
+        fields["dqn"] = dataclasses.replace(fields.get("dqn", DQNSettings()), **net)
+    return TrainConfig(**{"learner": "dqn", **fields}).resolved()
 
 
 class DQNBatch:
-    """The state of one DQNConfig's R x A agents: networks, rings, model, trial records."""
+    """The state of one DQN config's R x A agents: networks, rings, model, trial records."""
 
-    def __init__(self, cfg: DQNConfig):
+    def __init__(self, cfg: TrainConfig):
         cfg = cfg.resolved()
+        if cfg.learner != "dqn":
+            raise ConfigError(f"--learner {cfg.learner}: DQNBatch trains --learner dqn only")
         self.cfg = cfg
+        net_cfg = cfg.dqn
         dev = torch.device(cfg.device)
         self.world = load_map(cfg.map, slip=cfg.slip, device=dev)
         agents = cfg.agent_specs()
@@ -193,7 +108,7 @@ class DQNBatch:
         self.group = run_rows * self.n_groups + local.repeat(R)  # [N], runs never share
         self.streams = Streams(cfg.seed, self.run_index, self.agent_index, N_TICK_PURPOSES)
         self.batch_streams = Streams(cfg.seed ^ _BATCH_SEED_SALT, self.run_index,
-                                     self.agent_index, 2 * cfg.batch_size)
+                                     self.agent_index, 2 * net_cfg.batch_size)
         self.rows = torch.arange(N, device=dev)
         self.row_base = self.rows * S
         self.valid_pairs = int((~self.world.is_wall).sum()) * 4
@@ -202,14 +117,14 @@ class DQNBatch:
         self.n_bands = len(cfg.snapshot_trials) + 1
         self.tick = 0
 
-        net = BatchedQNet(N, S, self.world.width, cfg.hidden, cfg.encoding,
+        net = BatchedQNet(N, S, self.world.width, net_cfg.hidden, net_cfg.encoding,
                           seeds=(cfg.seed, self.run_index.tolist(), self.agent_index.tolist()))
-        self.learner = DQNLearner(net.to(dev), cfg.gamma, cfg.lr, cfg.loss, cfg.target,
-                                  cfg.tau, cfg.target_interval)
-        self.real_ring = AgentRing(N, cfg.buffer_size, dev)
-        self.imag_ring = AgentRing(N, cfg.imag_buffer_size, dev)
+        self.learner = DQNLearner(net.to(dev), cfg.gamma, net_cfg.lr, net_cfg.loss,
+                                  net_cfg.target, net_cfg.tau, net_cfg.target_interval)
+        self.real_ring = AgentRing(N, net_cfg.buffer_size, dev)
+        self.imag_ring = AgentRing(N, net_cfg.imag_buffer_size, dev)
         self.model = None
-        if cfg.uses_model:
+        if cfg.p < 1:  # p = 1: real steps only, no model
             n_common = int(self.common_kinds.sum())
             self.model = SlotModel(self.group, S, self.valid_pairs, cfg.eta, n_common,
                                    len(COMMON_KINDS) - n_common, slots=cfg.model_slots)
@@ -230,6 +145,11 @@ class DQNBatch:
         self.n_real = torch.zeros((), dtype=torch.long, device=dev)
         self.n_imag = torch.zeros((), dtype=torch.long, device=dev)
         self.p = torch.full((N,), cfg.p, device=dev)
+        # Each agent's network as it was when the agent finished its last real trial: the
+        # batch keeps training every network until the slowest agent is done, so final.pt
+        # reads these, which depend on the agent's own history only (as a tabular Q-table).
+        self.final_q = torch.zeros(N, S, 4, device=dev)
+        self.final_weights = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
 
     # --- one tick -------------------------------------------------------------------------
 
@@ -252,13 +172,13 @@ class DQNBatch:
         s_real, rewards, term = transition(self.world, x, a, self.goal,
                                            u[:, U_WORLD:U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
-        self.real_ring.add(x, a, r_real * cfg.reward_scale, s_real, term, real_act)
+        self.real_ring.add(x, a, r_real * cfg.dqn.reward_scale, s_real, term, real_act)
         if self.model is not None:
             imag = active & ~real
             s_im, r_im, observed = self.model.sample(x, a, u[:, U_MODEL])
             stop_im = self.known_goal[self.row_base + s_im]
             imag_ok = imag & observed
-            self.imag_ring.add(x, a, r_im * cfg.reward_scale, s_im, stop_im, imag_ok)
+            self.imag_ring.add(x, a, r_im * cfg.dqn.reward_scale, s_im, stop_im, imag_ok)
             self.model.observe(x, a, s_real, rewards[:, self.common_kinds],
                                rewards[:, ~self.common_kinds], real_act)
             length = torch.where(imag_ok, self.im_len + 1, 0)
@@ -285,6 +205,9 @@ class DQNBatch:
                               term.double(), self.im_count.double(), coverage.double()], 1)
         self.metrics[self.rows, torch.where(ended, self.trials_done, cfg.trials)] = record
         self.trials_done += ended
+        finished = ended & (self.trials_done == cfg.trials)
+        if bool(finished.any()):
+            self._freeze(finished)
         self.s = torch.where(ended, self.start, torch.where(real_act, s_real, self.s))
         keep = ~ended
         self.steps *= keep
@@ -292,7 +215,7 @@ class DQNBatch:
         self.puddles *= keep
         self.im_count *= keep
         self.active = self.trials_done < cfg.trials
-        if self.tick % cfg.train_every == 0:
+        if self.tick % cfg.dqn.train_every == 0:
             self.train_step()
 
     def sample_batch(self) -> tuple[torch.Tensor, ...]:
@@ -301,7 +224,7 @@ class DQNBatch:
         Returns s, a, r, s_next, stop, weight, imaginary: all [N, B]; weight is False for
         samples of an agent that holds fewer than `warmup` transitions (or none of the kind).
         """
-        B = self.cfg.batch_size
+        B = self.cfg.dqn.batch_size
         u = self.batch_streams.uniforms(self.learner.steps)  # [N, 2B]
         use_imag = (u[:, B:] >= self.p[:, None]) & (self.imag_ring.size[:, None] > 0)
         idx_real = self.real_ring.index(u[:, :B])
@@ -311,7 +234,7 @@ class DQNBatch:
         s, a, r, s_next, stop = (torch.where(use_imag, i, r_) for i, r_ in
                                  zip(imag_t, real_t, strict=True))
         held = self.real_ring.size + self.imag_ring.size
-        enough = (held >= max(self.cfg.warmup, 1))[:, None]
+        enough = (held >= max(self.cfg.dqn.warmup, 1))[:, None]
         weight = enough & (use_imag | (self.real_ring.size[:, None] > 0))
         return s, a, r, s_next, stop, weight, use_imag
 
@@ -341,9 +264,19 @@ class DQNBatch:
     # --- results ---------------------------------------------------------------------------
 
     @torch.no_grad()
+    def _freeze(self, rows: torch.Tensor) -> None:
+        """Keep the Q-values on every state and the weights of the networks of `rows`."""
+        q = self.learner.net.all_states()
+        self.final_q[rows] = q[rows]
+        for k, v in self.learner.net.named_parameters():
+            self.final_weights[k][rows] = v[rows]
+
+    @torch.no_grad()
     def greedy_q(self) -> torch.Tensor:
-        """[R, A, S, 4] the networks' Q-values on every state, in reward units."""
-        q = self.learner.net.all_states() / self.cfg.reward_scale
+        """[R, A, S, 4] Q-values on every state, in reward units: each finished agent's
+        network as it was at the end of its last trial, the others' as they are now."""
+        q = torch.where(self.active[:, None, None], self.learner.net.all_states(),
+                        self.final_q) / self.cfg.dqn.reward_scale
         return q.view(self.R, self.A, self.n_states, 4).cpu()
 
     def results(self) -> tuple[dict[str, torch.Tensor], dict]:
@@ -357,8 +290,10 @@ class DQNBatch:
             cols[name] = rec[..., i]
         visits = self.visits[:-1].view(N, self.n_bands, S).cpu()
         n_snap = len(cfg.snapshot_trials)
-        weights = {k: v.detach().cpu().clone() for k, v in
-                   self.learner.net.state_dict().items() if k != "xy"}
+        live = dict(self.learner.net.named_parameters())
+        shape = (-1,) + (1,) * (live["w0"].dim() - 1)
+        weights = {k: torch.where(self.active.view(shape), live[k].detach(), v).cpu()
+                   for k, v in self.final_weights.items()}
         final = {
             "q": self.greedy_q(),
             "weights": weights,
@@ -382,50 +317,150 @@ class DQNBatch:
                 "count": md.count[:-1].view(R, G, S, 4, w).to(torch.int32).cpu()}
 
 
-def config_dict(cfg: DQNConfig, batch: DQNBatch) -> dict:
-    """config.json: every DQNConfig field plus what load_run and the figures read."""
-    out = dataclasses.asdict(cfg)
-    out["snapshot_trials"] = list(cfg.snapshot_trials)
-    out["hidden"] = list(cfg.hidden)
-    out.update({
-        "learner": "dqn", "case": None, "mode": "step",
-        "agents": [[*s, *g] for s, g in cfg.agent_specs()],
-        "agents_spec": cfg.agents,
-        "groups": cfg.group_index(), "groups_spec": cfg.groups,
-        "width": batch.world.width, "height": batch.world.height,
-        "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},
-    })
-    return out
+# --- checkpoints ------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = 1
+CHECKPOINT_NAME = "checkpoint-0.pt"
 
 
-def train_dqn(cfg: DQNConfig, out: str | Path, progress: bool = False) -> Path:
-    """Train one DQNConfig and write its run folder (docs/run_folder.md); returns the folder.
+def _tensor_owners(batch: DQNBatch) -> dict[str, object]:
+    found = {"batch": batch, "model": batch.model, "real_ring": batch.real_ring,
+             "imag_ring": batch.imag_ring}
+    return {k: v for k, v in found.items() if v is not None}
+
+
+def batch_state(batch: DQNBatch) -> dict:
+    """Everything a DQN batch changes: its tensors, the model's and the rings', the online and
+    target networks, Adam's moments, the tick and the gradient-step count. The random streams
+    are counter based (keyed by the tick and the gradient step), so nothing else is needed."""
+    state: dict = {"format": CHECKPOINT_FORMAT, "learner": "dqn", "tick": batch.tick,
+                   "gradient_steps": batch.learner.steps,
+                   "loss": {k: v.detach().cpu() for k, v in
+                            batch.learner.loss.state_dict().items()},
+                   "optim": batch.learner.optim.state_dict(),
+                   "final_weights": {k: v.cpu() for k, v in batch.final_weights.items()}}
+    for name, owner in _tensor_owners(batch).items():
+        for key, value in vars(owner).items():
+            if isinstance(value, torch.Tensor):
+                state[f"tensor.{name}.{key}"] = value.cpu()
+    return state
+
+
+def restore(batch: DQNBatch, state: dict) -> None:
+    """Load `batch_state` output into a batch built from the same config."""
+    if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != "dqn":
+        raise ConfigError("the checkpoint was not written by this version's DQN learner; "
+                          "delete it to start the run again")
+    owners = _tensor_owners(batch)
+    for key, value in state.items():
+        if not key.startswith("tensor."):
+            continue
+        _, name, attr = key.split(".", 2)
+        current = getattr(owners[name], attr)
+        if current.shape != value.shape:
+            raise ConfigError(f"the checkpoint does not fit this config ({name}.{attr}: "
+                              f"{tuple(value.shape)} against {tuple(current.shape)})")
+        current.copy_(value)
+    batch.learner.loss.load_state_dict(state["loss"])
+    batch.learner.optim.load_state_dict(state["optim"])
+    for k, v in state["final_weights"].items():
+        batch.final_weights[k].copy_(v)
+    batch.tick = state["tick"]
+    batch.learner.steps = state["gradient_steps"]
+
+
+def save_checkpoint(batch: DQNBatch, path: Path, extra: dict) -> None:
+    """Write through a temporary file and a rename, so no crash leaves a torn file."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({**batch_state(batch), "extra": extra}, tmp)
+    os.replace(tmp, path)
+
+
+class _Checkpointer:
+    """Progress callback that also checkpoints every `every_trials` real trials per agent (on
+    average) or every `minutes`; checkpoints fall on sync points, so a resumed run meets the
+    same ticks and gives the same files."""
+
+    def __init__(self, batch: DQNBatch, path: Path | None, progress, every_trials: int,
+                 minutes: float, extra):
+        self.batch, self.path, self.progress, self.extra = batch, path, progress, extra
+        self.every = every_trials * batch.n_rows
+        self.seconds = minutes * 60
+        self.last_done = int(batch.trials_done.sum())
+        self.last_time = time.monotonic()
+
+    def __call__(self, done: int, real: int, imag: int) -> None:
+        if self.progress is not None:
+            self.progress(done, real, imag)
+        if self.path is None or not bool(self.batch.active.any()):
+            return
+        due_trials = self.every and done - self.last_done >= self.every
+        due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
+        if due_trials or due_time:
+            save_checkpoint(self.batch, self.path, self.extra())
+            self.last_done, self.last_time = done, time.monotonic()
+
+
+# --- training ---------------------------------------------------------------------------------
+
+
+def _config_text(config: dict) -> str:
+    """config.json's text: what a checkpoint records to recognise its run."""
+    return json.dumps(config, sort_keys=True)
+
+
+def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
+              checkpoints: Checkpointing | None = None) -> Path:
+    """Train one DQN config and write its run folder (docs/run_folder.md); returns the folder.
+
+    With `checkpoints.folder` set, a checkpoint is written there while training and a
+    checkpoint already there (of the same config) is resumed; the files then equal those of
+    an uninterrupted run. `kshare run --learner dqn` comes here through trainers.run.train.
 
     Examples:
-        >>> train_dqn(DQNConfig(map="maze9", agents="0,0:8,8", runs=1, trials=2),
+        >>> train_dqn(dqn_config(map="maze9", agents="0,0:8,8", runs=1, trials=2),
         ...           "/tmp/dqn")  # doctest: +SKIP
     """
     cfg = cfg.resolved()
+    checkpoints = checkpoints or Checkpointing()
     if torch.device(cfg.device).type == "cpu":
         torch.set_num_threads(1)
     batch = DQNBatch(cfg)
-    bar = None
-    if progress:
-        from trainers.run import Progress
-        bar = Progress(cfg.runs * len(cfg.agent_specs()) * cfg.trials, f"dqn p={cfg.p:.3g}")
+    config = run_config_dict(cfg, batch)
+    path = None
+    elapsed = 0.0
+    bar = Progress(cfg.runs * len(cfg.agent_specs()) * cfg.trials, cfg.label(), progress)
+    if checkpoints.folder is not None:
+        path = Path(checkpoints.folder) / CHECKPOINT_NAME
+        if path.is_file():
+            state = torch.load(path, weights_only=True, map_location="cpu")
+            if state.get("extra", {}).get("config") != _config_text(config):
+                raise ConfigError(f"{path}: written for another config; delete it or resume "
+                                  "with the folder's own config.json")
+            restore(batch, state)
+            elapsed = state["extra"].get("elapsed", 0.0)
+            bar.write(f"resumed {out} at tick {batch.tick}")
     t0 = time.perf_counter()
+
+    def extra():
+        return {"config": _config_text(config), "elapsed": elapsed + time.perf_counter() - t0}
+
+    saver = _Checkpointer(batch, path, bar, checkpoints.every_trials, checkpoints.minutes,
+                          extra)
     try:
-        batch.run(bar)
+        batch.run(saver)
     finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t0
+        bar.close()
+    wall = elapsed + time.perf_counter() - t0
     cols, final = batch.results()
     summary = {"wall_seconds": wall, "batch_rows": batch.n_rows, "ticks": batch.tick,
                "real_steps": int(cols["steps"].sum()),
                "imaginary_steps": int(cols["imaginary_steps"].sum()),
                "gradient_steps": batch.learner.steps}
-    return write_run(out, config_dict(cfg, batch), trials_frame(cols), final, summary)
+    folder = write_run(out, config, trials_frame(cols), final, summary)
+    if path is not None:
+        path.unlink(missing_ok=True)
+    return folder
 
 
 # --- the experiment -------------------------------------------------------------------------
@@ -468,13 +503,72 @@ def _claim_row(name: str, a: np.ndarray, b: np.ndarray, higher: bool = True,
     return f"| {name} | {est:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {'yes' if holds else 'no'} |"
 
 
+def _speedup(a: np.ndarray, b: np.ndarray, higher_is_faster: bool) -> tuple[str, str, int]:
+    """Difference mean(a) - mean(b) over runs, its CI, the change in % of mean(b), and the
+    verdict: +1 significantly faster, -1 significantly slower, 0 no significant difference."""
+    from kshare_torch.stats import bootstrap_diff_ci
+
+    est, lo, hi = bootstrap_diff_ci(a, b)
+    base = float(np.mean(b))
+    pct = f"{100 * est / abs(base):+.0f}%" if base != 0 else "n/a"
+    if lo > 0:
+        verdict = 1 if higher_is_faster else -1
+    elif hi < 0:
+        verdict = -1 if higher_is_faster else 1
+    else:
+        verdict = 0
+    return f"{est:+.3f} [{lo:+.3f}, {hi:+.3f}]", pct, verdict
+
+
+def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
+        ("dqn_shared", "dqn_model"), ("dqn_shared", "dqn_q"), ("dqn_model", "dqn_q"))
+        ) -> list[str]:
+    """Markdown: does sharing (and the model) speed up the DQN learner, by how much?
+
+    measures[case] holds per-run arrays [R]: early (mean gain of the early trials, higher is
+    faster), plateau (summed trials to plateau, lower is faster) and steps (real steps over
+    all trials, summed over agents, lower is faster). Every verdict comes from the paired 95%
+    bootstrap interval over runs; nothing is typed in.
+    """
+    kinds = (("early", "early gain", True), ("plateau", "summed trials to plateau", False),
+             ("steps", "real steps for all trials", False))
+    words = {1: "faster", -1: "slower", 0: "no significant difference"}
+    lines = ["| A vs B | measure | A | B | A - B [95% CI] | change | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    headline = {}
+    for a, b in pairs:
+        verdicts = []
+        for key, name, higher in kinds:
+            diff, pct, v = _speedup(measures[a][key], measures[b][key], higher)
+            verdicts.append(v)
+            lines.append(f"| {a} vs {b} | {name} | {np.mean(measures[a][key]):.3f} | "
+                         f"{np.mean(measures[b][key]):.3f} | {diff} | {pct} | {words[v]} |")
+        headline[(a, b)] = verdicts
+    out = []
+    for (a, b), v in headline.items():
+        n_fast, n_slow = v.count(1), v.count(-1)
+        if n_fast and not n_slow:
+            verdict = f"**{a} learns faster than {b}** ({n_fast} of 3 measures significant)"
+        elif n_slow and not n_fast:
+            verdict = f"**{a} learns slower than {b}** ({n_slow} of 3 measures significant)"
+        elif n_fast and n_slow:
+            verdict = f"**mixed**: {a} is faster on {n_fast} and slower on {n_slow} of 3 measures"
+        else:
+            verdict = f"**no significant difference** between {a} and {b} on any measure"
+        out.append(f"- {verdict}.")
+    return ["Verdicts (95% paired bootstrap intervals over runs; 'change' is A - B in % of "
+            "B; early gain: higher is faster, trials to plateau and real steps: lower is "
+            "faster):", "", *out, "", *lines, ""]
+
+
 def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
                    quick: bool = False, device: str = "cpu", **overrides) -> Path:
     """Claims 1 and 3 of SPEC 6 for the DQN learner; writes run folders, DQN.md, a figure.
 
     World: the 11 x 11 SMALL_MAP with the eight SMALL_AGENTS and a step cap of 500 (the full
     25 x 25 world's early trials of up to 5000 steps cost too much CPU for a network learner).
-    `quick`: 2 runs x 15 trials, step cap 200 (~10 minutes on one shared CPU thread).
+    `quick`: 2 runs x 15 trials, step cap 200. `overrides`: any TrainConfig or DQNSettings
+    field for all three cases (e.g. step_cap=100, train_every=1).
     """
     import matplotlib.pyplot as plt
 
@@ -491,31 +585,47 @@ def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-d
     base = dict(map=str(map_path), agents=SMALL_AGENTS, runs=runs, trials=trials,
                 step_cap=step_cap, device=device)
     base.update(overrides)
+    step_cap = base["step_cap"]
     loaded, walls = {}, {}
     for name, extra in EXPERIMENT_CASES.items():
-        folder = train_dqn(DQNConfig(**{**base, **extra}), out / name)
+        folder = train_dqn(dqn_config(**{**base, **extra}), out / name)
         loaded[name] = load_run(folder)
         walls[name] = loaded[name].summary["wall_seconds"]
+    train_every = loaded["dqn_shared"].config["dqn"]["train_every"]
     g = {k: stats.gain_matrix(r.trials) for k, r in loaded.items()}
     n_early = min(stats.EARLY_TRIALS, max(1, trials // 3))
     early = {k: stats.early_gain(v, n_early).mean(1) for k, v in g.items()}  # [R]
     final = {k: stats.final_gain(v).mean(1) for k, v in g.items()}
     levels = stats.plateau_levels(g["dqn_q"])
-    plateau = {k: stats.trials_to_plateau(v, levels, min(stats.PLATEAU_WINDOW, trials // 3))
-               for k, v in g.items()}
+    window = max(1, min(stats.PLATEAU_WINDOW, trials // 3))
+    plateau = {k: stats.trials_to_plateau(v, levels, window) for k, v in g.items()}
     summed = {k: n.sum(1).astype(float) for k, (n, _) in plateau.items()}
     censored = {k: int(c.sum()) for k, (_, c) in plateau.items()}
+    steps = {k: stats.metric_matrix(r.trials, "steps").sum((1, 2)).astype(float)
+             for k, r in loaded.items()}
+    measures = {k: {"early": early[k], "plateau": summed[k], "steps": steps[k]} for k in g}
+    n_agents = g["dqn_q"].shape[1]
     lines = [
-        "## DQN learner: claims 1 and 3 (SPEC 6)", "",
-        f"World: 11 x 11 scaled puddle world, 8 agents (Table 1 scaled), step cap {step_cap}; "
-        f"{runs} runs x {trials} trials per case. Early gain: first {n_early} trials; "
-        "final gain: last 20%; plateau: trailing window reaching 90% of dqn_q's final gain.",
-        "", "| case | early gain | final gain | summed trials to plateau (censored) | wall s |",
-        "|---|---|---|---|---|"]
+        "## DQN learner: does sharing the model speed it up? (claims 1 and 3 of SPEC 6)", "",
+        f"World: 11 x 11 scaled puddle world, {n_agents} agents (Table 1 scaled), step cap "
+        f"{step_cap}; {runs} runs x {trials} trials per case; a gradient step every "
+        f"{train_every} ticks. dqn_q: no model (p = 1); dqn_model: the model, each agent "
+        "alone (p = 1/11); dqn_shared: one model shared by all agents. Early gain: mean gain "
+        f"of the first {n_early} trials; final gain: last 20%; plateau: first trial at which "
+        f"the trailing {window}-trial mean gain reaches 90% of dqn_q's final gain (per agent; "
+        "agents that never do count as all trials: censored).", "",
+        "### Sharing", "", *sharing_section(measures),
+        "![learning curves](dqn_gain.png)", "",
+        "### All cases", "",
+        "| case | early gain | final gain | summed trials to plateau (censored) | "
+        "real steps, all trials | wall s |",
+        "|---|---|---|---|---|---|"]
     for k in EXPERIMENT_CASES:
         lines.append(f"| {k} | {early[k].mean():.3f} | {final[k].mean():.3f} | "
-                     f"{summed[k].mean():.1f} ({censored[k]}) | {walls[k]:.0f} |")
-    lines += ["", "| claim | estimate (difference of means over runs) | 95% bootstrap CI | holds |",
+                     f"{summed[k].mean():.1f} ({censored[k]}) | {steps[k].mean():.0f} | "
+                     f"{walls[k]:.0f} |")
+    lines += ["", "### The claims", "",
+              "| claim | estimate (difference of means over runs) | 95% bootstrap CI | holds |",
               "|---|---|---|---|",
               _claim_row("1a: model fewer trials to plateau than no model (sum over agents)",
                          summed["dqn_model"], summed["dqn_q"], higher=False),
@@ -538,40 +648,19 @@ def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-d
         ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("real trial")
     ax.set_ylabel("gain (mean over agents; trailing mean of 5)")
-    ax.set_title("DQN: no model, model alone, model shared by all 8")
+    ax.set_title("DQN: no model, model alone, model shared by all (95% bands over runs)")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "dqn_gain.png", dpi=120)
     plt.close(fig)
     (out / "dqn_experiment.json").write_text(json.dumps(
-        {"runs": runs, "trials": trials, "wall_seconds": walls}, indent=2))
+        {"runs": runs, "trials": trials, "step_cap": step_cap, "train_every": train_every,
+         "wall_seconds": walls}, indent=2))
     return out / "DQN.md"
 
 
 # --- commands (for trainers/cli.py) ---------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DQNCommand(DQNConfig):
-    """Train the DQN learner (one network per agent, optional shared model); write a run folder."""
-
-    out: Path | None = None
-    """Run folder to write (default: runs/dqn__seed{seed}__{time})."""
-    force: bool = False
-    """Overwrite a non-empty --out folder."""
-    progress: bool = True
-    """Show a progress bar."""
-
-    def execute(self) -> None:
-        from trainers.run import check_out
-
-        own = ("out", "force", "progress")
-        cfg = DQNConfig(**{k: v for k, v in self.__dict__.items() if k not in own}).resolved()
-        out = self.out or Path("runs") / f"dqn__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
-        check_out(out, self.force)
-        path = train_dqn(cfg, out, self.progress)
-        print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
 
 
 @dataclass(frozen=True)
@@ -585,7 +674,7 @@ class DQNExperimentCommand:
     trials: int = 60
     """Real trials per agent."""
     quick: bool = False
-    """2 runs x 15 trials, step cap 200 (~10 minutes on one CPU thread)."""
+    """2 runs x 15 trials, step cap 200 (a few minutes on one CPU thread)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
 

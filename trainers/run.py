@@ -111,6 +111,9 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     resumes from its checkpoint in `checkpoints.folder` when one for the same output folders
     is there. Returns the wall seconds of the batch each folder was trained in.
     """
+    if any(c.learner == "dqn" for c in cfgs):
+        raise ConfigError("--learner dqn: train DQN configs one at a time with "
+                          "trainers.run.train (or trainers.dqn.train_dqn)")
     total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
     bar = Progress(total, desc, progress)
     try:
@@ -294,9 +297,14 @@ def resume(out: str | Path, progress: bool = True, every_trials: int = 0,
 
 def _train_folder(cfg: TrainConfig, out: Path, progress: bool, every_trials: int,
                   minutes: float) -> Path:
+    checkpoints = Checkpointing(out, every_trials, minutes)
     try:
-        train_many([cfg], [out], progress, desc=cfg.label(),
-                   checkpoints=Checkpointing(out, every_trials, minutes))
+        if cfg.learner == "dqn":
+            from trainers.dqn import train_dqn
+
+            train_dqn(cfg, out, progress, checkpoints)
+        else:
+            train_many([cfg], [out], progress, desc=cfg.label(), checkpoints=checkpoints)
     except KeyboardInterrupt:
         kept = (out / "checkpoint-0.pt").is_file()
         state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"
