@@ -3,6 +3,7 @@
     python benchmarks/bench.py            # the full bench (a few minutes on the 2-core box)
     python benchmarks/bench.py --quick    # fewer R values, world sizes and ticks (~1 min)
     python benchmarks/bench.py --out benchmarks/results.md
+    python benchmarks/bench.py --device cuda   # the library on the GPU, plus R = 4096, 32768
 
 Every configuration runs one after another in this process (each is built, timed and
 freed); its peak resident memory is the kernel's VmHWM mark, reset before it is built
@@ -21,6 +22,10 @@ Baselines:
   updates/s for the same learner.
 - B, `EnvBatch` below: the library's trainer with its real step driven through
   `PuddleWorldEnv.step` (TorchRL EnvBase) instead of the kernel; bitwise the same results.
+
+`--device cuda` runs the library's configurations on the GPU (the plain loop stays NumPy on
+the CPU, as a researcher's script would), adds R = 4096 and 32768 to the throughput rows and
+reports each configuration's peak GPU memory (torch.cuda.max_memory_allocated).
 """
 
 from __future__ import annotations
@@ -156,9 +161,11 @@ def _tensor_bytes(obj) -> int:
 
 
 def _world_and_cfg(spec: dict) -> tuple[World, TrainConfig]:
-    kw = dict(runs=spec["runs"], trials=spec.get("trials", TRIALS), seed=spec.get("seed", 0))
+    device = spec.get("device", "cpu") if spec["impl"] != "plain" else "cpu"
+    kw = dict(runs=spec["runs"], trials=spec.get("trials", TRIALS), seed=spec.get("seed", 0),
+              device=device)
     if spec.get("size"):
-        world = blob_world(spec["size"])
+        world = blob_world(spec["size"]).to(device)
         agents = place_agents(world, spec.get("agents", 8))
         n_groups = spec.get("groups", 1)
         groups = "all" if n_groups == 1 else groups_text(len(agents), n_groups)
@@ -167,7 +174,7 @@ def _world_and_cfg(spec: dict) -> tuple[World, TrainConfig]:
         cfg = TrainConfig(learner=LEARNER_OF_CASE[spec["case"]], agents=agents_text(agents),
                           groups=groups, **kw)
     else:
-        world = load_map("puddle25")
+        world = load_map("puddle25", device=torch.device(device))
         cfg = TrainConfig(case=spec["case"], **kw)
     return world, cfg.resolved()
 
@@ -176,6 +183,10 @@ def measure(spec: dict) -> dict:
     """Run one configuration in this process. spec keys: impl (library, env, plain), case,
     runs, ticks, warmup, optionally size / agents / groups (a blob world), trials."""
     torch.set_num_threads(1)
+    cuda = spec.get("device", "cpu") == "cuda" and spec["impl"] != "plain"
+    if cuda:
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
     reset = _reset_peak()
     rss0 = _rss_now_mib()
     world, cfg = _world_and_cfg(spec)
@@ -214,7 +225,8 @@ def measure(spec: dict) -> dict:
     out.update(rows=rows, states=world.n_states, us_per_tick=out["seconds"] / ticks * 1e6,
                ns_per_update=out["seconds"] / max(out["updates"], 1) * 1e9,
                rss_before_mib=rss0, peak_rss_mib=_peak_rss_mib(), peak_reset=reset,
-               build_and_run_s=time.perf_counter() - t_build)
+               build_and_run_s=time.perf_counter() - t_build,
+               peak_gpu_mib=torch.cuda.max_memory_allocated() / 2**20 if cuda else None)
     return out
 
 
@@ -235,14 +247,16 @@ def run_isolated(spec: dict, inline: bool = False) -> dict:
 
 # --- the plan ----------------------------------------------------------------------------------
 
-def plan(quick: bool) -> dict[str, list[dict]]:
-    """The specs of every section. Ticks shrink with R so each config takes ~1-4 s."""
+def plan(quick: bool, device: str = "cpu") -> dict[str, list[dict]]:
+    """The specs of every section, each on `device` (the plain loop always on the CPU)."""
     r_values = (1, 8, 64) if quick else (1, 8, 64, 512)
+    if device == "cuda":
+        r_values += (4096, 32768)
     # One window for every R and for the plain loop: the proposed method's updates per tick
     # grow as its model fills (fewer rollouts end at unobserved pairs), so comparing
     # different windows would favour the longer one.
     window = 400 if quick else 1500
-    ticks_of = {R: window for R in (1, 8, 64, 512)}
+    ticks_of = {R: window for R in (1, 8, 64, 512, 4096, 32768)}
     warmup = 200
     thr = []
     for case in (1, 2, 6):
@@ -260,7 +274,10 @@ def plan(quick: bool) -> dict[str, list[dict]]:
                   warmup=warmup) for case in ((6,) if quick else (1, 6)) for n in sizes]
     target = [dict(impl="library", case=6, runs=16, size=100, agents=64, groups=8,
                    ticks=100 if quick else 300, warmup=50, trials=100)]
-    return {"throughput": thr, "plain": plain, "env": env, "world": world, "target": target}
+    out = {"throughput": thr, "plain": plain, "env": env, "world": world, "target": target}
+    for spec in (s for specs in out.values() for s in specs):
+        spec["device"] = device
+    return out
 
 
 # --- the report --------------------------------------------------------------------------------
@@ -273,7 +290,7 @@ def _mib(b: float) -> str:
     return f"{b / 2**20:.2f}" if b < 2**30 else f"{b / 2**30:.2f} Gi"
 
 
-def report(res: dict[str, list[dict]], quick: bool, wall: float) -> str:
+def report(res: dict[str, list[dict]], quick: bool, wall: float, device: str = "cpu") -> str:
     lines = []
     add = lines.append
     plain_best = {}
@@ -288,19 +305,27 @@ def report(res: dict[str, list[dict]], quick: bool, wall: float) -> str:
         "map puddle25 with Table 1's agents unless a size is given; every throughput row "
         "times the same window of ticks (after a 200-tick warm-up) whatever R, so the "
         "proposed method's rows are at the same stage of learning.")
+    if device == "cuda":
+        add("")
+        add(f"The library's configurations ran on **{torch.cuda.get_device_name()}** "
+            "(`--device cuda`); the plain loop ran on the CPU.")
     add("")
     add("### Throughput (updates per second) and memory")
     add("")
+    gpu = device == "cuda"
     add("| learner | impl | R | rows | ticks | us/tick | updates/s | ns/update | x plain | "
-        "peak RSS MiB | growth MiB | model B/agent | Q B/agent |")
-    add("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        "peak RSS MiB | growth MiB | " + ("peak GPU MiB | " if gpu else "")
+        + "model B/agent | Q B/agent |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if gpu else ""))
     for r in res["throughput"] + res["plain"]:
         ratio = r["ups"] / plain_best[r["case"]]
+        gpu_mib = r.get("peak_gpu_mib")
         add(f"| {CASE_NAMES[r['case']]} | {'plain loop' if r['impl'] == 'plain' else 'library'}"
             f" | {r['runs']} | {r['rows']} | {r['ticks']} | {_fmt(r['us_per_tick'])} | "
             f"{_fmt(r['ups'])} | {_fmt(r['ns_per_update'])} | {ratio:.1f} | "
             f"{r['peak_rss_mib']:.0f} | {r['peak_rss_mib'] - r['rss_before_mib']:.0f} | "
-            f"{_fmt(r['model_bytes_per_agent'])} | {_fmt(r['q_bytes_per_agent'])} |")
+            + (f"{'-' if gpu_mib is None else f'{gpu_mib:.0f}'} | " if gpu else "")
+            + f"{_fmt(r['model_bytes_per_agent'])} | {_fmt(r['q_bytes_per_agent'])} |")
     add("")
     add("The plain loop's cost per update does not depend on R; `x plain` divides by its best "
         "updates/s for the same learner. Peak RSS is the process's peak while the "
@@ -385,15 +410,19 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="sections: throughput plain env world target")
     ap.add_argument("--isolate", action="store_true",
                     help="run every configuration in its own subprocess (the target always is)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                    help="where the library's configurations run (the plain loop: the CPU)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda: no CUDA device here; run on a machine with a GPU")
     torch.set_num_threads(1)
     if args.one:
         print(json.dumps(measure(json.loads(args.one))))
         return
     t0 = time.perf_counter()
     res: dict[str, list[dict]] = {}
-    for section, specs in plan(args.quick).items():
+    for section, specs in plan(args.quick, args.device).items():
         if args.only and section not in args.only:
             continue
         res[section] = []
@@ -406,7 +435,7 @@ def main() -> None:
                   f"  peak {r['peak_rss_mib']:6.0f} MiB", flush=True)
     if args.only:
         return
-    text = report(res, args.quick, time.perf_counter() - t0)
+    text = report(res, args.quick, time.perf_counter() - t0, args.device)
     print()
     print(text)
     with open(args.out, "w") as f:

@@ -106,3 +106,19 @@ def test_bench_functions_run_on_a_tiny_plan():
     text = bench.report(res, quick=True, wall=1.0)
     assert "### Ratios against the targets" in text and "| case 6 at R = 64" in text
     assert len(bench.plan(quick=True)["throughput"]) == 9
+
+
+def test_the_cuda_plan_adds_the_large_batches_and_keeps_the_plain_loop_on_the_cpu():
+    cpu, gpu = bench.plan(quick=False), bench.plan(quick=False, device="cuda")
+    assert {s["runs"] for s in gpu["throughput"]} - {s["runs"] for s in cpu["throughput"]} == {
+        4096, 32768}
+    assert all(s["device"] == "cuda" for specs in gpu.values() for s in specs)
+    world, cfg = bench._world_and_cfg(dict(gpu["plain"][0]))
+    assert cfg.device == "cpu" and world.device.type == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_a_benchmark_configuration_runs_on_cuda():
+    r = bench.run_isolated(dict(impl="library", case=6, ticks=20, warmup=5, runs=2,
+                                device="cuda"), inline=True)
+    assert r["updates"] > 0 and r["peak_gpu_mib"] > 0

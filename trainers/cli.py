@@ -109,6 +109,8 @@ class BenchCommand:
 
     quick: bool = False
     """Fewer batch sizes, worlds and ticks (about 20 s instead of about a minute)."""
+    device: str = "cpu"
+    """cpu or cuda: where the library's configurations run (cuda adds R = 4096 and 32768)."""
 
     def execute(self) -> None:
         import runpy
@@ -117,7 +119,9 @@ class BenchCommand:
         if not script.is_file():
             raise ConfigError(f"{script}: not found; kshare bench runs from a source checkout "
                               "(pip install -e .)")
-        sys.argv = [str(script)] + (["--quick"] if self.quick else [])
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"--device {self.device}: choose cpu or cuda")
+        sys.argv = [str(script), "--device", self.device] + (["--quick"] if self.quick else [])
         runpy.run_path(str(script), run_name="__main__")
 
 
