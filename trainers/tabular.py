@@ -151,7 +151,10 @@ class TabularBatch:
         self.visit_base = self.rows * self.n_bands * S  # band 0
         # Trials, real and imaginary steps of the rows that `compact` left out.
         self.retired = torch.zeros(3, dtype=torch.long, device=dev)
-        self._full: dict[str, torch.Tensor] | None = None  # every row's vectors, if compacted
+        # While compacted: every row's ROW_STATE vectors, and (owner, name, every row's
+        # values) of the other per-row vectors (see _row_views).
+        self._full: dict[str, torch.Tensor] | None = None
+        self._full_views: list[tuple[object, str, torch.Tensor]] = []
 
         self.q = torch.zeros(n_rows, S, 4, device=dev)
         self.s = self.start.clone()
@@ -246,14 +249,14 @@ class TabularBatch:
         if keep.numel() == self.rows.numel():
             return
         if self._full is None:
-            self._full = {f"{id(o)}.{k}": getattr(o, k) for o, k in self._row_views()}
-            self._full.update({k: getattr(self, k).clone() for k in ROW_STATE})
+            self._full = {k: getattr(self, k).clone() for k in ROW_STATE}
+            self._full_views = [(o, k, getattr(o, k)) for o, k in self._row_views()]
         self._write_back()
         rows = self.rows[keep]
         for k in ROW_STATE:
             setattr(self, k, getattr(self, k)[keep])
-        for owner, k in self._row_views():
-            setattr(owner, k, self._full[f"{id(owner)}.{k}"][rows])
+        for owner, k, every_row in self._full_views:
+            setattr(owner, k, every_row[rows])
         full = self._full
         self.retired = torch.stack([full["trials_done"].sum(), full["real_steps"].sum(),
                                     full["imag_steps"].sum()]) - torch.stack(
@@ -267,9 +270,9 @@ class TabularBatch:
         self._write_back()
         for k in ROW_STATE:
             setattr(self, k, self._full[k])
-        for owner, k in self._row_views():
-            setattr(owner, k, self._full[f"{id(owner)}.{k}"])
-        self._full = None
+        for owner, k, every_row in self._full_views:
+            setattr(owner, k, every_row)
+        self._full, self._full_views = None, []
         self.retired = torch.zeros_like(self.retired)
         self._u_block = None
 
