@@ -343,3 +343,14 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
     torch.testing.assert_close(b[1]["weights"]["w1"][0], a[1]["weights"]["w1"][0])
     live = both.learner.net.all_states()[0] / 0.01
     assert not torch.allclose(live, b[1]["q"][0, 0])  # it did train on after finishing
+
+
+def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp_path):
+    from trainers.dqn import dqn_experiment, dqn_report
+
+    report = dqn_experiment(runs=2, trials=3, out=tmp_path, step_cap=20, hidden=(8,))
+    text = report.read_text()
+    assert "### Sharing" in text and "dqn_shared vs dqn_model" in text
+    assert "95% paired bootstrap" in text and "![learning curves](dqn_gain.png)" in text
+    assert (tmp_path / "dqn_gain.png").stat().st_size > 10_000
+    assert dqn_report(tmp_path).read_text() == text  # the report is rebuilt from the folders

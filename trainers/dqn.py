@@ -557,7 +557,7 @@ def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
             verdict = f"**no significant difference** between {a} and {b} on any measure"
         out.append(f"- {verdict}.")
     return ["Verdicts (95% paired bootstrap intervals over runs; 'change' is A - B in % of "
-            "B; early gain: higher is faster, trials to plateau and real steps: lower is "
+            "|B|; early gain: higher is faster, trials to plateau and real steps: lower is "
             "faster):", "", *out, "", *lines, ""]
 
 
@@ -570,11 +570,6 @@ def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-d
     `quick`: 2 runs x 15 trials, step cap 200. `overrides`: any TrainConfig or DQNSettings
     field for all three cases (e.g. step_cap=100, train_every=1).
     """
-    import matplotlib.pyplot as plt
-
-    from kshare_torch import stats
-    from kshare_torch.runs import load_run
-
     step_cap = 500
     if quick:
         runs, trials, step_cap = 2, 15, 200
@@ -585,13 +580,25 @@ def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-d
     base = dict(map=str(map_path), agents=SMALL_AGENTS, runs=runs, trials=trials,
                 step_cap=step_cap, device=device)
     base.update(overrides)
-    step_cap = base["step_cap"]
-    loaded, walls = {}, {}
     for name, extra in EXPERIMENT_CASES.items():
-        folder = train_dqn(dqn_config(**{**base, **extra}), out / name)
-        loaded[name] = load_run(folder)
-        walls[name] = loaded[name].summary["wall_seconds"]
-    train_every = loaded["dqn_shared"].config["dqn"]["train_every"]
+        train_dqn(dqn_config(**{**base, **extra}), out / name)
+    return dqn_report(out)
+
+
+def dqn_report(out: str | Path) -> Path:
+    """DQN.md, dqn_gain.png and dqn_experiment.json from the experiment's three run folders
+    in `out` (written by dqn_experiment; this reads them only, so it can be rerun)."""
+    import matplotlib.pyplot as plt
+
+    from kshare_torch import stats
+    from kshare_torch.runs import load_run
+
+    out = Path(out)
+    loaded = {name: load_run(out / name) for name in EXPERIMENT_CASES}
+    walls = {k: r.summary["wall_seconds"] for k, r in loaded.items()}
+    cfg = loaded["dqn_shared"].config
+    runs, trials, step_cap = cfg["runs"], cfg["trials"], cfg["step_cap"]
+    train_every = cfg["dqn"]["train_every"]
     g = {k: stats.gain_matrix(r.trials) for k, r in loaded.items()}
     n_early = min(stats.EARLY_TRIALS, max(1, trials // 3))
     early = {k: stats.early_gain(v, n_early).mean(1) for k, v in g.items()}  # [R]
