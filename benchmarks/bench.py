@@ -81,6 +81,9 @@ class EnvBatch(TabularBatch):
         self._step_count = torch.zeros((*self.shape, 1), dtype=torch.long,
                                        device=self.world.device)
 
+    def compact(self) -> None:
+        """Never: the env steps its whole [R, A] batch, so every row stays in the tick."""
+
     def world_step(self, s, a, u):
         R, A = self.shape
         td = TensorDict(observation=s.view(R, A), action=a.view(R, A),

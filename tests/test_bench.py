@@ -69,7 +69,7 @@ def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
 def test_envbase_path_is_bitwise_the_kernel_path(case):
     cfg = TrainConfig(case=case, runs=2, trials=3, step_cap=100, seed=1).resolved()
     kernel, env = TabularBatch([cfg]), bench.EnvBatch([cfg])
-    kernel.run(sync_every=64)
+    kernel.run(sync_every=64, compact=False)  # the env batch keeps every row too
     env.run(sync_every=64)
     assert kernel.tick == env.tick
     for name in ("metrics", "q", "visits", "trials_done", "real_steps", "imag_steps"):
