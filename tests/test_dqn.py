@@ -193,6 +193,7 @@ def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
     ("imag_buffer_size", 0, "--dqn.imag-buffer-size"), ("train_every", 0, "--dqn.train-every"),
     ("warmup", -1, "--dqn.warmup"), ("target_interval", 0, "--dqn.target-interval"),
     ("reward_scale", 0.0, "--dqn.reward-scale"), ("mode", "trial", "--mode trial"),
+    ("explore_trials", -1, "--dqn.explore-trials"),
     ("model", "dense", "--model dense"),
 ])
 def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, words):
@@ -354,3 +355,21 @@ def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp
     assert "95% paired bootstrap" in text and "![learning curves](dqn_gain.png)" in text
     assert (tmp_path / "dqn_gain.png").stat().st_size > 10_000
     assert dqn_report(tmp_path).read_text() == text  # the report is rebuilt from the folders
+
+
+def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, monkeypatch):
+    import trainers.dqn as dqn
+
+    seen = []
+    real = dqn.epsilon_greedy
+    monkeypatch.setattr(dqn, "epsilon_greedy",
+                        lambda q, ue, ua, ut, eps: (seen.append(eps), real(q, ue, ua, ut, eps))[1])
+    batch = DQNBatch(dqn_config(map=tiny_map, agents="0,0:1,0;0,2:4,0", runs=1, trials=6,
+                                step_cap=30, p=1.0, hidden=(8,), explore_trials=4))
+    batch.run()
+    eps = torch.stack(seen)  # [ticks, 2]
+    assert torch.equal(eps[0], torch.ones(2))
+    assert eps.min() == pytest.approx(0.1) and torch.all(eps[1:] <= eps[:-1] + 1e-7)
+    # One agent's epsilon follows its own trials only: 1 - 0.9 * trials_done / 4, floor 0.1.
+    done = batch.metrics[0, :6, 0].cumsum(0)  # steps at the end of each trial of agent 1
+    assert eps[int(done[0]), 0] == pytest.approx(1 - 0.9 / 4)

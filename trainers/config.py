@@ -66,6 +66,9 @@ class DQNSettings:
     """TD loss: smooth_l1 (Huber) or l2."""
     reward_scale: float = 0.01
     """Rewards are multiplied by this in the loss (final.pt's q is divided back)."""
+    explore_trials: int = 0
+    """Real trials over which each agent's epsilon falls linearly from 1 to --epsilon (0: off,
+    --epsilon throughout; docs/dqn.md measures 10 on puddle25)."""
 
     def validate(self) -> None:
         raise_failed([
@@ -91,6 +94,8 @@ class DQNSettings:
              f"--dqn.loss {self.loss!r}: choose smooth_l1 or l2"),
             (self.reward_scale > 0 and math.isfinite(self.reward_scale),
              f"--dqn.reward-scale {self.reward_scale}: must be > 0"),
+            (self.explore_trials >= 0,
+             f"--dqn.explore-trials {self.explore_trials}: must be >= 0 (0: off)"),
         ])
 
 

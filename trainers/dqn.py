@@ -167,8 +167,11 @@ class DQNBatch:
             real = torch.ones_like(active)
             x = self.s
         real_act = active & real
+        eps = cfg.epsilon
+        if cfg.dqn.explore_trials:  # from 1 down to epsilon over the first explore_trials
+            eps = (1 - (1 - eps) * self.trials_done / cfg.dqn.explore_trials).clamp(min=eps)
         a = epsilon_greedy(self.learner.q_values(x), u[:, U_EXPLORE], u[:, U_ACTION],
-                           u[:, U_TIE], cfg.epsilon)
+                           u[:, U_TIE], eps)
         s_real, rewards, term = transition(self.world, x, a, self.goal,
                                            u[:, U_WORLD:U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
