@@ -45,6 +45,14 @@ LABELS = {
 }
 
 
+def default_world_loader(config: Mapping) -> Any:
+    """The run's World: `envs.load_map(config["map"], slip=config["slip"])`."""
+    from envs import load_map
+
+    slip = config.get("slip")
+    return load_map(config.get("map") or "puddle25", slip=0.2 if slip is None else float(slip))
+
+
 def _label(case: str) -> str:
     return LABELS.get(case, case)
 
@@ -307,7 +315,7 @@ def fig2_map(runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None
     try:
         from kshare_torch.plots import plot_map
         if world_loader is None:
-            from kshare_torch.report import default_world_loader as world_loader
+            world_loader = default_world_loader
         world = world_loader(runs[case].config)
     except (ImportError, ValueError, OSError) as e:
         # No plot_map yet, or the run's map is not a shipped map or file (MapError).

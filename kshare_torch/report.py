@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from kshare_torch import stats
+from kshare_torch.figures import default_world_loader
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +52,6 @@ def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:
     return default
 
 
-def default_world_loader(config: Mapping) -> Any:
-    """The run's World: `envs.load_map(config["map"], slip=config["slip"])`."""
-    from envs import load_map
-
-    return load_map(_cfg(config, ("map", "map_name", "world"), "puddle25"),
-                    slip=float(_cfg(config, ("slip",), 0.2)))
 
 
 # ----------------------------------------------------------------------------- optimality
