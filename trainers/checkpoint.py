@@ -57,10 +57,13 @@ def restore(batch: TabularBatch, state: dict) -> None:
     batch.tick = state["tick"]
 
 
-def save(batch: TabularBatch, path: Path, extra: dict | None = None) -> None:
-    """Write atomically: a temporary file, then a rename, so no crash leaves a torn file."""
+def save(batch: TabularBatch, path: Path, extra: dict | None = None, state_of=None) -> None:
+    """Write atomically: a temporary file, then a rename, so no crash leaves a torn file.
+
+    state_of: the function that gives the batch's state (default `batch_state`; the DQN
+    trainer passes its own)."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({**batch_state(batch), "extra": extra or {}}, tmp)
+    torch.save({**(state_of or batch_state)(batch), "extra": extra or {}}, tmp)
     os.replace(tmp, path)
 
 
@@ -71,11 +74,15 @@ def load(path: Path) -> dict:
 class Checkpointer:
     """A progress callback that also checkpoints every `every_trials` trials per agent (on
     average) or every `minutes`, whichever comes first; 0 turns a rule off. Checkpoints
-    fall on the batch's sync points, so a resumed batch meets the same ticks."""
+    fall on the batch's sync points, so a resumed batch meets the same ticks.
+
+    `batch` needs n_rows, n_trials and active; `save_to(batch, path, extra)` writes the file
+    (default `save`)."""
 
     def __init__(self, batch: TabularBatch, path: Path | None, progress,
-                 every_trials: int = 0, minutes: float = 5.0, extra=dict):
+                 every_trials: int = 0, minutes: float = 5.0, extra=dict, save_to=None):
         self.batch, self.path, self.progress = batch, path, progress
+        self.save_to = save_to or save
         self.every = every_trials * batch.n_rows
         self.seconds = minutes * 60
         self.extra = extra  # called at each save: what else the checkpoint records
@@ -90,5 +97,5 @@ class Checkpointer:
         due_trials = self.every and done - self.last_done >= self.every
         due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
         if due_trials or due_time:
-            save(self.batch, self.path, self.extra())
+            self.save_to(self.batch, self.path, self.extra())
             self.last_done, self.last_time = done, time.monotonic()

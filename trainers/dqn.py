@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +47,7 @@ from kshare_torch.learners import epsilon_greedy
 from kshare_torch.models import SlotModel
 from kshare_torch.rng import Streams
 from kshare_torch.runs import trials_frame, write_run
+from trainers import checkpoint
 from trainers.config import ConfigError, DQNSettings, TrainConfig
 from trainers.run import Checkpointing, Progress, run_config_dict
 from trainers.tabular import METRICS
@@ -152,6 +152,11 @@ class DQNBatch:
         self.final_weights = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
 
     # --- one tick -------------------------------------------------------------------------
+
+    @property
+    def n_trials(self) -> torch.Tensor:
+        """[] long, real trials completed so far (all rows)."""
+        return self.trials_done.sum()
 
     def step(self) -> None:
         """Advance every active agent by one step (real or imaginary), then maybe train."""
@@ -260,7 +265,7 @@ class DQNBatch:
             if self.model is not None:
                 self.model.check()
             if progress is not None:
-                progress(int(self.trials_done.sum()), int(self.n_real), int(self.n_imag))
+                progress(int(self.n_trials), int(self.n_real), int(self.n_imag))
             if not bool(self.active.any()):
                 break
 
@@ -374,34 +379,7 @@ def restore(batch: DQNBatch, state: dict) -> None:
 
 def save_checkpoint(batch: DQNBatch, path: Path, extra: dict) -> None:
     """Write through a temporary file and a rename, so no crash leaves a torn file."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({**batch_state(batch), "extra": extra}, tmp)
-    os.replace(tmp, path)
-
-
-class _Checkpointer:
-    """Progress callback that also checkpoints every `every_trials` real trials per agent (on
-    average) or every `minutes`; checkpoints fall on sync points, so a resumed run meets the
-    same ticks and gives the same files."""
-
-    def __init__(self, batch: DQNBatch, path: Path | None, progress, every_trials: int,
-                 minutes: float, extra):
-        self.batch, self.path, self.progress, self.extra = batch, path, progress, extra
-        self.every = every_trials * batch.n_rows
-        self.seconds = minutes * 60
-        self.last_done = int(batch.trials_done.sum())
-        self.last_time = time.monotonic()
-
-    def __call__(self, done: int, real: int, imag: int) -> None:
-        if self.progress is not None:
-            self.progress(done, real, imag)
-        if self.path is None or not bool(self.batch.active.any()):
-            return
-        due_trials = self.every and done - self.last_done >= self.every
-        due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
-        if due_trials or due_time:
-            save_checkpoint(self.batch, self.path, self.extra())
-            self.last_done, self.last_time = done, time.monotonic()
+    checkpoint.save(batch, path, extra, state_of=batch_state)
 
 
 # --- training ---------------------------------------------------------------------------------
@@ -448,8 +426,10 @@ def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
     def extra():
         return {"config": _config_text(config), "elapsed": elapsed + time.perf_counter() - t0}
 
-    saver = _Checkpointer(batch, path, bar, checkpoints.every_trials, checkpoints.minutes,
-                          extra)
+    # save_to looks save_checkpoint up at each call (a test wraps it).
+    saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
+                                    checkpoints.minutes, extra,
+                                    save_to=lambda *args: save_checkpoint(*args))
     try:
         batch.run(saver)
     finally:
