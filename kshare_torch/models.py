@@ -87,20 +87,19 @@ class _ModelBase:
         if self.fast_paths and not _repeats(pair, self.n_pairs):
             # No two rows share a pair (the usual case): every row is the first and only
             # one of its cell, and eq. 4 is one step per row, rounded as combine_rows does.
+            row_pair = pair
             new_pair = valid & (self.pair_count.index_select(0, pair) == 0)
-            self.pairs_seen.index_put_((torch.where(new_pair, pair // (self.n_states * 4),
-                                                    self.n_groups),), new_pair.long(),
-                                       accumulate=True)
             self.common.index_copy_(0, cell, self.eta_powers[1] * self.common.index_select(
                 0, cell) + self.single_weight * r_common)
         else:
             rows: CombinedRows = combine_rows(cell, pair, r_common, valid, self.eta_powers,
                                               self.eta)
+            row_pair = rows.pair
             new_pair = rows.first_of_pair & rows.valid & (self.pair_count[rows.pair] == 0)
-            self.pairs_seen.index_put_((torch.where(new_pair, rows.pair // (self.n_states * 4),
-                                                    self.n_groups),), new_pair.long(),
-                                       accumulate=True)
             apply_ema(self.common, rows)
+        self.pairs_seen.index_put_((torch.where(new_pair, row_pair // (self.n_states * 4),
+                                                self.n_groups),), new_pair.long(),
+                                   accumulate=True)
         self.pair_count.index_put_((pair,), valid.long(), accumulate=True)
         self._count_add(cell, valid)
         # The task kinds: each agent writes only its own row, so no two rows collide.
