@@ -13,7 +13,7 @@ from kshare_torch.dqn import BatchedQNet, DQNLearner
 from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
 from kshare_torch.models import SlotModel
 from trainers.cli import main
-from trainers.config import ConfigError, config_dict
+from trainers.config import ConfigError, config_dict, run_config_dict
 from trainers.dqn import (
     CHECKPOINT_NAME,
     DQNBatch,
@@ -22,7 +22,6 @@ from trainers.dqn import (
     save_checkpoint,
     train_dqn,
 )
-from trainers.run import run_config_dict
 
 TINY_MAP = """\
 .....
@@ -265,7 +264,7 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
         batch.step()
     assert 0 < int(batch.trials_done.sum()) < batch.n_rows * cfg.trials
     save_checkpoint(batch, cut / CHECKPOINT_NAME,
-                    {"config": _config_text(run_config_dict(cfg, batch)), "elapsed": 0.0})
+                    {"config": _config_text(run_config_dict(cfg, batch.world)), "elapsed": 0.0})
     main(["run", "--resume", str(cut), "--no-progress"])
     assert (cut / "trials.csv").read_bytes() == (whole / "trials.csv").read_bytes()
     assert (cut / "config.json").read_bytes() == (whole / "config.json").read_bytes()

@@ -9,11 +9,25 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from trainers.tabular import TabularBatch
+
+
+@dataclass(frozen=True)
+class Checkpointing:
+    """Where and how often a batch checkpoints; a matching checkpoint there is resumed."""
+
+    folder: Path | None = None
+    """Folder of the checkpoint files (none: no checkpoints)."""
+    every_trials: int = 0
+    """Checkpoint every this many real trials per agent (0: off)."""
+    minutes: float = 5.0
+    """Checkpoint at least this often (0: off)."""
+
 
 OWNERS = ("batch", "model", "dyna_model", "streams")
 FORMAT = 1

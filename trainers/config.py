@@ -9,6 +9,7 @@ from typing import Literal
 
 import torch
 
+import kshare_torch
 from envs.agents import AgentSpec, parse_agents
 
 
@@ -307,3 +308,16 @@ def config_from_dict(data: dict) -> TrainConfig:
             settings["hidden"] = tuple(settings["hidden"])
         kwargs["dqn"] = DQNSettings(**settings)
     return TrainConfig(**kwargs)
+
+def run_config_dict(cfg: TrainConfig, world) -> dict:
+    """config.json: every config field plus what the analysis needs to read the run
+    (`world`: the run's envs.World)."""
+    out = config_dict(cfg)
+    out.update({
+        "agents": [[*s, *g] for s, g in cfg.agent_specs()],
+        "groups": cfg.group_index(),
+        "width": world.width,
+        "height": world.height,
+        "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},
+    })
+    return out

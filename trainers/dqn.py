@@ -48,8 +48,9 @@ from kshare_torch.models import SlotModel
 from kshare_torch.rng import Streams
 from kshare_torch.runs import trials_frame, write_run
 from trainers import checkpoint
-from trainers.config import ConfigError, DQNSettings, TrainConfig
-from trainers.run import Checkpointing, Progress, run_config_dict
+from trainers.checkpoint import Checkpointing
+from trainers.config import ConfigError, DQNSettings, TrainConfig, run_config_dict
+from trainers.progress import Progress
 from trainers.tabular import METRICS
 
 U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
@@ -407,7 +408,7 @@ def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
     if torch.device(cfg.device).type == "cpu":
         torch.set_num_threads(1)
     batch = DQNBatch(cfg)
-    config = run_config_dict(cfg, batch)
+    config = run_config_dict(cfg, batch.world)
     path = None
     elapsed = 0.0
     bar = Progress(cfg.runs * len(cfg.agent_specs()) * cfg.trials, cfg.label(), progress)

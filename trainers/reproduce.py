@@ -9,8 +9,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from kshare_torch.runs import is_complete
+from trainers.checkpoint import Checkpointing
 from trainers.config import ConfigError, TrainConfig
-from trainers.run import Checkpointing, Interrupted, make_folder, train_many
+from trainers.run import Interrupted, make_folder, train_many
 
 QUICK = {"runs": 4, "trials": 30, "step_cap": 500}
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""

@@ -6,17 +6,22 @@ import json
 import os
 import time
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
-import kshare_torch
 from envs.maps import load_map, validate_agents
 from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
 from trainers import checkpoint
-from trainers.config import ConfigError, TrainConfig, config_dict, config_from_dict
+from trainers.checkpoint import Checkpointing
+from trainers.config import (
+    ConfigError,
+    TrainConfig,
+    config_dict,
+    config_from_dict,
+    run_config_dict,
+)
+from trainers.progress import Progress
 from trainers.tabular import TabularBatch, batch_key
 
 
@@ -50,58 +55,8 @@ def check_world(cfg: TrainConfig) -> None:
     validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.agent_specs())
 
 
-def run_config_dict(cfg: TrainConfig, batch: TabularBatch) -> dict:
-    """config.json: every config field plus what the analysis needs to read the run."""
-    out = config_dict(cfg)
-    out.update({
-        "agents": [[*s, *g] for s, g in cfg.agent_specs()],
-        "groups": cfg.group_index(),
-        "width": batch.world.width,
-        "height": batch.world.height,
-        "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},
-    })
-    return out
-
-
-class Progress:
-    """A tqdm bar over trials, with real and imaginary steps per second."""
-
-    def __init__(self, total: int, desc: str, enabled: bool = True):
-        self.bar = tqdm(total=total, desc=desc, unit="trial", disable=not enabled,
-                        dynamic_ncols=True, smoothing=0.1, mininterval=1.0)
-        self.t0 = time.perf_counter()
-        self.base = 0
-
-    def start_batch(self) -> None:
-        self.base = self.bar.n
-        self.t0 = time.perf_counter()
-
-    def __call__(self, done: int, real: int, imag: int) -> None:
-        dt = max(time.perf_counter() - self.t0, 1e-9)
-        self.bar.update(self.base + done - self.bar.n)
-        self.bar.set_postfix_str(f"real {real / dt:,.0f}/s imag {imag / dt:,.0f}/s")
-
-    def write(self, text: str) -> None:
-        self.bar.write(text)
-
-    def close(self) -> None:
-        self.bar.close()
-
-
-@dataclass(frozen=True)
-class Checkpointing:
-    """Where and how often a batch checkpoints; a matching checkpoint there is resumed."""
-
-    folder: Path | None = None
-    """Folder of the checkpoint files (none: no checkpoints)."""
-    every_trials: int = 0
-    """Checkpoint every this many real trials per agent (0: off)."""
-    minutes: float = 5.0
-    """Checkpoint at least this often (0: off)."""
-
-
 def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
-               desc: str = "training", checkpoints: Checkpointing = Checkpointing(),
+               desc: str = "training", checkpoints: Checkpointing | None = None,
                workers: int = 1) -> dict[Path, float]:
     """Train resolved configs, batching those that can share one tensor program.
 
@@ -114,6 +69,7 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     if any(c.learner == "dqn" for c in cfgs):
         raise ConfigError("--learner dqn: train DQN configs one at a time with "
                           "trainers.run.train (or trainers.dqn.train_dqn)")
+    checkpoints = checkpoints or Checkpointing()
     total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
     bar = Progress(total, desc, progress)
     try:
@@ -163,7 +119,7 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
             summary = {"wall_seconds": wall, "batch_rows": batch.n_rows, "ticks": batch.tick,
                        "real_steps": int(cols["steps"].sum()),
                        "imaginary_steps": int(cols["imaginary_steps"].sum())}
-            write_run(outs[i], run_config_dict(cfgs[i], batch), trials_frame(cols), final,
+            write_run(outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final,
                       summary)
             seconds[outs[i]] = wall
         if path is not None:
