@@ -16,22 +16,31 @@ from trainers.cli import main
 
 ARGS = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--groups", "all",
         "--runs", "2", "--trials", "12", "--step-cap", "300", "--seed", "5", "--no-progress"]
+# The DQN learner's ticks cost ~10x the tabular one's: fewer trials keep the test short
+# (two runs of ~10 s here) while its checkpoints still come before the end.
+DQN_ARGS = [*ARGS[:ARGS.index("--trials")], "--trials", "4", "--step-cap", "200", "--seed", "5",
+            "--no-progress", "--learner", "dqn"]
 
 
 def same_final(a, b) -> bool:
     fa, fb = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
-    flat = lambda d: {k: v for k, v in d.items() if k != "model"} | {  # noqa: E731
-        f"model.{k}": v for k, v in d["model"].items()}
+    def flat(d: dict, prefix: str = "") -> dict:  # nested dicts: model, DQN weights
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
     fa, fb = flat(fa), flat(fb)
     return fa.keys() == fb.keys() and all(
         torch.equal(fa[k], fb[k]) if isinstance(fa[k], torch.Tensor) else fa[k] == fb[k]
         for k in fa)
 
 
-def test_a_run_killed_after_a_checkpoint_resumes_to_byte_identical_results(tmp_path):
+@pytest.mark.parametrize("args", [ARGS, DQN_ARGS], ids=["tabular", "dqn"])
+def test_a_run_killed_after_a_checkpoint_resumes_to_byte_identical_results(tmp_path, args):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    main(["run", *ARGS, "--out", str(whole)])
-    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "run", *ARGS, "--out",
+    main(["run", *args, "--out", str(whole)])
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "run", *args, "--out",
                              str(cut), "--checkpoint-trials", "1", "--checkpoint-minutes", "0"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 240
