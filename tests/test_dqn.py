@@ -330,8 +330,9 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
     # Agent 1 alone, and agent 1 batched with a second agent that needs many more steps:
     # the batch trains every network until the slow agent is done, yet final.pt's q and
     # weights of agent 1 are its network at the end of its own last trial.
+    # Constant epsilon (explore_trials 0) keeps the slow agent slow, so the batch trains on.
     kw = dict(map=tiny_map, slip=0.0, runs=1, trials=4, step_cap=30, p=1.0, hidden=(8,),
-              train_every=1)
+              train_every=1, explore_trials=0)
     alone = DQNBatch(dqn_config(agents="0,0:1,0", **kw))
     alone.run()
     both = DQNBatch(dqn_config(agents="0,0:1,0;0,2:4,0", **kw))

@@ -67,9 +67,10 @@ class DQNSettings:
     """TD loss: smooth_l1 (Huber) or l2."""
     reward_scale: float = 0.01
     """Rewards are multiplied by this in the loss (final.pt's q is divided back)."""
-    explore_trials: int = 0
+    explore_trials: int = 10
     """Real trials over which each agent's epsilon falls linearly from 1 to --epsilon (0: off,
-    --epsilon throughout; docs/dqn.md measures 10 on puddle25)."""
+    --epsilon throughout). Without it most agents on puddle25 stay at the step cap (the
+    sweep in docs/dqn.md)."""
 
     def validate(self) -> None:
         raise_failed([
