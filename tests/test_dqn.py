@@ -373,3 +373,17 @@ def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, mon
     # One agent's epsilon follows its own trials only: 1 - 0.9 * trials_done / 4, floor 0.1.
     done = batch.metrics[0, :6, 0].cumsum(0)  # steps at the end of each trial of agent 1
     assert eps[int(done[0]), 0] == pytest.approx(1 - 0.9 / 4)
+
+
+def test_the_experiment_runs_on_puddle25_with_table1_or_refuses_an_unknown_world(tmp_path):
+    from trainers.dqn import EXPERIMENT_CASES, experiment_configs
+
+    cfgs = experiment_configs(runs=2, trials=40, out=tmp_path, world="puddle25")
+    assert set(cfgs) == set(EXPERIMENT_CASES)
+    for cfg in cfgs.values():
+        assert (cfg.map, cfg.step_cap, cfg.runs, cfg.trials) == ("puddle25", 5000, 2, 40)
+        assert len(cfg.agent_specs()) == 8 and cfg.learner == "dqn"
+    assert cfgs["dqn_q"].p == 1.0 and cfgs["dqn_shared"].group_index() == [0] * 8
+    assert not (tmp_path / "small11.txt").exists()
+    with pytest.raises(ConfigError, match="--world 'maze9'"):
+        experiment_configs(out=tmp_path, world="maze9")

@@ -36,6 +36,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -545,27 +546,47 @@ def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
             "faster):", "", *out, "", *lines, ""]
 
 
-def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
-                   quick: bool = False, device: str = "cpu", **overrides) -> Path:
-    """Claims 1 and 3 of SPEC 6 for the DQN learner; writes run folders, DQN.md, a figure.
+WORLDS = ("small11", "puddle25")
+"""The experiment's worlds: small11 (SMALL_MAP, SMALL_AGENTS, step cap 500) or puddle25
+(the paper's world, Table 1's agents, step cap 5000)."""
 
-    World: the 11 x 11 SMALL_MAP with the eight SMALL_AGENTS and a step cap of 500 (the full
-    25 x 25 world's early trials of up to 5000 steps cost too much CPU for a network learner).
-    `quick`: 2 runs x 15 trials, step cap 200. `overrides`: any TrainConfig or DQNSettings
-    field for all three cases (e.g. step_cap=100, train_every=1).
-    """
-    step_cap = 500
-    if quick:
-        runs, trials, step_cap = 2, 15, 200
+
+def experiment_configs(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
+                       quick: bool = False, device: str = "cpu", world: str = "small11",
+                       **overrides) -> dict[str, TrainConfig]:
+    """The experiment's three configs by case name (EXPERIMENT_CASES); writes small11.txt
+    into `out` for the small world. `quick`: 2 runs x 15 trials, step cap 200."""
+    if world not in WORLDS:
+        raise ConfigError(f"--world {world!r}: choose one of {', '.join(WORLDS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    map_path = out / "small11.txt"
-    map_path.write_text(SMALL_MAP)
-    base = dict(map=str(map_path), agents=SMALL_AGENTS, runs=runs, trials=trials,
-                step_cap=step_cap, device=device)
+    if world == "small11":
+        map_path = out / "small11.txt"
+        map_path.write_text(SMALL_MAP)
+        base = dict(map=str(map_path), agents=SMALL_AGENTS, step_cap=500)
+    else:
+        base = dict(map="puddle25", agents="table1", step_cap=5000)
+    base.update(runs=runs, trials=trials, device=device)
+    if quick:
+        base.update(runs=2, trials=15, step_cap=200)
     base.update(overrides)
-    for name, extra in EXPERIMENT_CASES.items():
-        train_dqn(dqn_config(**{**base, **extra}), out / name)
+    return {name: dqn_config(**{**base, **extra}) for name, extra in EXPERIMENT_CASES.items()}
+
+
+def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
+                   quick: bool = False, device: str = "cpu", world: str = "small11",
+                   **overrides) -> Path:
+    """Claims 1 and 3 of SPEC 6 for the DQN learner; writes run folders, DQN.md, a figure.
+
+    World (`world`): small11, the 11 x 11 SMALL_MAP with the eight SMALL_AGENTS and a step
+    cap of 500, or puddle25 with Table 1's agents and the step cap of 5000 (its early trials
+    cost far more CPU). `quick`: 2 runs x 15 trials, step cap 200. `overrides`: any
+    TrainConfig or DQNSettings field for all three cases (e.g. step_cap=100, train_every=1).
+    """
+    out = Path(out)
+    for name, cfg in experiment_configs(runs, trials, out, quick, device, world,
+                                        **overrides).items():
+        train_dqn(cfg, out / name)
     return dqn_report(out)
 
 
@@ -596,12 +617,17 @@ def dqn_report(out: str | Path) -> Path:
              for k, r in loaded.items()}
     measures = {k: {"early": early[k], "plateau": summed[k], "steps": steps[k]} for k in g}
     n_agents = g["dqn_q"].shape[1]
+    if cfg["map"].endswith("small11.txt"):
+        world = f"11 x 11 scaled puddle world, {n_agents} agents (Table 1 scaled)"
+    else:
+        world = f"{cfg['map']} ({cfg['width']} x {cfg['height']}), {n_agents} agents"
     lines = [
         "## DQN learner: does sharing the model speed it up? (claims 1 and 3 of SPEC 6)", "",
-        f"World: 11 x 11 scaled puddle world, {n_agents} agents (Table 1 scaled), step cap "
-        f"{step_cap}; {runs} runs x {trials} trials per case; a gradient step every "
-        f"{train_every} ticks. dqn_q: no model (p = 1); dqn_model: the model, each agent "
-        "alone (p = 1/11); dqn_shared: one model shared by all agents. Early gain: mean gain "
+        f"World: {world}, step cap {step_cap}; {runs} runs x {trials} trials per case; a "
+        f"gradient step every {train_every} ticks; epsilon from 1 down to {cfg['epsilon']} "
+        f"over each agent's first {cfg['dqn']['explore_trials']} trials. dqn_q: no model "
+        "(p = 1); dqn_model: the model, each agent alone (p = 1/11); dqn_shared: one model "
+        "shared by all agents. Early gain: mean gain "
         f"of the first {n_early} trials; final gain: last 20%; plateau: first trial at which "
         f"the trailing {window}-trial mean gain reaches 90% of dqn_q's final gain (per agent; "
         "agents that never do count as all trials: censored).", "",
@@ -646,7 +672,8 @@ def dqn_report(out: str | Path) -> Path:
     fig.savefig(out / "dqn_gain.png", dpi=120)
     plt.close(fig)
     (out / "dqn_experiment.json").write_text(json.dumps(
-        {"runs": runs, "trials": trials, "step_cap": step_cap, "train_every": train_every,
+        {"map": cfg["map"], "runs": runs, "trials": trials, "step_cap": step_cap,
+         "train_every": train_every, "explore_trials": cfg["dqn"]["explore_trials"],
          "wall_seconds": walls}, indent=2))
     return out / "DQN.md"
 
@@ -668,7 +695,11 @@ class DQNExperimentCommand:
     """2 runs x 15 trials, step cap 200 (a few minutes on one CPU thread)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
+    world: Literal["small11", "puddle25"] = "small11"
+    """small11: the 11 x 11 world, step cap 500 (minutes); puddle25: the paper's world and
+    Table 1's agents, step cap 5000 (about an hour for 4 runs x 40 trials here)."""
 
     def execute(self) -> None:
-        report = dqn_experiment(self.runs, self.trials, self.out, self.quick, self.device)
+        report = dqn_experiment(self.runs, self.trials, self.out, self.quick, self.device,
+                                self.world)
         print(f"report: {report}")
