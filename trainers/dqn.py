@@ -672,7 +672,7 @@ def dqn_report(out: str | Path) -> Path:
     fig.savefig(out / "dqn_gain.png", dpi=120)
     plt.close(fig)
     (out / "dqn_experiment.json").write_text(json.dumps(
-        {"map": cfg["map"], "runs": runs, "trials": trials, "step_cap": step_cap,
+        {"map": Path(cfg["map"]).name, "runs": runs, "trials": trials, "step_cap": step_cap,
          "train_every": train_every, "explore_trials": cfg["dqn"]["explore_trials"],
          "wall_seconds": walls}, indent=2))
     return out / "DQN.md"
