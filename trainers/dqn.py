@@ -697,7 +697,7 @@ class DQNExperimentCommand:
     """Torch device: cpu or cuda."""
     world: Literal["small11", "puddle25"] = "small11"
     """small11: the 11 x 11 world, step cap 500 (minutes); puddle25: the paper's world and
-    Table 1's agents, step cap 5000 (about an hour for 4 runs x 40 trials here)."""
+    Table 1's agents, step cap 5000 (2-3 hours for 4 runs x 40 trials here)."""
 
     def execute(self) -> None:
         report = dqn_experiment(self.runs, self.trials, self.out, self.quick, self.device,
