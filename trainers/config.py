@@ -310,6 +310,7 @@ def config_from_dict(data: dict) -> TrainConfig:
         kwargs["dqn"] = DQNSettings(**settings)
     return TrainConfig(**kwargs)
 
+
 def run_config_dict(cfg: TrainConfig, world) -> dict:
     """config.json: every config field plus what the analysis needs to read the run
     (`world`: the run's envs.World)."""
