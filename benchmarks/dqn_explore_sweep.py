@@ -51,16 +51,7 @@ def main() -> None:
             rows.append(sweep_one(n, args.runs, args.trials, args.seed, Path(tmp)))
             print(pd.DataFrame(rows[-1:]).to_string(index=False), flush=True)
     print()
-    print(pd.DataFrame(rows).to_markdown(index=False) if _has_tabulate()
-          else pd.DataFrame(rows).to_string(index=False))
-
-
-def _has_tabulate() -> bool:
-    try:
-        import tabulate  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    print(pd.DataFrame(rows).to_string(index=False))
 
 
 if __name__ == "__main__":

@@ -52,8 +52,6 @@ def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:
     return default
 
 
-
-
 # ----------------------------------------------------------------------------- optimality
 
 
