@@ -144,3 +144,21 @@ def transition(world: World, s: torch.Tensor, a: torch.Tensor, goal: torch.Tenso
         [terminated.float() * GOAL_REWARD,
          torch.where(world.is_puddle[s_next], puddle_reward, 0.0)], dim=-1)
     return s_next, rewards, terminated
+
+
+def kernel_tables(world: World) -> tuple:
+    """`transition`'s tables for compiled code (trainers.fused), as numpy arrays on the CPU.
+
+    Returns (next_state [S, 4] int64, moved_direction [4, 3] int64, is_puddle [S] bool,
+    puddle_values [3] float32, thresholds [4] float32, goal_reward float32). The thresholds
+    are the ones `transition` compares a float32 uniform with (the comparison runs in
+    float32): intended / first side / second side for the slip, and the puddle levels.
+    """
+    p_intended, p_side, _ = world.slip_probs()
+    low, mid, _ = PUDDLE_PROBS
+    thresholds = np.array([p_intended, p_intended + p_side, low, low + mid], dtype=np.float32)
+    return (world.next_state.cpu().numpy().astype(np.int64),
+            world.moved_direction.cpu().numpy().astype(np.int64),
+            world.is_puddle.cpu().numpy().astype(np.bool_),
+            world.puddle_values.cpu().numpy().astype(np.float32), thresholds,
+            np.float32(GOAL_REWARD))

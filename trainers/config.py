@@ -153,6 +153,10 @@ class TrainConfig:
     """Trials at which visit counts are snapshot (Fig. 13). Default: 5%, 20% and 100% of trials."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
+    engine: Literal["auto", "torch", "fused"] = "auto"
+    """fused: the compiled CPU engine (trainers/fused.py; bitwise the same results as torch,
+    many ticks per call); torch: the tensor engine (CUDA, DQN); auto: fused for the tabular
+    learners on the CPU, else torch."""
     dqn: DQNSettings = DQNSettings()
     """The Q-network learner's own settings; used with --learner dqn only."""
 
@@ -178,6 +182,7 @@ class TrainConfig:
             self,
             learner=learner,
             p=p,
+            engine=resolve_engine(self.engine, learner, self.device),
             agents=self.agents or preset.get("agents", "table1"),
             groups=self.groups or preset.get("groups", "none"),
             snapshot_trials=self.snapshot_trials or default_snapshots(self.trials),
@@ -210,6 +215,26 @@ class TrainConfig:
         if self.case is None:
             return f"{self.learner}"
         return f"case{self.case}" + ("-dqn" if self.learner == "dqn" else "")
+
+
+FUSED_LEARNERS = ("q", "dyna", "kshare")
+"""Learners the fused engine runs (the tabular ones)."""
+
+
+def resolve_engine(engine: str, learner: str, device: str) -> str:
+    """The engine that runs: auto is fused for tabular learners on the CPU, else torch."""
+    on_cpu = device == "cpu"
+    if engine not in ("auto", "torch", "fused"):
+        raise ConfigError(f"--engine {engine!r}: choose auto, torch or fused")
+    if engine == "auto":
+        return "fused" if on_cpu and learner in FUSED_LEARNERS else "torch"
+    if engine == "fused" and learner not in FUSED_LEARNERS:
+        raise ConfigError(f"--engine fused --learner {learner}: the fused engine runs the "
+                          "tabular learners (q, dyna, kshare); use --engine torch or auto")
+    if engine == "fused" and not on_cpu:
+        raise ConfigError(f"--engine fused --device {device}: the fused engine runs on the "
+                          "CPU; use --engine torch (or auto) on CUDA")
+    return engine
 
 
 def raise_failed(checks: list[tuple[bool, str]]) -> None:

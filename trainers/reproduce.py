@@ -38,8 +38,11 @@ class ReproduceConfig:
     """Steps after which a trial is cut off (small values make a fast smoke test)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
+    engine: str = "auto"
+    """auto, torch or fused (see kshare run --help): auto is the fused engine on the CPU."""
     workers: int = 0
-    """Processes that train cases side by side (0: one per CPU core, at most 4)."""
+    """Cores that train cases side by side (0: one per CPU core, at most 4): threads of the
+    fused engine, processes of the torch engine."""
     force: bool = False
     """Retrain every case, even those whose folders are complete."""
     optimality_episodes: int = 200
@@ -56,7 +59,7 @@ class ReproduceConfig:
 def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
     """Folder name -> resolved config, for every case the report reads."""
     base = dict(runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, device=cfg.device,
-                step_cap=cfg.step_cap)
+                step_cap=cfg.step_cap, engine=cfg.engine)
     cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
     if cfg.trial_mode:
         for c in (3, 6):

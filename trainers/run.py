@@ -21,6 +21,7 @@ from trainers.config import (
     config_from_dict,
     run_config_dict,
 )
+from trainers.fused import FusedEngine
 from trainers.progress import Progress
 from trainers.tabular import TabularBatch, batch_key
 
@@ -73,6 +74,10 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
     bar = Progress(total, desc, progress)
     try:
+        if all(c.engine == "fused" for c in cfgs):
+            # The fused engine spreads the runs of one batch over `workers` threads, which
+            # balances better than lanes (each lane waits for its own slowest agent).
+            return _train_lane(cfgs, outs, bar, checkpoints, "", threads=workers)
         if workers <= 1 or len(cfgs) == 1:
             return _train_lane(cfgs, outs, bar, checkpoints, "")
         return _train_lanes(cfgs, outs, bar, checkpoints, workers)
@@ -81,8 +86,9 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
 
 
 def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Checkpointing,
-                tag: str) -> dict[Path, float]:
-    """Train configs one batch after another in this process."""
+                tag: str, threads: int = 1) -> dict[Path, float]:
+    """Train configs one batch after another in this process (`threads`: the fused
+    engine's)."""
     if all(torch.device(c.device).type == "cpu" for c in cfgs):
         # A tick is ~100 small ops: intra-op threads add barrier waits, never speed
         # (measured 9x slower with 2 threads on a loaded 2-core machine). See BENCHMARKS.md.
@@ -112,7 +118,10 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
 
         saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
                                         checkpoints.minutes, extra)
-        batch.run(saver)
+        if batch.cfg.engine == "fused":
+            FusedEngine(batch, threads=max(threads, 1)).run(saver)
+        else:
+            batch.run(saver)
         wall = elapsed + time.perf_counter() - t0
         for i, m in zip(members, batch.members, strict=True):
             cols, final = batch.member_results(m)

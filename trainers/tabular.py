@@ -37,7 +37,7 @@ U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DR
 U_PLAN = U_MODEL + 1
 
 BATCH_FIELDS = ("learner", "map", "slip", "alpha", "gamma", "eta", "epsilon", "step_cap",
-                "planning_steps", "model", "model_slots", "seed", "device")
+                "planning_steps", "model", "model_slots", "seed", "device", "engine")
 """Fields that must agree for configs to share one batch; the others may differ per row."""
 
 
@@ -447,9 +447,9 @@ class TabularBatch:
         if self.dyna_model is not None:
             d = self.dyna_model
             span = slice(m.start * S * 4, m.stop * S * 4)
-            return {"next_state": d.next_state[span].view(R, A, S, 4).cpu(),
-                    "reward": d.reward[span].view(R, A, S, 4).cpu(),
-                    "n_visited": d.n_visited[m.start:m.stop].view(R, A).cpu()}
+            return {"next_state": d.next_state[span].view(R, A, S, 4).cpu().clone(),
+                    "reward": d.reward[span].view(R, A, S, 4).cpu().clone(),
+                    "n_visited": d.n_visited[m.start:m.stop].view(R, A).cpu().clone()}
         if self.model is None or m.cfg.learner != "kshare":
             return {}
         md = self.model
@@ -457,8 +457,10 @@ class TabularBatch:
         g0, g1 = m.group_offset * S * 4, (m.group_offset + R * G) * S * 4
         a0, a1 = m.start * S * 4, m.stop * S * 4
         w = md.width
-        out = {"common_reward": md.common[g0 * w:g1 * w].view(R, G, S, 4, w, -1).cpu(),
-               "task_reward": md.task[a0 * w:a1 * w].view(R, A, S, 4, w, -1).cpu(),
+        # clone: a view would save the whole batch's table (every member and the dummy row
+        # the torch engine writes to) into this member's final.pt.
+        out = {"common_reward": md.common[g0 * w:g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
+               "task_reward": md.task[a0 * w:a1 * w].view(R, A, S, 4, w, -1).cpu().clone(),
                "group": self.group[m.start:m.stop].view(R, A).cpu() - m.group_offset
                - torch.arange(R)[:, None] * G}
         if isinstance(md, SlotModel):

@@ -1,0 +1,130 @@
+"""The fused engine equals the torch engine bit for bit: streams, every case, both modes,
+checkpoints taken by either engine and resumed by the other."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kshare_torch.rng import Streams
+from trainers import checkpoint
+from trainers.cli import main
+from trainers.config import ConfigError, TrainConfig
+from trainers.fused import FusedEngine, uniforms_block
+from trainers.run import train_many
+from trainers.tabular import TabularBatch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from tick_bench import MAZE_AGENTS, outputs  # noqa: E402
+
+SMALL = dict(runs=2, trials=3, step_cap=100, seed=1)
+MAZE = dict(map="maze9", agents=MAZE_AGENTS, runs=2, trials=3, step_cap=300, seed=4)
+
+
+def test_the_fused_streams_equal_kshare_torch_rng():
+    gen = torch.Generator().manual_seed(0)
+    run = torch.randint(0, 10**6, (37,), generator=gen)
+    agent = torch.randint(0, 50, (37,), generator=gen)
+    streams = Streams(12345, run, agent, n_purposes=17)
+    for tick in (0, 1, 63, 10**6 + 3, 3 * 10**8):
+        expected = streams.uniforms_block(tick, 5).numpy()
+        got = uniforms_block(streams.key.numpy(), streams.purpose_key.numpy(), tick, 5)
+        np.testing.assert_array_equal(got, expected)
+
+
+def _configs() -> dict[str, TrainConfig]:
+    cfgs = {f"case{c}_{mode}": TrainConfig(case=c, mode=mode, **SMALL)
+            for c in range(1, 10) for mode in ("step", "trial")}
+    cfgs["case6_dense"] = TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100,
+                                      seed=2)
+    cfgs["maze_all"] = TrainConfig(learner="kshare", groups="all", **MAZE)
+    cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial",
+                                           **MAZE)
+    cfgs["maze_dyna"] = TrainConfig(learner="dyna", **MAZE)
+    return cfgs
+
+
+def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
+    cfgs = _configs()
+    for engine in ("torch", "fused"):
+        resolved = [TrainConfig(**{**c.__dict__, "engine": engine}).resolved()
+                    for c in cfgs.values()]
+        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False,
+                   workers=2)
+    for name in cfgs:
+        torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
+        for file in ("trials.csv", "final.pt"):
+            assert (torch_run / file).read_bytes() == (fused_run / file).read_bytes(), (
+                f"{name}/{file}")
+        assert '"engine": "fused"' in (fused_run / "config.json").read_text()
+
+
+def _state(batch: TabularBatch) -> dict:
+    return {**outputs(batch), "tick": torch.tensor(batch.tick)}
+
+
+@pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
+def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
+    cfgs = [TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100,
+                        seed=1).resolved(),
+            TrainConfig(case=4, **SMALL).resolved(), TrainConfig(case=1, **SMALL).resolved()]
+    whole = TabularBatch(cfgs)
+    whole.run()
+    part = TabularBatch(cfgs)
+    if first == "torch":
+        for _ in range(3 * 256):
+            part.step()
+    else:
+        FusedEngine(part).ticks(3 * 256)
+    state = checkpoint.batch_state(part)
+    resumed = TabularBatch(cfgs)
+    checkpoint.restore(resumed, state)
+    if then == "torch":
+        resumed.run()
+    else:
+        FusedEngine(resumed).run()
+    expected, got = _state(whole), _state(resumed)
+    for key, value in expected.items():
+        assert torch.equal(got[key], value), key
+
+
+def test_progress_is_called_between_chunks_and_ends_with_every_trial():
+    cfg = TrainConfig(case=3, runs=2, trials=6, step_cap=400, seed=0).resolved()
+    batch = TabularBatch([cfg])
+    calls = []
+    FusedEngine(batch).run(lambda done, real, imag: calls.append((done, real, imag)))
+    assert len(calls) >= 2
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls)
+    assert calls[-1][0] == 2 * 8 * 6
+    assert calls[-1][1] == int(batch.real_steps.sum()) and calls[-1][2] > 0
+
+
+def test_a_model_overflow_is_an_error_in_both_engines():
+    cfg = TrainConfig(case=6, runs=1, trials=2, step_cap=100, model_slots=1).resolved()
+    torch_batch, fused_batch = TabularBatch([cfg]), TabularBatch([cfg])
+    with pytest.raises(RuntimeError, match="model overflow"):
+        torch_batch.run()
+    with pytest.raises(RuntimeError, match="model overflow"):
+        FusedEngine(fused_batch).run()
+
+
+def test_auto_picks_fused_on_the_cpu_and_torch_for_dqn():
+    assert TrainConfig(case=3).resolved().engine == "fused"
+    assert TrainConfig(case=3, engine="torch").resolved().engine == "torch"
+    assert TrainConfig(case=6, learner="dqn").resolved().engine == "torch"
+    with pytest.raises(ConfigError, match="--engine fused --learner dqn"):
+        TrainConfig(case=6, learner="dqn", engine="fused").resolved()
+
+
+def test_the_cli_refuses_the_fused_engine_for_dqn_with_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--case", "6", "--learner", "dqn", "--engine", "fused", "--out",
+              str(tmp_path / "r"), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "the fused engine runs the tabular learners" in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()

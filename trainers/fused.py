@@ -1,0 +1,588 @@
+"""The fused CPU engine: many ticks of a `TabularBatch` per call, in compiled code (numba).
+
+`TabularBatch.step` is the reference: this file runs the same tick (its docstring lists the
+seven parts) for Q-learning, Dyna-Q and the proposed method, with no Python and no torch
+dispatch per tick, in place on the batch's own tensors (numpy views of their storage), and
+bitwise equal to the torch engine (tests/test_fused.py: trials.csv and final.pt byte for
+byte, every case, both modes, resume). To be bitwise equal it keeps the torch engine's
+float32 operation order everywhere:
+- uniforms: the counter-based hash of `kshare_torch.rng` (seed, run, agent, tick, purpose);
+- the Q update `(1 - alpha) * Q + alpha * (r + gamma * max Q(s'))`, each product rounded;
+- eq. 4 for rows of one group that hit one model cell in one tick in the closed form of
+  `kshare_torch.sharing.combine_rows` (eta^m old + sum_j (1 - eta) eta^(m-1-j) r_j, the sum
+  in agent order), and new successors taking slots in increasing s' within a tick;
+- the world's step from `envs.world.kernel_tables` (next_state, slip and puddle thresholds,
+  puddle values, goal reward), so no rule of the world is written here as a constant.
+
+Parallelism: the rows of one (config, run) form a block that never touches another block's
+tables (groups never span runs), so blocks run side by side (`prange`) and each block runs
+all the ticks of a call by itself; inside a block the agents of a tick go in agent order,
+each sampling the model as it stood at the start of the tick, and then the tick's real
+transitions enter the model in agent order, as in the torch engine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+from envs.world import COMMON_KINDS, REWARD_KINDS, kernel_tables
+from kshare_torch.models import DenseModel, SlotModel
+from kshare_torch.rng import _MASK, _MULT, _TICK_SALT
+from trainers.tabular import (
+    U_ACTION,
+    U_CHOICE,
+    U_EXPLORE,
+    U_MODEL,
+    U_PLAN,
+    U_TIE,
+    U_WORLD,
+    TabularBatch,
+)
+
+SYNC = 256
+"""Ticks per sync of the torch engine: chunks are multiples of it, so both engines end (and
+checkpoint) on the same tick grid."""
+CHUNK_SECONDS = 1.0
+"""Wall time a kernel call aims at: progress, checkpoints and Ctrl-C happen between calls."""
+
+# The world's reward kinds in `transition`'s order, and which of them the model shares.
+_GOAL = REWARD_KINDS.index("goal")
+_PUDDLE = REWARD_KINDS.index("puddle")
+_COMMON_KIND = COMMON_KINDS.index(True)
+_TASK_KIND = COMMON_KINDS.index(False)
+# Model kinds of the kernel.
+NO_MODEL, SLOT, DENSE, DYNA = 0, 1, 2, 3
+
+
+# --- random streams (kshare_torch.rng, element by element) ------------------------------------
+
+
+@njit(inline="always")
+def _mix32(x):
+    x = x ^ (x >> 16)
+    x = (x * _MULT) & _MASK
+    x = x ^ (x >> 16)
+    x = (x * _MULT) & _MASK
+    return x ^ (x >> 16)
+
+
+@njit(inline="always")
+def _tick_salt(tick):
+    return _mix32((tick * _TICK_SALT + 7) & _MASK)
+
+
+@njit(inline="always")
+def _uniform(base, purpose_key):
+    return np.float32(_mix32(base ^ purpose_key) >> 8) * np.float32(1.0 / (1 << 24))
+
+
+@njit(cache=True)
+def uniforms_block(key, purpose_key, tick, n_ticks):
+    """[n_ticks, N, P] float32: `Streams.uniforms_block` computed here (tested equal)."""
+    out = np.empty((n_ticks, key.shape[0], purpose_key.shape[0]), dtype=np.float32)
+    for t in range(n_ticks):
+        salt = _tick_salt(tick + t)
+        for n in range(key.shape[0]):
+            base = _mix32(key[n] ^ salt)
+            for p in range(purpose_key.shape[0]):
+                out[t, n, p] = _uniform(base, purpose_key[p])
+    return out
+
+
+# --- the pieces of a tick -------------------------------------------------------------------
+
+
+@njit(inline="always")
+def _epsilon_greedy(q, i, base, purpose_key, epsilon):
+    """`kshare_torch.learners.epsilon_greedy` for the four Q-values q[i:i+4]; draws only
+    the uniforms it reads (the random action's or the tie's)."""
+    if _uniform(base, purpose_key[U_EXPLORE]) < epsilon:
+        return min(int(_uniform(base, purpose_key[U_ACTION]) * np.float32(4.0)), 3)
+    best = max(max(q[i], q[i + 1]), max(q[i + 2], q[i + 3]))
+    n_ties = 0
+    for a in range(4):
+        if q[i + a] == best:
+            n_ties += 1
+    k = int(_uniform(base, purpose_key[U_TIE]) * np.float32(n_ties))
+    # greedy = #{a : ties among actions 0..a <= k}, as the torch cumsum computes it
+    seen, greedy = 0, 0
+    for a in range(4):
+        if q[i + a] == best:
+            seen += 1
+        if seen <= k:
+            greedy += 1
+    return greedy
+
+
+@njit(inline="always")
+def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
+    """`kshare_torch.learners.q_update_flat` for one row."""
+    j = rs_next * 4
+    best = np.float32(0.0)
+    if not stop:
+        best = max(max(q[j], q[j + 1]), max(q[j + 2], q[j + 3]))
+    target = reward + gamma * best
+    q[qi] = one_minus_alpha * q[qi] + alpha * target
+
+
+@njit(inline="always")
+def _world_step(x, a, goal, u_slip, u_puddle, W):
+    """`envs.world.transition` for one agent: (s_next, goal reward, puddle reward, term)."""
+    next_state, moved, is_puddle, puddle_values, thresholds, goal_reward = W
+    branch = (1 if u_slip >= thresholds[0] else 0) + (1 if u_slip >= thresholds[1] else 0)
+    s_next = next_state[x, moved[a, branch]]
+    term = s_next == goal
+    r_goal = goal_reward if term else np.float32(0.0)
+    r_puddle = np.float32(0.0)
+    if is_puddle[s_next]:
+        level = (1 if u_puddle >= thresholds[2] else 0) + (1 if u_puddle >= thresholds[3] else 0)
+        r_puddle = puddle_values[level]
+    return s_next, r_goal, r_puddle, term
+
+
+@njit(inline="always")
+def _sample(kind, pair, agent_pair, u, M, S):
+    """The model's imaginary step from a pair: (observed, s_next, slot, reward); as
+    `SlotModel.sample_pairs` / `DenseModel.sample_pairs`: successors walked in increasing s'."""
+    successor, count, _, pair_count, _, common, task, _ = M
+    if pair_count[pair] == 0:
+        return False, 0, 0, np.float32(0.0)
+    if kind == SLOT:
+        width = successor.shape[1]
+        total = 0
+        for k in range(width):
+            if successor[pair, k] >= 0:
+                total += count[pair * width + k]
+        target = min(int(u * np.float32(total)), max(total - 1, 0))
+        # Walk the used slots in increasing successor (a few slots: a selection, no sort).
+        cumulative, previous, slot = 0, -1, 0
+        while True:
+            slot = -1
+            for k in range(width):
+                sk = successor[pair, k]
+                if sk > previous and (slot < 0 or sk < successor[pair, slot]):
+                    slot = k
+            if slot < 0:  # counts and successors disagree: never with the model's own writes
+                return False, 0, 0, np.float32(0.0)
+            cumulative += count[pair * width + slot]
+            if cumulative > target:
+                break
+            previous = successor[pair, slot]
+        s_next = successor[pair, slot]
+    else:  # DENSE: one cell per successor
+        width = S
+        total = 0
+        for k in range(S):
+            total += count[pair * S + k]
+        target = min(int(u * np.float32(total)), max(total - 1, 0))
+        cumulative, slot = 0, S - 1
+        for k in range(S):
+            cumulative += count[pair * S + k]
+            if cumulative > target:
+                slot = k
+                break
+        s_next = slot
+    reward = common[pair * width + slot, 0] + task[agent_pair * width + slot, 0]
+    return True, s_next, slot, reward
+
+
+@njit(inline="always")
+def _observe(kind, n_obs, ob_row, ob_pair, ob_agent_pair, ob_next, ob_common, ob_task,
+             ob_slot, ob_ok, group, M, S, eta, one_minus_eta, overflow):
+    """One tick's real transitions of a block into its group models, in agent order:
+    `SlotModel.observe_pairs` / `DenseModel.observe_pairs` and `_ModelBase._apply`."""
+    successor, count, used, pair_count, pairs_seen, common, task, eta_powers = M
+    width = successor.shape[1] if kind == SLOT else S
+    for j in range(n_obs):
+        ob_ok[j] = True
+        if kind == DENSE:
+            ob_slot[j] = ob_next[j]
+            continue
+        ob_slot[j] = -1
+        for k in range(width):
+            if successor[ob_pair[j], k] == ob_next[j]:
+                ob_slot[j] = k
+    if kind == SLOT:
+        # New successors of a pair take slots in increasing s' (the torch engine sorts the
+        # new (pair, s') keys); rows with the same new key share its slot.
+        for j in range(n_obs):
+            if ob_slot[j] >= 0:
+                continue
+            pair, first_new = ob_pair[j], True
+            for i in range(j):
+                if ob_pair[i] == pair and ob_slot[i] < -1:
+                    first_new = False
+            if not first_new:
+                continue  # this pair's new keys were ranked with an earlier row's
+            # rank the distinct new successors of this pair; mark them with -2 - rank
+            while True:
+                smallest = -1
+                for i in range(j, n_obs):
+                    if ob_pair[i] == pair and ob_slot[i] == -1:
+                        if smallest < 0 or ob_next[i] < smallest:
+                            smallest = ob_next[i]
+                if smallest < 0:
+                    break
+                k = used[pair]
+                for i in range(j, n_obs):
+                    if ob_pair[i] == pair and ob_slot[i] == -1 and ob_next[i] == smallest:
+                        ob_slot[i] = -2 - k
+                if k < width:
+                    successor[pair, k] = smallest
+                    used[pair] += 1
+                else:
+                    overflow[0] = True
+        for j in range(n_obs):
+            if ob_slot[j] < -1:
+                ob_slot[j] = -2 - ob_slot[j]
+                if ob_slot[j] >= width:
+                    ob_ok[j] = False  # dropped; `SlotModel.check` raises at the sync
+    # eq. 4 per cell: the rows of one cell in agent order, in the closed form
+    for j in range(n_obs):
+        if not ob_ok[j]:
+            continue
+        cell = ob_pair[j] * width + ob_slot[j]
+        first = True
+        m = 0
+        for i in range(n_obs):
+            if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
+                if i < j:
+                    first = False
+                m += 1
+        if first:
+            ema_sum = np.float32(0.0)
+            pos = 0
+            for i in range(j, n_obs):
+                if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
+                    weight = one_minus_eta * eta_powers[m - 1 - pos]
+                    ema_sum = ema_sum + weight * ob_common[i]
+                    pos += 1
+            common[cell, 0] = eta_powers[m] * common[cell, 0] + ema_sum
+    for j in range(n_obs):
+        if not ob_ok[j]:
+            continue
+        pair = ob_pair[j]
+        if pair_count[pair] == 0:  # before this tick's rows: count the pair once
+            first = True
+            for i in range(j):
+                if ob_ok[i] and ob_pair[i] == pair:
+                    first = False
+            if first:
+                pairs_seen[group[ob_row[j]]] += 1
+    for j in range(n_obs):
+        if not ob_ok[j]:
+            continue
+        pair_count[ob_pair[j]] += 1
+        count[ob_pair[j] * width + ob_slot[j]] += 1
+        tc = ob_agent_pair[j] * width + ob_slot[j]
+        task[tc, 0] = eta * task[tc, 0] + one_minus_eta * ob_task[j]
+
+
+@njit(inline="always")
+def _plan(n, x, a, s_next, reward, term, base, Dm, q, purpose_key, S, n_plan, one_minus_alpha,
+          alpha, gamma):
+    """Dyna-Q (`TabularBatch._plan`): record the real step, then n planning updates."""
+    d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
+    pair = x * 4 + a
+    idx = n * S * 4 + pair
+    if not d_seen[idx]:
+        visited[n, n_visited[n]] = pair
+        n_visited[n] += 1
+    d_seen[idx] = True
+    d_next[idx], d_reward[idx], d_term[idx] = s_next, reward, term
+    nv = n_visited[n]
+    for i in range(n_plan):
+        u = _uniform(base, purpose_key[U_PLAN + i])
+        k = min(int(u * np.float32(nv)), max(nv - 1, 0))
+        j = n * S * 4 + visited[n, k]
+        _q_update(q, j, d_reward[j], n * S + d_next[j], d_term[j], one_minus_alpha, alpha,
+                  gamma)
+
+
+@njit(cache=True)
+def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
+    """Ticks tick0.. of one block, `rows` in agent order; returns 1 + the last tick in which
+    a row of the block acted (tick0 if none did)."""
+    (key, start, goal, group, p, trial_mode, horizon, budget, uses_model, visit_base,
+     purpose_key) = R
+    (s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps, q,
+     known_goal, metrics, visits, overflow) = X
+    (S, T1, step_cap, n_plan, valid_pairs, epsilon, one_minus_alpha, alpha, gamma, eta,
+     one_minus_eta) = C
+    has_model = kind == SLOT or kind == DENSE
+    n_rows = rows.shape[0]
+    ob_row = np.empty(n_rows, dtype=np.int64)
+    ob_pair = np.empty(n_rows, dtype=np.int64)
+    ob_agent_pair = np.empty(n_rows, dtype=np.int64)
+    ob_next = np.empty(n_rows, dtype=np.int64)
+    ob_slot = np.empty(n_rows, dtype=np.int64)
+    ob_ok = np.empty(n_rows, dtype=np.bool_)
+    ob_common = np.empty(n_rows, dtype=np.float32)
+    ob_task = np.empty(n_rows, dtype=np.float32)
+    ended = np.zeros(n_rows, dtype=np.bool_)
+    ended_term = np.zeros(n_rows, dtype=np.bool_)
+    new_trial_choice = np.zeros(n_rows, dtype=np.bool_)
+    last = tick0
+    for t in range(n_ticks):
+        tick = tick0 + t
+        salt = _tick_salt(tick)
+        n_obs = 0
+        any_active = False
+        for i in range(n_rows):
+            n = rows[i]
+            ended[i] = False
+            if not active[n]:
+                continue
+            any_active = True
+            base = _mix32(key[n] ^ salt)
+            real = True
+            choice = True
+            ims = s[n]
+            if has_model:
+                choice = _uniform(base, purpose_key[U_CHOICE]) < p[n]
+                real = trial_real[n] if trial_mode[n] else choice
+                # A fresh rollout starts from the real state (step mode) or the start (trial).
+                if im_len[n] == 0:
+                    ims = start[n] if trial_mode[n] else s[n]
+                else:
+                    ims = im_s[n]
+            x = s[n] if real else ims
+            qrow = (n * S + x) * 4
+            a = _epsilon_greedy(q, qrow, base, purpose_key, epsilon)
+            qi = qrow + a
+            if real:
+                s_next, r_goal, r_puddle, term = _world_step(
+                    x, a, goal[n], _uniform(base, purpose_key[U_WORLD]),
+                    _uniform(base, purpose_key[U_WORLD + 1]), W)
+                r_real = r_goal + r_puddle
+                _q_update(q, qi, r_real, n * S + s_next, term, one_minus_alpha, alpha, gamma)
+                if has_model:
+                    im_s[n] = ims
+                    if uses_model[n]:
+                        ob_row[n_obs] = n
+                        ob_pair[n_obs] = (group[n] * S + x) * 4 + a
+                        ob_agent_pair[n_obs] = qi
+                        ob_next[n_obs] = s_next
+                        ob_common[n_obs] = r_puddle if _COMMON_KIND == _PUDDLE else r_goal
+                        ob_task[n_obs] = r_goal if _TASK_KIND == _GOAL else r_puddle
+                        n_obs += 1
+                elif kind == DYNA:
+                    _plan(n, x, a, s_next, r_real, term, base, Dm, q, purpose_key, S, n_plan,
+                          one_minus_alpha, alpha, gamma)
+                    acc[n, 4] += n_plan
+                    imag_steps[n] += n_plan
+                if term:
+                    known_goal[n * S + s_next] = True
+                visits[visit_base[n * T1 + trials_done[n]] + x] += 1
+                real_steps[n] += 1
+                acc[n, 0] += 1.0
+                acc[n, 1] += r_real
+                if r_puddle != 0:
+                    acc[n, 2] += 1.0
+                if term or acc[n, 0] >= step_cap:
+                    ended[i] = True
+                    ended_term[i] = term
+                    new_trial_choice[i] = choice
+                else:
+                    s[n] = s_next
+            else:
+                pair = (group[n] * S + x) * 4 + a
+                observed, s_im, _, r_im = _sample(kind, pair, qi, _uniform(
+                    base, purpose_key[U_MODEL]), M, S)
+                stop_im = observed and known_goal[n * S + s_im]
+                length = 0
+                if observed:
+                    _q_update(q, qi, r_im, n * S + s_im, stop_im, one_minus_alpha, alpha,
+                              gamma)
+                    acc[n, 4] += 1.0
+                    imag_steps[n] += 1
+                    length = im_len[n] + 1
+                    im_s[n] = s_im
+                else:
+                    im_s[n] = ims
+                # Rollouts end at a known own goal, an unobserved pair, or after H steps.
+                if not observed or stop_im or length >= horizon[n]:
+                    im_len[n] = 0
+                    if trial_mode[n]:  # the next trial is real w.p. p
+                        trial_real[n] = choice
+                else:
+                    im_len[n] = length
+        if not any_active:
+            break
+        last = tick + 1
+        if n_obs:
+            _observe(kind, n_obs, ob_row, ob_pair, ob_agent_pair, ob_next, ob_common, ob_task,
+                     ob_slot, ob_ok, group, M, S, eta, one_minus_eta, overflow)
+        for i in range(n_rows):
+            if not ended[i]:
+                continue
+            n = rows[i]
+            acc[n, 3] = 1.0 if ended_term[i] else 0.0
+            if has_model:
+                acc[n, 5] = np.float32(M[4][group[n]]) / valid_pairs
+            elif kind == DYNA:
+                acc[n, 5] = np.float32(Dm[5][n]) / valid_pairs
+            else:
+                acc[n, 5] = 0.0
+            for f in range(acc.shape[1]):
+                metrics[n, trials_done[n], f] = acc[n, f]
+                acc[n, f] = 0.0
+            trials_done[n] += 1
+            s[n] = start[n]
+            if has_model and trial_mode[n]:
+                trial_real[n] = new_trial_choice[i]
+            active[n] = trials_done[n] < budget[n]
+    return last
+
+
+@njit(cache=True, parallel=True)
+def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
+    """Every block for n_ticks ticks from tick0; block b is the rows
+    order[blocks[b]:blocks[b + 1]]. Returns 1 + the last tick any row acted in."""
+    last = np.empty(blocks.shape[0] - 1, dtype=np.int64)
+    for b in prange(blocks.shape[0] - 1):
+        last[b] = _run_block(order[blocks[b]:blocks[b + 1]], tick0, n_ticks, R, X, C, W,
+                             kind, M, Dm)
+    return last.max()
+
+
+# --- the driver -----------------------------------------------------------------------------
+
+
+def supports(batch: TabularBatch) -> str | None:
+    """Why the fused engine cannot run this batch, or None when it can."""
+    if batch.world.device.type != "cpu":
+        return "the fused engine runs on the CPU; use --engine torch for CUDA"
+    model = batch.model
+    if model is not None and (model.common.shape[1] != 1 or model.task.shape[1] != 1):
+        return "the fused engine handles one common and one task reward kind"
+    return None
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    """A numpy view of a CPU tensor's storage (no copy): the kernel writes the batch."""
+    assert t.is_contiguous(), "the fused engine works in place on contiguous tensors"
+    return t.numpy()
+
+
+class FusedEngine:
+    """Runs a `TabularBatch` in compiled chunks of ticks; the batch's tensors are the state.
+
+    Args:
+        batch: a batch built by `TabularBatch(cfgs)` on the CPU, not compacted.
+        threads: numba threads over the blocks (0: numba's default, one per core).
+    """
+
+    def __init__(self, batch: TabularBatch, threads: int = 0):
+        why = supports(batch)
+        if why:
+            raise ValueError(why)
+        batch.expand()  # the kernel skips finished rows itself; it needs every row
+        self.batch, self.threads = batch, threads
+        cfg, S = batch.cfg, batch.n_states
+        # Blocks are groups: rows of different groups never touch each other's tables (a
+        # Dyna-Q or Q-learning row is a group of its own). In agent order inside a group.
+        group = batch.group.numpy() if batch.model is not None else np.arange(batch.n_rows)
+        self.order = np.lexsort((np.arange(batch.n_rows), group)).astype(np.int64)
+        starts = np.flatnonzero(np.diff(group[self.order])) + 1
+        self.blocks = np.concatenate([[0], starts, [batch.n_rows]]).astype(np.int64)
+        b = batch
+        self.R = (_np(b.streams.key), _np(b.start), _np(b.goal), _np(b.group), _np(b.p),
+                  _np(b.trial_mode), _np(b.horizon), _np(b.budget), _np(b.uses_model),
+                  _np(b._c.visit_base), _np(b.streams.purpose_key))
+        overflow = (b.model.overflowed.view(1) if isinstance(b.model, SlotModel)
+                    else torch.zeros(1, dtype=torch.bool))
+        self.X = (_np(b.s), _np(b.im_s), _np(b.im_len), _np(b.trial_real), _np(b.trial_acc),
+                  _np(b.trials_done), _np(b.active), _np(b.real_steps), _np(b.imag_steps),
+                  _np(b.q.view(-1)), _np(b.known_goal), _np(b.metrics), _np(b.visits),
+                  _np(overflow))
+        f32 = np.float32
+        self.C = (S, b.max_trials + 1, cfg.step_cap, cfg.planning_steps if b.dyna else 0,
+                  f32(b.valid_pairs), f32(cfg.epsilon), f32(1 - cfg.alpha), f32(cfg.alpha),
+                  f32(cfg.gamma), f32(cfg.eta), f32(1 - cfg.eta))
+        self.W = kernel_tables(b.world)
+        empty_i, empty_f = np.zeros(1, np.int64), np.zeros((1, 1), np.float32)
+        md = b.model
+        if isinstance(md, SlotModel):
+            self.kind = SLOT
+            self.M = (_np(md.successor), _np(md.count), _np(md.used), _np(md.pair_count),
+                      _np(md.pairs_seen), _np(md.common), _np(md.task), _np(md.eta_powers))
+        elif isinstance(md, DenseModel):
+            self.kind = DENSE
+            self.M = (np.zeros((1, 1), np.int64), _np(md.count), empty_i, _np(md.pair_count),
+                      _np(md.pairs_seen), _np(md.common), _np(md.task), _np(md.eta_powers))
+        else:
+            self.kind = DYNA if b.dyna else NO_MODEL
+            self.M = (np.zeros((1, 1), np.int64), empty_i, empty_i, empty_i, empty_i, empty_f,
+                      empty_f, np.zeros(1, np.float32))
+        d = b.dyna_model
+        if d is not None:
+            self.Dm = (_np(d.next_state), _np(d.reward), _np(d.terminal), _np(d.seen),
+                       _np(d.visited), _np(d.n_visited))
+        else:
+            self.Dm = (empty_i, np.zeros(1, np.float32), np.zeros(1, np.bool_),
+                       np.zeros(1, np.bool_), np.zeros((1, 1), np.int64), empty_i)
+
+    def ticks(self, n_ticks: int) -> int:
+        """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted
+        in (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
+        b = self.batch
+        threads = self.threads or numba.config.NUMBA_NUM_THREADS
+        previous = numba.get_num_threads()
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        try:
+            with numba.parallel_chunksize(1):  # blocks finish at different ticks: deal one
+                last = _run_ticks(self.order, self.blocks, b.tick, n_ticks, self.R, self.X,
+                                  self.C, self.W, self.kind, self.M, self.Dm)
+        finally:
+            numba.set_num_threads(previous)
+        b.tick += n_ticks
+        # The next torch step reads visit_base (the visit band of each row's trial count).
+        b.visit_base = b._c.visit_base.index_select(0, b._c.rowT + b.trials_done)
+        b._u_block = None
+        return int(last)
+
+    def run(self, progress=None) -> None:
+        """Tick until every agent has its trials, as `TabularBatch.run` does (same final
+        tick); `progress(done, real, imag)` runs between chunks."""
+        b = self.batch
+        chunk = SYNC
+        while bool(b.active.any()):
+            t0 = time.perf_counter()
+            start = b.tick
+            last = self.ticks(chunk)
+            if b.model is not None and hasattr(b.model, "check"):
+                b.model.check()
+            if not bool(b.active.any()):
+                # The torch engine stops at the first sync after the last row finished.
+                b.tick = start + SYNC * math.ceil((last - start) / SYNC)
+            if progress is not None:
+                progress(int(b.n_trials), int(b.n_real), int(b.n_imag))
+            seconds = time.perf_counter() - t0
+            # Aim at CHUNK_SECONDS per call, in whole syncs, growing at most 4x at a time.
+            scale = CHUNK_SECONDS / max(seconds, 1e-3)
+            chunk = SYNC * max(1, min(4 * chunk // SYNC, int(chunk * scale) // SYNC))
+
+
+def warm_up() -> float:
+    """Compile the kernels (or load them from numba's cache) on a tiny batch; seconds taken.
+
+    `make test` calls it once before its workers start, so the suite compiles at most once.
+    """
+    from trainers.config import TrainConfig
+
+    t0 = time.perf_counter()
+    cfg = TrainConfig(case=6, runs=1, trials=1, step_cap=5, map="maze9",
+                      agents="0,0:8,8;8,8:0,0", groups="all").resolved()
+    FusedEngine(TabularBatch([cfg]), threads=1).ticks(SYNC)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"fused engine ready ({warm_up():.1f} s: compiled, or loaded from numba's cache)")
