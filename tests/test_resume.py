@@ -16,6 +16,11 @@ from trainers.cli import main
 
 ARGS = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--groups", "all",
         "--runs", "2", "--trials", "12", "--step-cap", "300", "--seed", "5", "--no-progress"]
+TORCH_ARGS = [*ARGS, "--engine", "torch"]
+# The fused engine makes this run in a fraction of a second: a bigger one (~3 s here) leaves
+# time to kill it between its checkpoints (one after each chunk of ticks).
+FUSED_ARGS = ["--case", "3", "--runs", "12", "--trials", "300", "--seed", "5", "--no-progress",
+              "--engine", "fused"]
 # The DQN learner's ticks cost ~10x the tabular one's: fewer trials keep the test short
 # (two runs of ~10 s here) while its checkpoints still come before the end.
 DQN_ARGS = [*ARGS[:ARGS.index("--trials")], "--trials", "4", "--step-cap", "200", "--seed", "5",
@@ -36,7 +41,8 @@ def same_final(a, b) -> bool:
         for k in fa)
 
 
-@pytest.mark.parametrize("args", [ARGS, DQN_ARGS], ids=["tabular", "dqn"])
+@pytest.mark.parametrize("args", [TORCH_ARGS, FUSED_ARGS, DQN_ARGS],
+                         ids=["tabular-torch", "tabular-fused", "dqn"])
 def test_a_run_killed_after_a_checkpoint_resumes_to_byte_identical_results(tmp_path, args):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     main(["run", *args, "--out", str(whole)])
@@ -68,3 +74,41 @@ def test_resume_of_a_complete_run_is_refused_with_a_message(tmp_path, capsys):
         main(["run", "--resume", str(tmp_path / "r")])
     assert exit_info.value.code == 2
     assert "already complete" in capsys.readouterr().err
+
+
+def _interrupted_run(tmp_path):
+    """A run folder as `kshare run` leaves it when killed early: config.json only."""
+    import json
+
+    from trainers.config import TrainConfig, config_dict
+
+    folder = tmp_path / "r"
+    folder.mkdir()
+    cfg = TrainConfig(map="maze9", agents="0,0:8,8;8,8:0,0", runs=2, trials=3).resolved()
+    (folder / "config.json").write_text(json.dumps(config_dict(cfg)))
+    return folder
+
+
+def test_resume_with_a_checkpoint_of_another_config_exits_2_with_the_fix(tmp_path, capsys):
+    from trainers import checkpoint
+    from trainers.config import TrainConfig
+    from trainers.tabular import TabularBatch
+
+    folder = _interrupted_run(tmp_path)
+    other = TabularBatch([TrainConfig(case=3, runs=1, trials=2).resolved()])
+    checkpoint.save(other, folder / "checkpoint-0.pt", {"outs": [str(folder)]})
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--resume", str(folder), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "checkpoint-0.pt: the checkpoint does not fit this config" in err
+    assert "delete it to start the run again" in err and "Traceback" not in err
+
+
+def test_resume_with_a_torn_checkpoint_exits_2_with_the_fix(tmp_path, capsys):
+    folder = _interrupted_run(tmp_path)
+    (folder / "checkpoint-0.pt").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--resume", str(folder), "--no-progress"])
+    assert exit_info.value.code == 2
+    assert "unreadable checkpoint" in capsys.readouterr().err

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from trainers.config import ConfigError
 from trainers.tabular import TabularBatch
 
 
@@ -57,16 +58,17 @@ def batch_state(batch: TabularBatch) -> dict:
 def restore(batch: TabularBatch, state: dict) -> None:
     """Load `batch_state` output into a batch built from the same configs."""
     if state.get("format") != FORMAT:
-        raise ValueError("checkpoint written by another version of kshare_torch")
+        raise ConfigError("written by another version of kshare_torch")
     owners = _owners(batch)
     for key, value in state.items():
         if "." not in key:
             continue
         name, attr = key.split(".", 1)
-        current = getattr(owners[name], attr)
-        if current.shape != value.shape:
-            raise ValueError(f"checkpoint does not fit this config ({key}: "
-                             f"{tuple(value.shape)} against {tuple(current.shape)})")
+        current = getattr(owners.get(name), attr, None)
+        if not isinstance(current, torch.Tensor) or current.shape != value.shape:
+            found = "missing" if current is None else tuple(getattr(current, "shape", ()))
+            raise ConfigError(f"does not fit this config ({key}: {tuple(value.shape)} "
+                              f"against {found})")
         current.copy_(value)  # in place, so views between attributes stay views
     batch.tick = state["tick"]
 
@@ -82,7 +84,12 @@ def save(batch: TabularBatch, path: Path, extra: dict | None = None, state_of=No
 
 
 def load(path: Path) -> dict:
-    return torch.load(path, weights_only=True)
+    """The checkpoint's state; a ConfigError (one line, exit 2) if it cannot be read."""
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as err:  # torch raises several kinds for a torn or foreign file
+        raise ConfigError(f"{path}: unreadable checkpoint ({type(err).__name__}); delete it "
+                          "to start the run again") from None
 
 
 class Checkpointer:

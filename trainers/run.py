@@ -106,8 +106,12 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
             path = Path(checkpoints.folder) / f"checkpoint-{tag}{n}.pt"
             if path.is_file():
                 state = checkpoint.load(path)
-                if state["extra"].get("outs") == names:
-                    checkpoint.restore(batch, state)
+                if state.get("extra", {}).get("outs") == names:
+                    try:
+                        checkpoint.restore(batch, state)
+                    except ConfigError as err:
+                        raise ConfigError(f"{path}: the checkpoint {err}; delete it to start "
+                                          "the run again") from None
                     elapsed = state["extra"].get("elapsed", 0.0)
                     bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
         bar.start_batch()
