@@ -98,7 +98,7 @@ def uniforms_block(key, purpose_key, tick, n_ticks):
 # --- the pieces of a tick -------------------------------------------------------------------
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _epsilon_greedy(q, i, base, purpose_key, epsilon):
     """`kshare_torch.learners.epsilon_greedy` for the four Q-values q[i:i+4]; draws only
     the uniforms it reads (the random action's or the tie's)."""
@@ -120,7 +120,7 @@ def _epsilon_greedy(q, i, base, purpose_key, epsilon):
     return greedy
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
     """`kshare_torch.learners.q_update_flat` for one row."""
     j = rs_next * 4
@@ -131,10 +131,10 @@ def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
     q[qi] = one_minus_alpha * q[qi] + alpha * target
 
 
-@njit(inline="always")
-def _world_step(x, a, goal, u_slip, u_puddle, W):
+@njit(cache=True)
+def _world_step(x, a, goal, u_slip, u_puddle, next_state, moved, is_puddle, puddle_values,
+                thresholds, goal_reward):
     """`envs.world.transition` for one agent: (s_next, goal reward, puddle reward, term)."""
-    next_state, moved, is_puddle, puddle_values, thresholds, goal_reward = W
     branch = (1 if u_slip >= thresholds[0] else 0) + (1 if u_slip >= thresholds[1] else 0)
     s_next = next_state[x, moved[a, branch]]
     term = s_next == goal
@@ -146,11 +146,10 @@ def _world_step(x, a, goal, u_slip, u_puddle, W):
     return s_next, r_goal, r_puddle, term
 
 
-@njit(inline="always")
-def _sample(kind, pair, agent_pair, u, M, S):
+@njit(cache=True)
+def _sample(kind, pair, agent_pair, u, successor, count, pair_count, common, task, S):
     """The model's imaginary step from a pair: (observed, s_next, slot, reward); as
     `SlotModel.sample_pairs` / `DenseModel.sample_pairs`: successors walked in increasing s'."""
-    successor, count, _, pair_count, _, common, task, _ = M
     if pair_count[pair] == 0:
         return False, 0, 0, np.float32(0.0)
     if kind == SLOT:
@@ -192,103 +191,10 @@ def _sample(kind, pair, agent_pair, u, M, S):
     return True, s_next, slot, reward
 
 
-@njit(inline="always")
-def _observe(kind, n_obs, ob_row, ob_pair, ob_agent_pair, ob_next, ob_common, ob_task,
-             ob_slot, ob_ok, group, M, S, eta, one_minus_eta, overflow):
-    """One tick's real transitions of a block into its group models, in agent order:
-    `SlotModel.observe_pairs` / `DenseModel.observe_pairs` and `_ModelBase._apply`."""
-    successor, count, used, pair_count, pairs_seen, common, task, eta_powers = M
-    width = successor.shape[1] if kind == SLOT else S
-    for j in range(n_obs):
-        ob_ok[j] = True
-        if kind == DENSE:
-            ob_slot[j] = ob_next[j]
-            continue
-        ob_slot[j] = -1
-        for k in range(width):
-            if successor[ob_pair[j], k] == ob_next[j]:
-                ob_slot[j] = k
-    if kind == SLOT:
-        # New successors of a pair take slots in increasing s' (the torch engine sorts the
-        # new (pair, s') keys); rows with the same new key share its slot.
-        for j in range(n_obs):
-            if ob_slot[j] >= 0:
-                continue
-            pair, first_new = ob_pair[j], True
-            for i in range(j):
-                if ob_pair[i] == pair and ob_slot[i] < -1:
-                    first_new = False
-            if not first_new:
-                continue  # this pair's new keys were ranked with an earlier row's
-            # rank the distinct new successors of this pair; mark them with -2 - rank
-            while True:
-                smallest = -1
-                for i in range(j, n_obs):
-                    if ob_pair[i] == pair and ob_slot[i] == -1:
-                        if smallest < 0 or ob_next[i] < smallest:
-                            smallest = ob_next[i]
-                if smallest < 0:
-                    break
-                k = used[pair]
-                for i in range(j, n_obs):
-                    if ob_pair[i] == pair and ob_slot[i] == -1 and ob_next[i] == smallest:
-                        ob_slot[i] = -2 - k
-                if k < width:
-                    successor[pair, k] = smallest
-                    used[pair] += 1
-                else:
-                    overflow[0] = True
-        for j in range(n_obs):
-            if ob_slot[j] < -1:
-                ob_slot[j] = -2 - ob_slot[j]
-                if ob_slot[j] >= width:
-                    ob_ok[j] = False  # dropped; `SlotModel.check` raises at the sync
-    # eq. 4 per cell: the rows of one cell in agent order, in the closed form
-    for j in range(n_obs):
-        if not ob_ok[j]:
-            continue
-        cell = ob_pair[j] * width + ob_slot[j]
-        first = True
-        m = 0
-        for i in range(n_obs):
-            if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
-                if i < j:
-                    first = False
-                m += 1
-        if first:
-            ema_sum = np.float32(0.0)
-            pos = 0
-            for i in range(j, n_obs):
-                if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
-                    weight = one_minus_eta * eta_powers[m - 1 - pos]
-                    ema_sum = ema_sum + weight * ob_common[i]
-                    pos += 1
-            common[cell, 0] = eta_powers[m] * common[cell, 0] + ema_sum
-    for j in range(n_obs):
-        if not ob_ok[j]:
-            continue
-        pair = ob_pair[j]
-        if pair_count[pair] == 0:  # before this tick's rows: count the pair once
-            first = True
-            for i in range(j):
-                if ob_ok[i] and ob_pair[i] == pair:
-                    first = False
-            if first:
-                pairs_seen[group[ob_row[j]]] += 1
-    for j in range(n_obs):
-        if not ob_ok[j]:
-            continue
-        pair_count[ob_pair[j]] += 1
-        count[ob_pair[j] * width + ob_slot[j]] += 1
-        tc = ob_agent_pair[j] * width + ob_slot[j]
-        task[tc, 0] = eta * task[tc, 0] + one_minus_eta * ob_task[j]
-
-
-@njit(inline="always")
-def _plan(n, x, a, s_next, reward, term, base, Dm, q, purpose_key, S, n_plan, one_minus_alpha,
-          alpha, gamma):
+@njit(cache=True)
+def _plan(n, x, a, s_next, reward, term, base, d_next, d_reward, d_term, d_seen, visited,
+          n_visited, q, purpose_key, S, n_plan, one_minus_alpha, alpha, gamma):
     """Dyna-Q (`TabularBatch._plan`): record the real step, then n planning updates."""
-    d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
     pair = x * 4 + a
     idx = n * S * 4 + pair
     if not d_seen[idx]:
@@ -315,6 +221,10 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
      known_goal, metrics, visits, overflow) = X
     (S, T1, step_cap, n_plan, valid_pairs, epsilon, one_minus_alpha, alpha, gamma, eta,
      one_minus_eta) = C
+    # Unpacked once: a tuple unpacked in the hot loop costs reference counts per array.
+    next_state, moved, is_puddle, puddle_values, thresholds, goal_reward = W
+    successor, count, used, pair_count, pairs_seen, common, task, eta_powers = M
+    d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
     has_model = kind == SLOT or kind == DENSE
     n_rows = rows.shape[0]
     ob_row = np.empty(n_rows, dtype=np.int64)
@@ -359,7 +269,8 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
             if real:
                 s_next, r_goal, r_puddle, term = _world_step(
                     x, a, goal[n], _uniform(base, purpose_key[U_WORLD]),
-                    _uniform(base, purpose_key[U_WORLD + 1]), W)
+                    _uniform(base, purpose_key[U_WORLD + 1]), next_state, moved, is_puddle,
+                    puddle_values, thresholds, goal_reward)
                 r_real = r_goal + r_puddle
                 _q_update(q, qi, r_real, n * S + s_next, term, one_minus_alpha, alpha, gamma)
                 if has_model:
@@ -373,8 +284,9 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
                         ob_task[n_obs] = r_goal if _TASK_KIND == _GOAL else r_puddle
                         n_obs += 1
                 elif kind == DYNA:
-                    _plan(n, x, a, s_next, r_real, term, base, Dm, q, purpose_key, S, n_plan,
-                          one_minus_alpha, alpha, gamma)
+                    _plan(n, x, a, s_next, r_real, term, base, d_next, d_reward, d_term, d_seen,
+                          visited, n_visited, q, purpose_key, S, n_plan, one_minus_alpha,
+                          alpha, gamma)
                     acc[n, 4] += n_plan
                     imag_steps[n] += n_plan
                 if term:
@@ -394,7 +306,7 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
             else:
                 pair = (group[n] * S + x) * 4 + a
                 observed, s_im, _, r_im = _sample(kind, pair, qi, _uniform(
-                    base, purpose_key[U_MODEL]), M, S)
+                    base, purpose_key[U_MODEL]), successor, count, pair_count, common, task, S)
                 stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
@@ -416,18 +328,104 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
         if not any_active:
             break
         last = tick + 1
+        # The tick's real transitions enter the group models in agent order, as
+        # `SlotModel.observe_pairs` / `DenseModel.observe_pairs` and `_ModelBase._apply` do.
+        # Written out here, not called: a numba call with this many array arguments costs
+        # ~100 ns (reference counts), more than the work itself.
         if n_obs:
-            _observe(kind, n_obs, ob_row, ob_pair, ob_agent_pair, ob_next, ob_common, ob_task,
-                     ob_slot, ob_ok, group, M, S, eta, one_minus_eta, overflow)
+            width = successor.shape[1] if kind == SLOT else S
+            for j in range(n_obs):
+                ob_ok[j] = True
+                if kind == DENSE:
+                    ob_slot[j] = ob_next[j]
+                    continue
+                ob_slot[j] = -1
+                for k in range(width):
+                    if successor[ob_pair[j], k] == ob_next[j]:
+                        ob_slot[j] = k
+            if kind == SLOT:
+                # New successors of a pair take slots in increasing s' (the torch engine sorts the
+                # new (pair, s') keys); rows with the same new key share its slot.
+                for j in range(n_obs):
+                    if ob_slot[j] >= 0:
+                        continue
+                    pair, first_new = ob_pair[j], True
+                    for i in range(j):
+                        if ob_pair[i] == pair and ob_slot[i] < -1:
+                            first_new = False
+                    if not first_new:
+                        continue  # this pair's new keys were ranked with an earlier row's
+                    # rank the distinct new successors of this pair; mark them with -2 - rank
+                    while True:
+                        smallest = -1
+                        for i in range(j, n_obs):
+                            if ob_pair[i] == pair and ob_slot[i] == -1:
+                                if smallest < 0 or ob_next[i] < smallest:
+                                    smallest = ob_next[i]
+                        if smallest < 0:
+                            break
+                        k = used[pair]
+                        for i in range(j, n_obs):
+                            if ob_pair[i] == pair and ob_slot[i] == -1 and ob_next[i] == smallest:
+                                ob_slot[i] = -2 - k
+                        if k < width:
+                            successor[pair, k] = smallest
+                            used[pair] += 1
+                        else:
+                            overflow[0] = True
+                for j in range(n_obs):
+                    if ob_slot[j] < -1:
+                        ob_slot[j] = -2 - ob_slot[j]
+                        if ob_slot[j] >= width:
+                            ob_ok[j] = False  # dropped; `SlotModel.check` raises at the sync
+            # eq. 4 per cell: the rows of one cell in agent order, in the closed form
+            for j in range(n_obs):
+                if not ob_ok[j]:
+                    continue
+                cell = ob_pair[j] * width + ob_slot[j]
+                first = True
+                m = 0
+                for i in range(n_obs):
+                    if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
+                        if i < j:
+                            first = False
+                        m += 1
+                if first:
+                    ema_sum = np.float32(0.0)
+                    pos = 0
+                    for i in range(j, n_obs):
+                        if ob_ok[i] and ob_pair[i] * width + ob_slot[i] == cell:
+                            weight = one_minus_eta * eta_powers[m - 1 - pos]
+                            ema_sum = ema_sum + weight * ob_common[i]
+                            pos += 1
+                    common[cell, 0] = eta_powers[m] * common[cell, 0] + ema_sum
+            for j in range(n_obs):
+                if not ob_ok[j]:
+                    continue
+                pair = ob_pair[j]
+                if pair_count[pair] == 0:  # before this tick's rows: count the pair once
+                    first = True
+                    for i in range(j):
+                        if ob_ok[i] and ob_pair[i] == pair:
+                            first = False
+                    if first:
+                        pairs_seen[group[ob_row[j]]] += 1
+            for j in range(n_obs):
+                if not ob_ok[j]:
+                    continue
+                pair_count[ob_pair[j]] += 1
+                count[ob_pair[j] * width + ob_slot[j]] += 1
+                tc = ob_agent_pair[j] * width + ob_slot[j]
+                task[tc, 0] = eta * task[tc, 0] + one_minus_eta * ob_task[j]
         for i in range(n_rows):
             if not ended[i]:
                 continue
             n = rows[i]
             acc[n, 3] = 1.0 if ended_term[i] else 0.0
             if has_model:
-                acc[n, 5] = np.float32(M[4][group[n]]) / valid_pairs
+                acc[n, 5] = np.float32(pairs_seen[group[n]]) / valid_pairs
             elif kind == DYNA:
-                acc[n, 5] = np.float32(Dm[5][n]) / valid_pairs
+                acc[n, 5] = np.float32(n_visited[n]) / valid_pairs
             else:
                 acc[n, 5] = 0.0
             for f in range(acc.shape[1]):
