@@ -1,4 +1,5 @@
-"""The benchmark of issue 5: throughput, baselines, memory and scaling of the tabular trainer.
+"""The benchmark of issues 5 and 13: throughput, baselines, memory and scaling of the tabular
+trainer, and the fused CPU engine.
 
     python benchmarks/bench.py            # the full bench (a few minutes on the 2-core box)
     python benchmarks/bench.py --quick    # fewer R values, world sizes and ticks (~1 min)
@@ -23,6 +24,19 @@ Baselines:
 - B, `EnvBatch` below: the library's trainer with its real step driven through
   `PuddleWorldEnv.step` (TorchRL EnvBase) instead of the kernel; bitwise the same results.
 
+The fused engine (`trainers/fused.py`, numba, CPU only; issue 13), section "fused": every
+tabular learner at each R, one thread, on the same window of ticks as the torch rows (the
+same warm-up, the same ticks). One window of the fused engine takes about a millisecond at
+R = 1, so it is repeated on fresh batches (seeds seed, seed + 1, ...) until the fused time
+adds up to `min_seconds` (at most `max_repeats` windows), and updates/s is the sum of the
+updates over the sum of the seconds; a longer window at small R would time a later stage of
+learning than the plain loop's and the torch engine's. The torch engine runs the first
+repeat's batch (same seed, same window) right before it, in the same process; the two engines
+are bitwise equal, so the report warns if they made different numbers of updates there. The
+ratio is per update. The
+compile (or the load from numba's cache) happens before any timing. `--device cuda` skips
+the section (the fused engine runs on the CPU only).
+
 `--device cuda` runs the library's configurations on the GPU (the plain loop stays NumPy on
 the CPU, as a researcher's script would), adds R = 4096 and 32768 to the throughput rows and
 reports each configuration's peak GPU memory (torch.cuda.max_memory_allocated).
@@ -31,6 +45,7 @@ reports each configuration's peak GPU memory (torch.cuda.max_memory_allocated).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import os
@@ -53,8 +68,9 @@ from envs.world import FREE, PUDDLE  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
 from trainers.tabular import TabularBatch  # noqa: E402
 
-CASE_NAMES = {1: "Q-learning (case 1)", 2: "Dyna-Q (case 2)", 6: "proposed, full sharing (6)"}
-LEARNER_OF_CASE = {1: "q", 2: "dyna", 6: "kshare"}
+CASE_NAMES = {1: "Q-learning (case 1)", 2: "Dyna-Q (case 2)", 3: "proposed, no sharing (3)",
+              6: "proposed, full sharing (6)"}
+LEARNER_OF_CASE = {1: "q", 2: "dyna", 3: "kshare", 6: "kshare"}
 TRIALS = 400
 """Real-trial budget of the timed configs: large enough that no agent finishes while timed."""
 
@@ -183,8 +199,11 @@ def _world_and_cfg(spec: dict) -> tuple[World, TrainConfig]:
 
 
 def measure(spec: dict) -> dict:
-    """Run one configuration in this process. spec keys: impl (library, env, plain), case,
-    runs, ticks, warmup, optionally size / agents / groups (a blob world), trials."""
+    """Run one configuration in this process. spec keys: impl (library, env, plain, fused),
+    case, runs, ticks, warmup, optionally size / agents / groups (a blob world), trials;
+    fused: see `measure_fused`."""
+    if spec["impl"] == "fused":
+        return measure_fused(spec)
     torch.set_num_threads(1)
     cuda = spec.get("device", "cpu") == "cuda" and spec["impl"] != "plain"
     if cuda:
@@ -233,6 +252,85 @@ def measure(spec: dict) -> dict:
     return out
 
 
+def _torch_window(cfg: TrainConfig, world: World, warmup: int, ticks: int) -> tuple:
+    """The torch engine (`batch.step()` per tick) on a fresh batch: (updates, seconds)."""
+    batch = TabularBatch([cfg], world=world)
+    for _ in range(warmup):
+        batch.step()
+    n0 = int(batch.n_real + batch.n_imag)
+    t0 = time.perf_counter()
+    for _ in range(ticks):
+        batch.step()
+    n1 = int(batch.n_real + batch.n_imag)  # also a sync point
+    return n1 - n0, time.perf_counter() - t0
+
+
+def _fused_window(cfg: TrainConfig, world: World, warmup: int, ticks: int,
+                  threads: int) -> tuple:
+    """The fused engine on a fresh batch, `warmup` ticks in one call and then `ticks` timed
+    in one call: (updates, seconds, rows, all rows still active)."""
+    from trainers.fused import FusedEngine
+
+    batch = TabularBatch([cfg], world=world)
+    engine = FusedEngine(batch, threads=threads)
+    engine.ticks(warmup)
+    n0 = int(batch.n_real + batch.n_imag)
+    t0 = time.perf_counter()
+    engine.ticks(ticks)
+    seconds = time.perf_counter() - t0
+    n1 = int(batch.n_real + batch.n_imag)
+    return n1 - n0, seconds, batch.n_rows, bool(batch.active.all())
+
+
+def measure_fused(spec: dict) -> dict:
+    """The fused engine on one configuration (CPU). spec keys: case, runs, ticks, warmup as
+    for the library rows; threads (numba thread counts, default [1]; the first one sets the
+    repeats); min_seconds, max_repeats (the window is repeated on fresh batches with seeds
+    seed, seed + 1, ... until the first thread count's fused time reaches min_seconds, at
+    most max_repeats times; each repeat runs every thread count, one after another);
+    torch (default true: first time the torch engine on the seed's batch, same window)."""
+    from trainers.fused import warm_up
+
+    torch.set_num_threads(1)
+    compile_s = warm_up()  # compiled, or loaded from numba's cache: never timed below
+    world, cfg = _world_and_cfg(spec)
+    ticks, warmup = spec["ticks"], spec["warmup"]
+    threads = [int(t) for t in spec.get("threads", [1])]
+    out = dict(spec, compile_s=compile_s)
+    torch_updates = None
+    if spec.get("torch", True):
+        torch_updates, seconds = _torch_window(cfg, world, warmup, ticks)
+        out.update(torch_updates=torch_updates, torch_seconds=seconds,
+                   torch_ups=torch_updates / seconds,
+                   torch_ns_per_update=seconds / max(torch_updates, 1) * 1e9)
+        gc.collect()
+    total = {t: [0, 0.0] for t in threads}
+    first, all_active, repeats = {}, True, 0
+    min_seconds, max_repeats = spec.get("min_seconds", 0.5), max(1, spec.get("max_repeats", 1))
+    while True:
+        c = cfg if repeats == 0 else dataclasses.replace(cfg, seed=cfg.seed + repeats)
+        for t in threads:
+            updates, seconds, rows, active = _fused_window(c, world, warmup, ticks, t)
+            total[t][0] += updates
+            total[t][1] += seconds
+            all_active &= active
+            first.setdefault(t, updates)
+        repeats += 1
+        if total[threads[0]][1] >= min_seconds or repeats >= max_repeats:
+            break
+    by_threads = {str(t): dict(updates=u, seconds=sec, ups=u / sec,
+                               ns_per_update=sec / max(u, 1) * 1e9)
+                  for t, (u, sec) in total.items()}
+    out.update(by_threads[str(threads[0])], by_threads=by_threads, repeats=repeats, rows=rows,
+               states=world.n_states, all_active=all_active,
+               us_per_tick=total[threads[0]][1] / (ticks * repeats) * 1e6)
+    if torch_updates is not None:
+        # Bitwise equal engines: the same seed and window make the same number of updates.
+        out.update(same_updates=all(u == torch_updates for u in first.values()),
+                   x_torch=out["ups"] / out["torch_ups"])
+    return out
+
+
 def run_isolated(spec: dict, inline: bool = False) -> dict:
     """`measure(spec)` in a fresh subprocess (its own ru_maxrss), or here if inline (the
     peak is then the VmHWM mark reset before the config, which includes what the process
@@ -267,7 +365,7 @@ def plan(quick: bool, device: str = "cpu") -> dict[str, list[dict]]:
             ticks = ticks_of[R] // (2 if case == 2 else 1)
             thr.append(dict(impl="library", case=case, runs=R, ticks=ticks, warmup=warmup))
     plain = [dict(impl="plain", case=case, runs=1, warmup=warmup,
-                  ticks=ticks_of[1] // (2 if case == 2 else 1)) for case in (1, 2, 6)]
+                  ticks=ticks_of[1] // (2 if case == 2 else 1)) for case in (1, 2, 3, 6)]
     if not quick:
         plain.append(dict(impl="plain", case=1, runs=8, ticks=ticks_of[8], warmup=warmup))
     env = [dict(impl=impl, case=case, runs=8, ticks=ticks_of[8], warmup=warmup)
@@ -278,6 +376,16 @@ def plan(quick: bool, device: str = "cpu") -> dict[str, list[dict]]:
     target = [dict(impl="library", case=6, runs=16, size=100, agents=64, groups=8,
                    ticks=100 if quick else 300, warmup=50, trials=100)]
     out = {"throughput": thr, "plain": plain, "env": env, "world": world, "target": target}
+    if device == "cpu":  # the fused engine runs on the CPU only
+        repeat = dict(min_seconds=0.1, max_repeats=50) if quick else dict(min_seconds=0.5,
+                                                                          max_repeats=400)
+        fused = [dict(impl="fused", case=case, runs=R, ticks=window // (2 if case == 2 else 1),
+                      warmup=warmup, threads=[1], **repeat)
+                 for case in (1, 2, 3, 6) for R in ((1, 64) if quick else (1, 8, 64, 512))]
+        fused += [dict(impl="fused", case=6, runs=R, ticks=window, warmup=warmup,
+                       threads=[1, 2], torch=False, **repeat)
+                  for R in ((64,) if quick else (64, 512))]
+        out["fused"] = fused
     for spec in (s for specs in out.values() for s in specs):
         spec["device"] = device
     return out
@@ -396,6 +504,7 @@ def report(res: dict[str, list[dict]], quick: bool, wall: float, device: str = "
             f"{'yes' if x >= 3 else 'NO'} |")
     add(f"| peak RSS of the 100x100 target | {t['peak_rss_mib']:.0f} MiB | 4096 MiB | "
         f"{'yes' if ok else 'NO'} |")
+    lines += report_fused(res, plain_best, quick, device)
     inactive = [r for sec in res.values() for r in sec if not r.get("all_active", True)]
     if inactive:
         add("")
@@ -405,12 +514,100 @@ def report(res: dict[str, list[dict]], quick: bool, wall: float, device: str = "
     return "\n".join(lines)
 
 
+def report_fused(res: dict[str, list[dict]], plain_best: dict, quick: bool,
+                 device: str = "cpu") -> list[str]:
+    """The fused engine's section: its rows, threads, and the issue-13 targets."""
+    lines = ["", "### Fused engine (`trainers/fused.py`, numba, CPU)", ""]
+    add = lines.append
+    if device != "cpu":
+        add("Skipped: the fused engine runs on the CPU only, and this bench ran with "
+            f"`--device {device}`.")
+        return lines
+    if not res.get("fused"):
+        add("Not run.")
+        return lines
+    rows = [r for r in res["fused"] if r.get("torch", True)]
+    duo = [r for r in res["fused"] if len(r.get("threads", [1])) > 1]
+    r0 = res["fused"][0]
+    add(f"One numba thread unless said; the same window as the torch rows ({r0['warmup']} "
+        "warm-up ticks, then the timed ticks; Dyna-Q half as many), repeated on fresh batches "
+        "(seeds 0, 1, ...) until the fused time adds up to "
+        f"{r0.get('min_seconds', 0.5)} s or {r0.get('max_repeats', 1)} windows; updates/s = "
+        "summed updates / summed seconds. `torch` is the torch engine on the seed-0 batch, "
+        "same window, timed right before in this process (it must make exactly the "
+        "updates the fused engine makes on that batch: the engines are bitwise equal); "
+        "`x plain` divides by the plain loop's best updates/s for the same learner. The "
+        f"kernels were compiled or loaded from numba's cache before any timing "
+        f"({r0['compile_s']:.1f} s).")
+    add("")
+    add("| learner | R | rows | ticks | repeats | fused updates/s | fused ns/update | "
+        "torch updates/s | torch ns/update | x torch | x plain |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        plain = plain_best.get(r["case"])
+        x_plain = "-" if plain is None else f"{r['ups'] / plain:.0f}"
+        add(f"| {CASE_NAMES[r['case']]} | {r['runs']} | {r['rows']} | {r['ticks']} | "
+            f"{r['repeats']} | {_fmt(r['ups'])} | {_fmt(r['ns_per_update'])} | "
+            f"{_fmt(r['torch_ups'])} | {_fmt(r['torch_ns_per_update'])} | "
+            f"{r['x_torch']:.0f} | {x_plain} |")
+    odd = [r for r in rows if not r.get("same_updates", True)]
+    if odd:
+        add("")
+        add("WARNING: the torch and fused engines made different numbers of updates on "
+            + ", ".join(f"case {r['case']} R = {r['runs']}" for r in odd)
+            + " (they should be bitwise equal).")
+    if duo:
+        add("")
+        add("Threads (numba threads over the blocks of groups; each repeat runs 1 then 2 "
+            f"threads, back to back; {os.cpu_count()} cores, shared):")
+        add("")
+        add("| learner | R | repeats | 1 thread updates/s | 2 threads updates/s | "
+            "1 thread ns/update | 2 threads ns/update | 2 vs 1 |")
+        add("|---|---|---|---|---|---|---|---|")
+        for r in duo:
+            one, two = r["by_threads"]["1"], r["by_threads"]["2"]
+            add(f"| {CASE_NAMES[r['case']]} | {r['runs']} | {r['repeats']} | "
+                f"{_fmt(one['ups'])} | {_fmt(two['ups'])} | {_fmt(one['ns_per_update'])} | "
+                f"{_fmt(two['ns_per_update'])} | {two['ups'] / one['ups']:.2f}x |")
+    add("")
+    add("### Fused engine against the targets (issue 13)")
+    add("")
+    add("| measure | value | target | met |")
+    add("|---|---|---|---|")
+
+    def fused(case, R):
+        return next((r for r in rows if r["case"] == case and r["runs"] == R), None)
+
+    for R, goal in ((1, 100), (64, 200)):
+        r = fused(6, R)
+        if r is None or 6 not in plain_best:
+            add(f"| case 6 at R = {R}, fused vs the plain loop | not run | >= {goal}x | - |")
+            continue
+        x = r["ups"] / plain_best[6]
+        add(f"| case 6 at R = {R}, fused vs the plain loop | {x:.0f}x | >= {goal}x | "
+            f"{'yes' if x >= goal else 'NO'} |")
+    six = [r for r in rows if r["case"] == 6]
+    if six:
+        good = [r["runs"] for r in six if r["ns_per_update"] <= 75]
+        met = ("yes" if len(good) == len(six) else
+               f"at R = {', '.join(map(str, good))} only" if good else "NO")
+        add("| ns per update, case 6, one thread (R = "
+            + " / ".join(str(r["runs"]) for r in six) + ") | "
+            + " / ".join(_fmt(r["ns_per_update"]) for r in six) + f" | <= 75 ns | {met} |")
+    for r in duo:
+        x = r["by_threads"]["2"]["ups"] / r["by_threads"]["1"]["ups"]
+        add(f"| fused 2 threads vs 1 thread, case 6, R = {r['runs']} | {x:.2f}x | "
+            "none set | - |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer R values, sizes and ticks")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                   "results.md"))
-    ap.add_argument("--only", nargs="*", help="sections: throughput plain env world target")
+    ap.add_argument("--only", nargs="*",
+                    help="sections: throughput plain env world target fused")
     ap.add_argument("--isolate", action="store_true",
                     help="run every configuration in its own subprocess (the target always is)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
@@ -432,6 +629,14 @@ def main() -> None:
         for spec in specs:
             r = run_isolated(spec, inline=not (args.isolate or section == "target"))
             res[section].append(r)
+            if section == "fused":
+                print(f"  {section:10s} {r['impl']:7s} case {r['case']} R={r['runs']:3d}"
+                      + "".join(f"  {t} thr {v['ups']:12,.0f} updates/s "
+                                f"{v['ns_per_update']:6.0f} ns/update"
+                                for t, v in r["by_threads"].items())
+                      + (f"  torch {r['torch_ups']:10,.0f} updates/s" if "torch_ups" in r
+                         else "") + f"  x{r['repeats']}", flush=True)
+                continue
             print(f"  {section:10s} {r['impl']:7s} case {r['case']} R={r['runs']:3d}"
                   + (f" {r['size']}x{r['size']}" if r.get("size") else "")
                   + f"  {r['ups']:12,.0f} updates/s  {r['us_per_tick']:9.0f} us/tick"

@@ -5,7 +5,8 @@
    difference (16 / 12 runs, fixed seeds), for Q-learning and the proposed method.
 2. Baseline B (bench.EnvBatch, the real step through PuddleWorldEnv.step) gives bitwise the
    trainer's results.
-3. bench.py's measurement and report functions run on a tiny plan.
+3. bench.py's measurement and report functions run on a tiny plan, the fused engine's rows
+   included (no wall-time assertions: the box is shared).
 """
 
 from __future__ import annotations
@@ -108,6 +109,33 @@ def test_bench_functions_run_on_a_tiny_plan():
     assert len(bench.plan(quick=True)["throughput"]) == 9
 
 
+def test_fused_rows_are_produced_on_a_tiny_size():
+    tiny = dict(impl="fused", ticks=20, warmup=5, runs=1, min_seconds=1e9, max_repeats=2)
+    rows = [bench.run_isolated(dict(tiny, case=c), inline=True) for c in (1, 2, 3, 6)]
+    for r in rows:
+        assert r["repeats"] == 2 and r["updates"] > 0 and r["ups"] > 0 and r["torch_ups"] > 0
+        assert r["same_updates"], r  # the engines are bitwise equal: same seed, same updates
+        assert r["by_threads"]["1"]["updates"] == r["updates"]
+    duo = bench.run_isolated(dict(tiny, case=6, runs=2, threads=[1, 2], torch=False),
+                             inline=True)
+    assert set(duo["by_threads"]) == {"1", "2"} and "torch_ups" not in duo
+    # Same seeds and windows: the thread count changes the speed, never the work.
+    assert duo["by_threads"]["1"]["updates"] == duo["by_threads"]["2"]["updates"] > 0
+    plain = [bench.run_isolated(dict(impl="plain", case=6, ticks=20, warmup=5, runs=1),
+                                inline=True)]
+    text = "\n".join(bench.report_fused({"fused": rows + [duo], "plain": plain},
+                                        {6: plain[0]["ups"]}, quick=True))
+    assert "### Fused engine against the targets (issue 13)" in text
+    assert "| case 6 at R = 1, fused vs the plain loop |" in text
+    assert "| fused 2 threads vs 1 thread, case 6, R = 2 |" in text
+    assert "| proposed, no sharing (3) | 1 | 8 | 20 | 2 |" in text
+    assert "WARNING" not in text
+    quick = bench.plan(quick=True)["fused"]
+    assert {(s["case"], s["runs"]) for s in quick if s.get("torch", True)} == {
+        (c, R) for c in (1, 2, 3, 6) for R in (1, 64)}
+    assert {s["runs"] for s in bench.plan(quick=False)["fused"]} == {1, 8, 64, 512}
+
+
 def test_the_cuda_plan_adds_the_large_batches_and_keeps_the_plain_loop_on_the_cpu():
     cpu, gpu = bench.plan(quick=False), bench.plan(quick=False, device="cuda")
     assert {s["runs"] for s in gpu["throughput"]} - {s["runs"] for s in cpu["throughput"]} == {
@@ -115,6 +143,9 @@ def test_the_cuda_plan_adds_the_large_batches_and_keeps_the_plain_loop_on_the_cp
     assert all(s["device"] == "cuda" for specs in gpu.values() for s in specs)
     world, cfg = bench._world_and_cfg(dict(gpu["plain"][0]))
     assert cfg.device == "cpu" and world.device.type == "cpu"
+    assert "fused" in cpu and "fused" not in gpu  # the fused engine runs on the CPU only
+    assert "Skipped: the fused engine runs on the CPU only" in "\n".join(
+        bench.report_fused({}, {}, quick=False, device="cuda"))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

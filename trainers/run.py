@@ -21,7 +21,6 @@ from trainers.config import (
     config_from_dict,
     run_config_dict,
 )
-from trainers.fused import FusedEngine
 from trainers.progress import Progress
 from trainers.tabular import TabularBatch, batch_key
 
@@ -123,6 +122,8 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
         saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
                                         checkpoints.minutes, extra)
         if batch.cfg.engine == "fused":
+            from trainers.fused import FusedEngine  # numba loads only when it is used
+
             FusedEngine(batch, threads=max(threads, 1)).run(saver)
         else:
             batch.run(saver)
