@@ -124,7 +124,9 @@ def load_run(path: str | Path) -> Run:
         raise RunFolderError(f"{path / 'trials.csv'}: {len(trials)} rows, expected {expected} "
                              "(runs x agents x trials); the file is truncated")
     try:
-        final = torch.load(path / "final.pt", weights_only=True)
+        # Memory-mapped: tensors are read when first touched, so the report, which never
+        # touches the sharing model (most of the file, ~130 MB a case at 32 runs), skips it.
+        final = torch.load(path / "final.pt", weights_only=True, mmap=True)
     except Exception as err:  # torch raises many types for a corrupt pickle/zip
         raise RunFolderError(f"{path / 'final.pt'}: unreadable ({type(err).__name__}: {err})"
                              ) from None

@@ -51,7 +51,10 @@ def metric_matrix(trials: pd.DataFrame, column: str = "gain") -> np.ndarray:
     Returns:
         [runs, agents, T] float64, runs and agents in sorted order, trial t at index t.
     """
-    df = trials.sort_values(["run", "agent", "trial"], kind="stable")
+    # Run folders are written in this order already; skip the sort (the costly part when
+    # the report asks for a column dozens of times) when a check finds it so.
+    df = trials if _is_sorted(trials) else trials.sort_values(["run", "agent", "trial"],
+                                                              kind="stable")
     n_runs = df["run"].nunique()
     n_agents = df["agent"].nunique()
     n = len(df)
@@ -59,6 +62,12 @@ def metric_matrix(trials: pd.DataFrame, column: str = "gain") -> np.ndarray:
         raise ValueError(
             f"trials table is not rectangular: {n} rows for {n_runs} runs x {n_agents} agents")
     return df[column].to_numpy(dtype=np.float64).reshape(n_runs, n_agents, -1)
+
+
+def _is_sorted(trials: pd.DataFrame) -> bool:
+    """Whether the rows are in (run, agent, trial) order (then a stable sort keeps them)."""
+    r, a, t = (np.diff(trials[c].to_numpy()) for c in ("run", "agent", "trial"))
+    return bool(np.all((r > 0) | ((r == 0) & ((a > 0) | ((a == 0) & (t >= 0))))))
 
 
 def gain_matrix(trials: pd.DataFrame) -> np.ndarray:

@@ -2,17 +2,23 @@
 
 import numpy as np
 import pytest
+import torch
 
 from envs import TABLE1, load_map
-from envs.world import GOAL_REWARD
+from envs.world import GOAL_REWARD, PUDDLE, WALL, World
 from kshare_torch.mdp import (
     build_mdp,
     epsilon_greedy_policy,
+    evaluate_policies,
     evaluate_policy,
     greedy_policy,
     greedy_route,
     monte_carlo_gain,
+    monte_carlo_gains,
     monte_carlo_return,
+    optimal_q,
+    simulate,
+    simulate_many,
     value_iteration,
 )
 
@@ -84,3 +90,62 @@ def test_monte_carlo_gain_under_slip_lies_below_the_slip_free_gain(agent1):
     assert steps == 40  # the Manhattan distance: no trial can be shorter
     # Slips can only add steps (or puddles) to a shortest route, so the gain must fall.
     assert 0 < mean < GOAL_REWARD / steps and se > 0
+
+
+def _walled_world() -> World:
+    """7 wide, 5 high (not square), with walls and puddles."""
+    cells = np.zeros((5, 7), dtype=np.int8)
+    cells[1, 1:4] = WALL
+    cells[3, 4:6] = WALL
+    cells[2, 2:5] = PUDDLE
+    return World.from_cells(cells, slip=0.2)
+
+
+@pytest.mark.parametrize("which", ["puddle25", "walls"])
+def test_batched_exact_values_match_the_dense_solve_to_round_off(which):
+    world = load_map("puddle25") if which == "puddle25" else _walled_world()
+    mdp = build_mdp(world, world.n_states - 2)
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(5, world.n_states, 4))
+    q[1] = value_iteration(mdp, GAMMA)
+    policies = np.concatenate([greedy_policy(q), epsilon_greedy_policy(q[:2], 0.3)])
+    dense = np.stack([evaluate_policy(mdp, p, GAMMA) for p in policies])
+    banded = evaluate_policies(mdp, policies, GAMMA, block=world.width)
+    np.testing.assert_allclose(banded, dense, rtol=1e-10, atol=1e-9)
+    # Without the block size (or with a wrong one) every policy gets the dense solve.
+    np.testing.assert_array_equal(evaluate_policies(mdp, policies[:2], GAMMA), dense[:2])
+    assert np.array_equal(evaluate_policies(mdp, policies[:2], GAMMA, block=1), dense[:2])
+
+
+def test_batched_simulations_draw_and_score_exactly_as_one_at_a_time(agent1):
+    world, _, q_star, start, goal = agent1
+    rng = np.random.default_rng(1)
+    n = 7
+    q = rng.normal(size=(n, world.n_states, 4))
+    q[0] = q[3] = q_star  # these finish early, the random ones run to their caps
+    policies = epsilon_greedy_policy(q, 0.1)
+    starts = np.full(n, start)
+    starts[4] = world.state(12, 12)
+    goals = np.full(n, goal)
+    goals[5] = world.state(0, 24)
+    caps = np.array([300, 5, 40, 60, 40, 1, 300])
+    seeds = np.array([0, 1, 1, 0, 2, 1, 1])  # shared seeds share one generator
+    total, steps = simulate_many(world, policies, starts, goals, 30, caps, seeds)
+    for i in range(n):
+        t, k, _ = simulate(world, policies[i], int(starts[i]), int(goals[i]), 30, int(caps[i]),
+                           int(seeds[i]))
+        assert torch.equal(total[i], t) and torch.equal(steps[i], k), i
+    mean, se = monte_carlo_gains(world, policies, starts, goals, 30, caps, seeds, max_rows=60)
+    for i in range(n):  # chunks of two simulations give the numbers of one at a time
+        assert (mean[i], se[i]) == monte_carlo_gain(world, policies[i], int(starts[i]),
+                                                    int(goals[i]), 30, int(caps[i]),
+                                                    int(seeds[i])), i
+    assert steps[0].max() < 300 and (steps[2] == 40).all()
+
+
+def test_optimal_q_remembers_value_iteration_and_hands_out_copies(agent1):
+    world, _, q, _, goal = agent1
+    first = optimal_q(world, goal, GAMMA)
+    np.testing.assert_array_equal(first, q)
+    first[:] = 0.0
+    np.testing.assert_array_equal(optimal_q(load_map("puddle25"), goal, GAMMA), q)

@@ -165,6 +165,32 @@ def test_optimality_table_scores_the_optimal_q_one_and_a_random_q_lower():
     assert claims["5a"].holds is False  # one of two runs is a random policy
 
 
+def test_optimality_table_gives_the_numbers_of_the_one_policy_at_a_time_tools():
+    from kshare_torch import mdp
+
+    world = _open_world({"height": H, "width": W, "slip": 0.2})
+    runs = {"case1": _optimal_and_random_run(world, seed=1),
+            "case3": _optimal_and_random_run(world, seed=3)}
+    runs["case3"].config["step_cap"] = 40  # another cap: its own optimum Monte Carlo
+    table = report.optimality_table(runs, _open_world, episodes=50, seed=5)
+    for row in table.itertuples():
+        cfg = runs[row.case].config
+        sx, sy, gx, gy = cfg["agents"][row.agent]
+        start, goal, cap = sy * W + sx, gy * W + gx, cfg["step_cap"]
+        m = mdp.build_mdp(world, goal)
+        q_star = mdp.value_iteration(m, 0.95)
+        q = runs[row.case].final["q"][row.run, row.agent].numpy().astype(np.float64)
+        v_pi = mdp.evaluate_policy(m, mdp.greedy_policy(q), 0.95)[start]
+        gain = mdp.monte_carlo_gain(world, mdp.epsilon_greedy_policy(q, 0.1), start, goal, 50,
+                                    cap, 5 + 1 + row.run)
+        opt = mdp.monte_carlo_gain(world, mdp.epsilon_greedy_policy(q_star, 0.1), start, goal,
+                                   50, cap, 5)
+        assert row.v_star == q_star[start].max()
+        assert row.v_pi == pytest.approx(v_pi, rel=1e-10, abs=1e-9)
+        # Batched Monte Carlo draws what one policy at a time draws: equal, not close.
+        assert (row.gain_pi, row.gain_pi_se, row.gain_opt, row.gain_opt_se) == gain + opt
+
+
 # ----------------------------------------------------------------------------- render_report
 
 
