@@ -22,8 +22,9 @@ CHECKPOINT_MINUTES = 3.0
 class ReproduceConfig:
     """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
 
-    runs: int = 32
-    """Independent runs per case."""
+    runs: int = 64
+    """Independent runs per case (64: 2.5 min here with the fused engine; twice the 32 the
+    torch engine could afford, for tighter intervals on claims 3 and 4)."""
     trials: int = 500
     """Real trials per agent."""
     out: Path = Path("results")
