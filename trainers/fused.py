@@ -96,9 +96,11 @@ def uniforms_block(key, purpose_key, tick, n_ticks):
 
 
 # --- the pieces of a tick -------------------------------------------------------------------
+# _nrt=False: these take arrays but never allocate, and without numba's reference counts at
+# each call the proposed method's tick is about 10% cheaper (measured).
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _epsilon_greedy(q, i, base, purpose_key, epsilon):
     """`kshare_torch.learners.epsilon_greedy` for the four Q-values q[i:i+4]; draws only
     the uniforms it reads (the random action's or the tie's)."""
@@ -120,7 +122,7 @@ def _epsilon_greedy(q, i, base, purpose_key, epsilon):
     return greedy
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
     """`kshare_torch.learners.q_update_flat` for one row."""
     j = rs_next * 4
@@ -131,7 +133,7 @@ def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
     q[qi] = one_minus_alpha * q[qi] + alpha * target
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _world_step(x, a, goal, u_slip, u_puddle, next_state, moved, is_puddle, puddle_values,
                 thresholds, goal_reward):
     """`envs.world.transition` for one agent: (s_next, goal reward, puddle reward, term)."""
@@ -146,7 +148,7 @@ def _world_step(x, a, goal, u_slip, u_puddle, next_state, moved, is_puddle, pudd
     return s_next, r_goal, r_puddle, term
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _sample(kind, pair, agent_pair, u, successor, count, pair_count, common, task, S):
     """The model's imaginary step from a pair: (observed, s_next, slot, reward); as
     `SlotModel.sample_pairs` / `DenseModel.sample_pairs`: successors walked in increasing s'."""
@@ -191,7 +193,7 @@ def _sample(kind, pair, agent_pair, u, successor, count, pair_count, common, tas
     return True, s_next, slot, reward
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _plan(n, x, a, s_next, reward, term, base, d_next, d_reward, d_term, d_seen, visited,
           n_visited, q, purpose_key, S, n_plan, one_minus_alpha, alpha, gamma):
     """Dyna-Q (`TabularBatch._plan`): record the real step, then n planning updates."""
@@ -212,9 +214,9 @@ def _plan(n, x, a, s_next, reward, term, base, d_next, d_reward, d_term, d_seen,
 
 
 @njit(cache=True)
-def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
-    """Ticks tick0.. of one block, `rows` in agent order; returns 1 + the last tick in which
-    a row of the block acted (tick0 if none did)."""
+def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
+    """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
+    returns 1 + the last tick in which a row of the block acted (tick0 if none did)."""
     (key, start, goal, group, p, trial_mode, horizon, budget, uses_model, visit_base,
      purpose_key) = R
     (s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps, q,
@@ -239,9 +241,9 @@ def _run_block(rows, tick0, n_ticks, R, X, C, W, kind, M, Dm):
     ended_term = np.zeros(n_rows, dtype=np.bool_)
     new_trial_choice = np.zeros(n_rows, dtype=np.bool_)
     last = tick0
-    for t in range(n_ticks):
+    for t in range(salts.shape[0]):
         tick = tick0 + t
-        salt = _tick_salt(tick)
+        salt = salts[t]
         n_obs = 0
         any_active = False
         for i in range(n_rows):
@@ -444,8 +446,11 @@ def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
     """Every block for n_ticks ticks from tick0; block b is the rows
     order[blocks[b]:blocks[b + 1]]. Returns 1 + the last tick any row acted in."""
     last = np.empty(blocks.shape[0] - 1, dtype=np.int64)
+    salts = np.empty(n_ticks, dtype=np.int64)  # once per call, not once per block
+    for t in range(n_ticks):
+        salts[t] = _tick_salt(tick0 + t)
     for b in prange(blocks.shape[0] - 1):
-        last[b] = _run_block(order[blocks[b]:blocks[b + 1]], tick0, n_ticks, R, X, C, W,
+        last[b] = _run_block(order[blocks[b]:blocks[b + 1]], tick0, salts, R, X, C, W,
                              kind, M, Dm)
     return last.max()
 
