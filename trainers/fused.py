@@ -307,8 +307,13 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                     s[n] = s_next
             else:
                 pair = (group[n] * S + x) * 4 + a
-                observed, s_im, _, r_im = _sample(kind, pair, qi, _uniform(
-                    base, purpose_key[U_MODEL]), successor, count, pair_count, common, task, S)
+                # An unobserved pair ends the rollout: no draw needed (early in learning more
+                # than half of the imaginary steps end so).
+                observed, s_im, r_im = pair_count[pair] > 0, 0, np.float32(0.0)
+                if observed:
+                    observed, s_im, _, r_im = _sample(
+                        kind, pair, qi, _uniform(base, purpose_key[U_MODEL]), successor, count,
+                        pair_count, common, task, S)
                 stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
