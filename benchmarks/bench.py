@@ -229,17 +229,10 @@ def measure(spec: dict) -> dict:
     else:
         cls = EnvBatch if spec["impl"] == "env" else TabularBatch
         batch = cls([cfg], world=world)
-        for _ in range(warmup):
-            batch.step()
-        n0 = int(batch.n_real + batch.n_imag)
-        t0 = time.perf_counter()
-        for _ in range(ticks):
-            batch.step()
-        n1 = int(batch.n_real + batch.n_imag)  # also a sync point
-        seconds = time.perf_counter() - t0
+        updates, seconds = _torch_window(batch, warmup, ticks)
         rows = batch.n_rows
         model = batch.model if batch.model is not None else batch.dyna_model
-        out.update(updates=n1 - n0, seconds=seconds, ups=(n1 - n0) / seconds,
+        out.update(updates=updates, seconds=seconds, ups=updates / seconds,
                    model_bytes_per_agent=(_tensor_bytes(model) / rows if model else 0.0),
                    q_bytes_per_agent=batch.q.nbytes / rows,
                    batch_bytes_per_agent=_tensor_bytes(batch) / rows,
@@ -252,9 +245,9 @@ def measure(spec: dict) -> dict:
     return out
 
 
-def _torch_window(cfg: TrainConfig, world: World, warmup: int, ticks: int) -> tuple:
-    """The torch engine (`batch.step()` per tick) on a fresh batch: (updates, seconds)."""
-    batch = TabularBatch([cfg], world=world)
+def _torch_window(batch: TabularBatch, warmup: int, ticks: int) -> tuple:
+    """The torch engine (`batch.step()` per tick): `warmup` ticks, then `ticks` timed ones:
+    (updates, seconds)."""
     for _ in range(warmup):
         batch.step()
     n0 = int(batch.n_real + batch.n_imag)
@@ -299,7 +292,8 @@ def measure_fused(spec: dict) -> dict:
     out = dict(spec, compile_s=compile_s)
     torch_updates = None
     if spec.get("torch", True):
-        torch_updates, seconds = _torch_window(cfg, world, warmup, ticks)
+        torch_updates, seconds = _torch_window(TabularBatch([cfg], world=world), warmup,
+                                                ticks)
         out.update(torch_updates=torch_updates, torch_seconds=seconds,
                    torch_ups=torch_updates / seconds,
                    torch_ns_per_update=seconds / max(torch_updates, 1) * 1e9)

@@ -23,7 +23,7 @@ class ReproduceConfig:
     """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
 
     runs: int = 64
-    """Independent runs per case (64: 2.5 min here with the fused engine; twice the 32 the
+    """Independent runs per case (64: 2 min 18 s here with the fused engine; twice the 32 the
     torch engine could afford, for tighter intervals on claims 3 and 4)."""
     trials: int = 500
     """Real trials per agent."""
