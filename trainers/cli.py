@@ -15,6 +15,7 @@ from trainers.config import ConfigError, TrainConfig
 from trainers.dqn import DQNExperimentCommand
 from trainers.reproduce import ReproduceConfig
 from trainers.run import Interrupted
+from trainers.tracking import Logger
 
 
 @dataclass(frozen=True)
@@ -33,11 +34,18 @@ class RunCommand(TrainConfig):
     """Write a checkpoint at least this often (0: never by time)."""
     checkpoint_trials: int = 0
     """Also write one every this many real trials per agent (0: off)."""
+    logger: Logger = "none"
+    """Send the finished run to a TorchRL logger (per-trial scalars, config as hparams)."""
+    logger_dir: Path | None = None
+    """Where the logger writes (default: the run folder's logs/)."""
 
     def execute(self) -> None:
         from trainers.run import resume, train
+        from trainers.tracking import check_logger, log_run
 
-        own = ("out", "force", "progress", "resume", "checkpoint_minutes", "checkpoint_trials")
+        own = ("out", "force", "progress", "resume", "checkpoint_minutes", "checkpoint_trials",
+               "logger", "logger_dir")
+        check_logger(self.logger)  # a missing extra fails now, not after hours of training
         every = (self.checkpoint_trials, self.checkpoint_minutes)
         if self.resume is not None:
             path = resume(self.resume, self.progress, *every)
@@ -45,6 +53,9 @@ class RunCommand(TrainConfig):
             fields = {k: v for k, v in self.__dict__.items() if k not in own}
             path = train(TrainConfig(**fields), self.out, self.progress, self.force, *every)
         print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
+        logs = log_run(path, self.logger, self.logger_dir)
+        if logs is not None:
+            print(f"{self.logger} logs: {logs}")
 
 
 @dataclass(frozen=True)

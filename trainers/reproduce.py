@@ -12,6 +12,7 @@ from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
 from trainers.config import ConfigError, TrainConfig
 from trainers.run import Interrupted, make_folder, train_many
+from trainers.tracking import Logger
 
 QUICK = {"runs": 4, "trials": 30, "step_cap": 500}
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
@@ -50,6 +51,10 @@ class ReproduceConfig:
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
     """Show a progress bar."""
+    logger: Logger = "none"
+    """Send every case and the claims' verdicts to a TorchRL logger, after the report."""
+    logger_dir: Path | None = None
+    """Where the logger writes (default: --out/logs)."""
 
     def sized(self) -> ReproduceConfig:
         if not self.quick:
@@ -71,7 +76,9 @@ def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
     from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
+    from trainers.tracking import check_logger, log_reproduction
 
+    check_logger(cfg.logger)  # a missing extra fails before any case is trained
     cfg = cfg.sized()
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
@@ -103,4 +110,8 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)
     print(f"report: {path} (figures and report took {time.perf_counter() - t0:.0f} s)")
+    settings = {k: v for k, v in cfg.__dict__.items() if k not in ("logger", "logger_dir")}
+    logs = log_reproduction(out, cfg.logger, cfg.logger_dir, settings)
+    if logs is not None:
+        print(f"{cfg.logger} logs: {logs}")
     return path
