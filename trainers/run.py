@@ -274,7 +274,10 @@ def _train_folder(cfg: TrainConfig, out: Path, progress: bool, every_trials: int
 
             train_dqn(cfg, out, progress, checkpoints)
         else:
-            train_many([cfg], [out], progress, desc=cfg.label(), checkpoints=checkpoints)
+            # One config: the fused engine spreads its groups over every core (no result
+            # depends on it); the torch engine runs one batch in this process either way.
+            train_many([cfg], [out], progress, desc=cfg.label(), checkpoints=checkpoints,
+                       workers=min(os.cpu_count() or 1, 4))
     except KeyboardInterrupt:
         kept = (out / "checkpoint-0.pt").is_file()
         state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"
