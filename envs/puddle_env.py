@@ -61,7 +61,7 @@ class PuddleWorldEnv(EnvBase):
         >>> env = PuddleWorldEnv(runs=4, seed=0, layout="marl", groups=[[0, 1], [2, 3, 4]],
         ...                      agents=TABLE1[:5])
         >>> env.group_map
-        {'group_0': ['agent_0', 'agent_1'], 'group_1': ['agent_2', 'agent_3', 'agent_4']}
+        {'group_0': ['agent_1', 'agent_2'], 'group_1': ['agent_3', 'agent_4', 'agent_5']}
         >>> env.rollout(10, break_when_any_done=False)["next", "group_1", "reward"].shape
         torch.Size([4, 10, 3, 1])
     """
@@ -98,8 +98,9 @@ class PuddleWorldEnv(EnvBase):
 
     @property
     def agent_names(self) -> list[str]:
-        """``agent_i`` for the i-th entry of `agents`."""
-        return [f"agent_{i}" for i in range(len(self.agents))]
+        """``agent_k`` for the k-th entry of `agents`, 1-based like the paper's agents (and
+        the PettingZoo adapter's names)."""
+        return [f"agent_{i + 1}" for i in range(len(self.agents))]
 
     @property
     def group_map(self) -> dict[str, list[str]]:

@@ -27,11 +27,11 @@ def test_marl_layout_passes_check_env_specs(groups):
 
 def test_group_map_is_the_partition_and_passes_torchrl_grouping_check():
     env = PuddleWorldEnv(runs=2, seed=0, layout="marl", groups=GROUPS)
-    assert env.group_map == {"group_0": ["agent_0", "agent_2", "agent_5"],
-                             "group_1": ["agent_1", "agent_3", "agent_4", "agent_6", "agent_7"]}
+    assert env.group_map == {"group_0": ["agent_1", "agent_3", "agent_6"],
+                             "group_1": ["agent_2", "agent_4", "agent_5", "agent_7", "agent_8"]}
     check_marl_grouping(env.group_map, env.agent_names)
     default = PuddleWorldEnv(runs=2, seed=0, layout="marl")
-    assert default.group_map == {"agents": [f"agent_{i}" for i in range(A)]}
+    assert default.group_map == {"agents": [f"agent_{i + 1}" for i in range(A)]}
     assert sorted(env.reset_keys) == [("group_0", "_reset"), ("group_1", "_reset")]
     for bad in ([[0, 1], [1, 2, 3, 4, 5, 6, 7]], [[0, 1, 2]], [[0, 1, 2, 3, 4, 5, 6, 8]]):
         with pytest.raises(ValueError):
