@@ -7,7 +7,7 @@ bootstraps over runs (`stats.bootstrap_band`), computed on the curves after the 
 smoothing, so the band is that of the plotted line.
 
 Examples:
-    >>> from kshare_torch.stats import make_synthetic_run
+    >>> from tests.fixtures import make_synthetic_run
     >>> runs = {"case1": make_synthetic_run(), "case2": make_synthetic_run(seed=1),
     ...         "case3": make_synthetic_run(seed=2)}
     >>> fig = fig4_gain_cases_1_3(runs)
@@ -29,6 +29,7 @@ from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from kshare_torch import stats  # noqa: E402
+from kshare_torch.claims import case1_levels  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -70,9 +71,10 @@ def _need(runs: Mapping[str, Any], cases: Sequence[str], what: str, at_least: in
     return present
 
 
-def _band(ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0) -> None:
+def _band(ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0,
+          n_boot: int = N_BOOT) -> None:
     """Mean of curves [R, T] with its bootstrap band."""
-    mean, low, high = stats.bootstrap_band(curves, n_boot=N_BOOT, seed=seed)
+    mean, low, high = stats.bootstrap_band(curves, n_boot=n_boot, seed=seed)
     (line,) = ax.plot(x, mean, label=label, lw=1.2)
     ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, lw=0)
 
@@ -84,15 +86,18 @@ def _gain_curves(run: Any, agent: int | None = None, smooth: int = SMOOTH) -> np
     return stats.moving_average(g, smooth)
 
 
-def _gain_figure(runs: Mapping[str, Any], cases: Sequence[str], title: str,
-                 smooth: int = SMOOTH) -> Figure | None:
+def gain_figure(runs: Mapping[str, Any], cases: Sequence[str], title: str,
+                smooth: int = SMOOTH, n_boot: int = N_BOOT) -> Figure | None:
+    """Gain against real trial for `cases` (mean over agents, trailing mean of `smooth`),
+    mean and 95% band over runs; None (logged) when every case is missing. Figs. 4 and 5,
+    and the DQN experiment's figure, are this one."""
     present = _need(runs, cases, title)
     if present is None:
         return None
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for case in present:
         c = _gain_curves(runs[case], smooth=smooth)
-        _band(ax, np.arange(1, c.shape[1] + 1), c, _label(case))
+        _band(ax, np.arange(1, c.shape[1] + 1), c, _label(case), n_boot=n_boot)
     ax.set_xlabel("real trial")
     ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
     ax.set_title(title)
@@ -104,12 +109,12 @@ def _gain_figure(runs: Mapping[str, Any], cases: Sequence[str], title: str,
 
 def fig4_gain_cases_1_3(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
     """Fig. 4: gain against real trial, cases 1-3, mean and 95% band over runs."""
-    return _gain_figure(runs, ["case1", "case2", "case3"], "Fig. 4: cases 1-3", smooth)
+    return gain_figure(runs, ["case1", "case2", "case3"], "Fig. 4: cases 1-3", smooth)
 
 
 def fig5_gain_cases_3_6(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
     """Fig. 5: gain against real trial, cases 3-6, mean and 95% band over runs."""
-    return _gain_figure(runs, ["case3", "case4", "case5", "case6"], "Fig. 5: cases 3-6", smooth)
+    return gain_figure(runs, ["case3", "case4", "case5", "case6"], "Fig. 5: cases 3-6", smooth)
 
 
 def fig6_imaginary_steps(runs: Mapping[str, Any]) -> Figure | None:
@@ -165,7 +170,7 @@ def plateau_table(runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
 
     None when case 1 (which sets the levels) is missing.
     """
-    levels = stats.case1_levels(runs)
+    levels = case1_levels(runs)
     if levels is None:
         return None
     rows = []

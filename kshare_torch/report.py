@@ -6,7 +6,7 @@ rewrites the figures and the report. The same folder gives a byte-identical REPO
 clock is read, every bootstrap has a fixed seed and every table has a fixed order.
 
 Examples:
-    >>> from kshare_torch.stats import make_synthetic_run
+    >>> from tests.fixtures import make_synthetic_run
     >>> runs = {"case1": make_synthetic_run(), "case3": make_synthetic_run(seed=3)}
     >>> path = write_report("/tmp/kshare_example", runs, timings=None, optimality=None)
 """
@@ -23,123 +23,17 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kshare_torch import claims as paper
 from kshare_torch import stats
+from kshare_torch.claims import CASE_ORDER, ordered_cases  # noqa: F401 (re-exported)
 from kshare_torch.figures import default_world_loader
+from kshare_torch.optimality import MC_EPISODES, optimality_table  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
-CASE_ORDER = ("case1", "case2", "case3", "case4", "case5", "case6", "case7", "case8", "case9",
-              "case3_trial", "case6_trial")
 FIGURE_DIR = "figures"
 OPTIMALITY_CSV = "optimality.csv"
 TIMINGS_JSON = "timings.json"
-MC_EPISODES = 200
-"""Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the optimality
-table."""
-
-
-def ordered_cases(names: Sequence[str]) -> list[str]:
-    """The paper's case order first, then any other names sorted."""
-    known = [c for c in CASE_ORDER if c in names]
-    return known + sorted(n for n in names if n not in CASE_ORDER)
-
-
-def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:
-    """The first of `names` present in config (the trainer's field names are its own)."""
-    for n in names:
-        if n in config and config[n] is not None:
-            return config[n]
-    return default
-
-
-# ----------------------------------------------------------------------------- optimality
-
-
-def optimality_table(runs: Mapping[str, Any],
-                     world_loader: Callable[[Mapping], Any] = default_world_loader,
-                     cases: Sequence[str] | None = None, episodes: int = MC_EPISODES,
-                     seed: int = 0) -> pd.DataFrame:
-    """Score each final greedy policy against the true MDP's optimum.
-
-    Per case, run and agent: the greedy policy of the final q (ties split evenly) is
-    evaluated exactly on the true MDP (expected puddle reward) from the agent's start,
-    V_pi(start), against value iteration's V*(start); and the mean gain (reward sum / steps,
-    the paper's measure) of the epsilon-greedy policy of the final q is estimated by Monte
-    Carlo (seed + 1 + run) against that of the optimal q's epsilon-greedy policy (seed).
-
-    Everything is computed in batches: the optimum once per (world, goal, settings) rather
-    than per case, the exact values of all runs of an agent in one `mdp.evaluate_policies`
-    (equal to `mdp.evaluate_policy` up to round-off, ~1e-12) and all Monte Carlo gains of a
-    world in one `mdp.monte_carlo_gains` (the draws and numbers of `mdp.monte_carlo_gain`).
-
-    Returns:
-        one row per (case, run, agent): case, run, agent, v_pi, v_star, value_ratio
-        (v_pi / v_star), gain_pi, gain_pi_se, gain_opt, gain_opt_se, gain_ratio.
-    """
-    from kshare_torch import mdp
-
-    worlds: dict[tuple, Any] = {}  # world key -> the first World loaded with that key
-    sims: dict[tuple, list] = {}  # world key -> Monte Carlo jobs (policy, start, goal, cap, seed)
-    mdps: dict[tuple, Any] = {}  # (world key, goal) -> TrueMDP
-    optimum: dict[tuple, tuple[float, int]] = {}  # (world key, settings, start, goal) -> (V*, job)
-    pending = []  # (row without gains, world key, job of the learned q, job of the optimum)
-
-    def job(key: tuple, *spec) -> int:
-        sims.setdefault(key, []).append(spec)
-        return len(sims[key]) - 1
-
-    for case in ordered_cases(list(runs) if cases is None else [c for c in cases if c in runs]):
-        run = runs[case]
-        cfg = run.config
-        world = world_loader(cfg)
-        wkey = mdp.world_key(world)
-        world = worlds.setdefault(wkey, world)
-        width = int(cfg["width"])
-        gamma = float(_cfg(cfg, ("gamma",), 0.95))
-        eps = float(_cfg(cfg, ("epsilon", "eps"), 0.1))
-        cap = int(_cfg(cfg, ("step_cap", "max_steps", "cap"), 5000))
-        q_all = run.final["q"]
-        q_all = q_all.numpy() if hasattr(q_all, "numpy") else np.asarray(q_all)  # [R, A, S, 4]
-        for a, (sx, sy, gx, gy) in enumerate(cfg["agents"]):
-            start, goal = sy * width + sx, gy * width + gx
-            if (wkey, goal) not in mdps:
-                mdps[(wkey, goal)] = mdp.build_mdp(world, goal)
-            m = mdps[(wkey, goal)]
-            okey = (wkey, gamma, eps, cap, start, goal)
-            if okey not in optimum:
-                q_star = mdp.optimal_q(world, goal, gamma)
-                optimum[okey] = (float(q_star[start].max()),
-                                 job(wkey, mdp.epsilon_greedy_policy(q_star, eps), start, goal,
-                                     cap, seed))
-            v_star, opt_job = optimum[okey]
-            q = q_all[:, a].astype(np.float64)  # [R, S, 4]
-            v_pi = mdp.evaluate_policies(m, mdp.greedy_policy(q), gamma, block=world.width)
-            eps_greedy = mdp.epsilon_greedy_policy(q, eps)
-            for r in range(q.shape[0]):
-                pending.append(({"case": case, "run": r, "agent": a,
-                                 "v_pi": float(v_pi[r, start]), "v_star": v_star}, wkey,
-                                job(wkey, eps_greedy[r], start, goal, cap, seed + 1 + r),
-                                opt_job))
-    gains = {}
-    for wkey, spec in sims.items():
-        policies, starts, goals, caps, seeds = zip(*spec, strict=True)
-        gains[wkey] = mdp.monte_carlo_gains(worlds[wkey], np.stack(policies), starts, goals,
-                                            episodes, caps, seeds)
-    rows = []
-    for row, wkey, i, j in pending:
-        mean, se = gains[wkey]
-        g_pi, g_opt = float(mean[i]), float(mean[j])
-        v_pi, v_star = row["v_pi"], row["v_star"]
-        rows.append({
-            **row, "value_ratio": v_pi / v_star if v_star else math.nan,
-            "gain_pi": g_pi, "gain_pi_se": float(se[i]), "gain_opt": g_opt,
-            "gain_opt_se": float(se[j]), "gain_ratio": g_pi / g_opt if g_opt else math.nan,
-        })
-    cols = ["case", "run", "agent", "v_pi", "v_star", "value_ratio", "gain_pi", "gain_pi_se",
-            "gain_opt", "gain_opt_se", "gain_ratio"]
-    return pd.DataFrame(rows, columns=cols)
-
-
 # ----------------------------------------------------------------------------- formatting
 
 
@@ -286,7 +180,7 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
     from kshare_torch.figures import plateau_table, snapshot_indices
 
     link("fig8_trials_to_plateau", "Fig. 8: summed trials to plateau")
-    levels = stats.case1_levels(runs)
+    levels = paper.case1_levels(runs)
     rows = plateau_table(runs)
     if rows:
         out.append(_table(["case", "summed trials to plateau", "censored agent-runs",
@@ -338,9 +232,9 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
     return "\n".join(out)
 
 
-def _claims(claims: list[stats.Claim]) -> str:
+def _claims(claims: list[paper.Claim]) -> str:
     rules = sorted({c.rule for c in claims})
-    verdicts = stats.claim_verdicts(claims)
+    verdicts = paper.claim_verdicts(claims)
     out = ["## Claims of the paper (SPEC section 6)", "",
            "Each verdict is computed from the runs by the rule in its row. Differences are "
            "mean(A) - mean(B) of per-run values, bootstrapped over runs, paired by run index "
@@ -397,9 +291,9 @@ def write_report(results_dir: str | Path, runs: Mapping[str, Any],
     results_dir.mkdir(parents=True, exist_ok=True)
     cases = ordered_cases(list(runs))
     figs = figures.save_all(runs, results_dir / FIGURE_DIR) if draw_figures else {}
-    levels = stats.case1_levels(runs)
+    levels = paper.case1_levels(runs)
     measures = {c: stats.run_measures(runs[c], levels) for c in cases}
-    claims = stats.evaluate_claims(runs, optimality)
+    claims = paper.evaluate_claims(runs, optimality)
     parts = [
         "# Reproduction report: knowledge sharing in multi-agent Q-learning (Ito et al., 2003)",
         "", f"Cases loaded: {', '.join(cases) if cases else '(none)'}.", "",

@@ -16,8 +16,10 @@ import torch
 from matplotlib.figure import Figure
 
 from envs.world import World
-from kshare_torch import figures, report, stats
-from kshare_torch.stats import make_synthetic_run
+from kshare_torch import figures, report
+from kshare_torch.claims import evaluate_claims
+from kshare_torch.optimality import optimality_table
+from tests.fixtures import SyntheticRun, make_synthetic_run
 
 W, H = 6, 5
 
@@ -70,7 +72,7 @@ def test_figures_whose_cases_are_missing_are_skipped_not_raised(tiny_runs):
 
 def test_visits_heatmap_puts_row_y_up_from_the_flat_state_index(tiny_runs):
     run = tiny_runs["case3"]
-    run = stats.SyntheticRun(run.path, run.config, run.trials, dict(run.final), run.summary)
+    run = SyntheticRun(run.path, run.config, run.trials, dict(run.final), run.summary)
     visits = torch.zeros_like(run.final["visits"])
     visits[:, 0, 1 * W + 4] = 7  # cell (x=4, y=1)
     run.final["visits"] = visits
@@ -154,14 +156,14 @@ def test_optimality_table_scores_the_optimal_q_one_and_a_random_q_lower():
     pytest.importorskip("kshare_torch.mdp")
     world = _open_world({"height": H, "width": W, "slip": 0.2})
     run = _optimal_and_random_run(world)
-    table = report.optimality_table({"case3": run}, _open_world, episodes=200)
+    table = optimality_table({"case3": run}, _open_world, episodes=200)
     assert list(table.columns[:3]) == ["case", "run", "agent"] and len(table) == 4
     best = table[table["run"] == 0]
     np.testing.assert_allclose(best["value_ratio"], 1.0, atol=1e-9)
     # The optimal policy itself, so only Monte Carlo noise (200 trials each) is left.
     assert (abs(best["gain_ratio"] - 1.0) < 0.15).all()
     assert (table[table["run"] == 1]["value_ratio"] < 0.999).all()
-    claims = {c.label: c for c in stats.evaluate_claims({"case3": run}, table)}
+    claims = {c.label: c for c in evaluate_claims({"case3": run}, table)}
     assert claims["5a"].holds is False  # one of two runs is a random policy
 
 
@@ -172,7 +174,7 @@ def test_optimality_table_gives_the_numbers_of_the_one_policy_at_a_time_tools():
     runs = {"case1": _optimal_and_random_run(world, seed=1),
             "case3": _optimal_and_random_run(world, seed=3)}
     runs["case3"].config["step_cap"] = 40  # another cap: its own optimum Monte Carlo
-    table = report.optimality_table(runs, _open_world, episodes=50, seed=5)
+    table = optimality_table(runs, _open_world, episodes=50, seed=5)
     for row in table.itertuples():
         cfg = runs[row.case].config
         sx, sy, gx, gy = cfg["agents"][row.agent]
@@ -205,7 +207,7 @@ def _write_run_folder(run, path: Path) -> None:
 
 def _fake_load_run(path):
     path = Path(path)
-    return stats.SyntheticRun(path, json.loads((path / "config.json").read_text()),
+    return SyntheticRun(path, json.loads((path / "config.json").read_text()),
                               pd.read_csv(path / "trials.csv"),
                               torch.load(path / "final.pt"),
                               json.loads((path / "summary.json").read_text()))

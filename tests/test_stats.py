@@ -1,4 +1,4 @@
-"""Measures, bootstrap intervals and claim verdicts of kshare_torch.stats."""
+"""Measures and intervals of kshare_torch.stats; claim verdicts of kshare_torch.claims."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from kshare_torch import stats
-from kshare_torch.stats import make_synthetic_run
+from kshare_torch.claims import Claim, claim_verdicts, compare_runs, evaluate_claims
+from tests.fixtures import make_synthetic_run
 
 
 def _long(g: np.ndarray) -> pd.DataFrame:
@@ -177,21 +178,21 @@ def _contrary_runs():
 
 
 def test_every_claim_holds_on_curves_shaped_as_the_paper_describes():
-    claims = stats.evaluate_claims(_paper_like_runs(), _optimality(0.99))
+    claims = evaluate_claims(_paper_like_runs(), _optimality(0.99))
     failed = [(c.label, c.detail, c.low, c.high) for c in claims if c.holds is not True]
     assert not failed
-    assert stats.claim_verdicts(claims) == {1: True, 2: True, 3: True, 4: True, 5: True}
+    assert claim_verdicts(claims) == {1: True, 2: True, 3: True, 4: True, 5: True}
 
 
 def test_every_claim_fails_on_curves_that_contradict_the_paper():
-    claims = stats.evaluate_claims(_contrary_runs(), _optimality(0.7))
+    claims = evaluate_claims(_contrary_runs(), _optimality(0.7))
     held = [(c.label, c.detail) for c in claims if c.holds is not False]
     assert not held
-    assert set(stats.claim_verdicts(claims).values()) == {False}
+    assert set(claim_verdicts(claims).values()) == {False}
 
 
 def test_claim_labels_follow_the_spec_order():
-    labels = [c.label for c in stats.evaluate_claims(_paper_like_runs())]
+    labels = [c.label for c in evaluate_claims(_paper_like_runs())]
     assert labels == ["1a", "1b", "1c", "2a", "2b", "2c", "3a", "3b", "3c", "3d", "3e", "3f",
                       "4a", "4b", "4c", "4d", "5a", "5b"]
 
@@ -201,29 +202,41 @@ def test_final_gain_of_case3_is_non_inferior_only_within_five_percent_of_case1(s
                                                                                holds):
     runs = {"case1": _table1(1, noise=0.1),
             "case3": _table1(3, final=4.0 * (1 - shortfall), noise=0.1)}
-    (c1c,) = [c for c in stats.evaluate_claims(runs) if c.label == "1c"]
+    (c1c,) = [c for c in evaluate_claims(runs) if c.label == "1c"]
     assert c1c.holds is holds
     assert c1c.estimate < 0
 
 
 def test_missing_cases_leave_their_claims_not_evaluated_without_raising():
-    claims = stats.evaluate_claims({"case1": _table1(1), "case3": _table1(3, tau=15.0)})
+    claims = evaluate_claims({"case1": _table1(1), "case3": _table1(3, tau=15.0)})
     by = {c.label: c for c in claims}
     assert by["1a"].holds is True and by["1b"].holds is True
     for label in ("2a", "2b", "2c", "3a", "3f", "4a", "4d", "5a", "5b"):
         assert by[label].holds is None and "not evaluated" in by[label].detail
         assert np.isnan(by[label].estimate)
-    verdicts = stats.claim_verdicts(claims)
+    verdicts = claim_verdicts(claims)
     assert verdicts[1] is True and verdicts[2] is None and verdicts[5] is None
-    assert all(c.holds is None for c in stats.evaluate_claims({}))
+    assert all(c.holds is None for c in evaluate_claims({}))
 
 
 def test_a_claim_fails_as_a_whole_when_one_part_fails_even_if_another_is_missing():
-    claims = [stats.Claim(1, "", 0, 0, 0, True, "", "a"), stats.Claim(1, "", 0, 0, 0, None, "",
-                                                                      "b"),
-              stats.Claim(2, "", 0, 0, 0, False, "", "a"), stats.Claim(2, "", 0, 0, 0, None, "",
-                                                                       "b")]
-    assert stats.claim_verdicts(claims) == {1: None, 2: False}
+    claims = [Claim(1, "", 0, 0, 0, True, "", "a"), Claim(1, "", 0, 0, 0, None, "", "b"),
+              Claim(2, "", 0, 0, 0, False, "", "a"), Claim(2, "", 0, 0, 0, None, "", "b")]
+    assert claim_verdicts(claims) == {1: None, 2: False}
+
+
+def test_compare_runs_applies_each_direction_to_the_bootstrap_interval_of_the_difference():
+    rng = np.random.default_rng(0)
+    b = 10.0 + rng.standard_normal(12)
+    est, low, high = stats.bootstrap_diff_ci(b + 1.0, b)
+    assert compare_runs(b + 1.0, b, "above") == (est, low, high, True)
+    assert compare_runs(b + 1.0, b, "below")[3] is False
+    assert compare_runs(b - 1.0, b, "below")[3] is True
+    # Non-inferiority: 0.3 below b is within 5% of |mean(b)| ~ 0.5, 1.0 below is not.
+    assert compare_runs(b - 0.3, b, "noninf")[3] is True
+    assert compare_runs(b - 1.0, b, "noninf")[3] is False
+    with pytest.raises(ValueError, match="direction"):
+        compare_runs(b, b, "sideways")
 
 
 def test_synthetic_run_follows_the_run_folder_shapes():

@@ -135,7 +135,7 @@ def log_run(folder: str | Path, kind: str, logger_dir: str | Path | None = None,
 
 def claim_scalars(claims) -> dict[str, float]:
     """claims/{label} and claims/{number} -> 1.0 holds / 0.0 fails; not evaluated: left out."""
-    from kshare_torch.stats import claim_verdicts
+    from kshare_torch.claims import claim_verdicts
 
     out = {f"claims/{c.label}": float(c.holds) for c in claims if c.holds is not None}
     out.update({f"claims/{n}": float(v) for n, v in claim_verdicts(claims).items()
@@ -163,8 +163,8 @@ def log_reproduction(results_dir: str | Path, kind: str, logger_dir: str | Path 
     """
     import pandas as pd
 
+    from kshare_torch.claims import evaluate_claims
     from kshare_torch.report import OPTIMALITY_CSV, load_results
-    from kshare_torch.stats import evaluate_claims
 
     if kind == "none":
         return None
