@@ -10,7 +10,7 @@ Actions: 0 up (+y), 1 down (-y), 2 left (-x), 3 right (+x).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -47,6 +47,10 @@ class World:
         slip: probability that a move goes to one of the two perpendicular directions
             (split evenly); 0 gives a deterministic world.
         name: the map's name, for reports.
+
+    Derived (`field(init=False)`, made in `__post_init__` from the fields above):
+        is_puddle: [S] bool; moved_direction: [4, 3] long (SLIP_DIRECTIONS);
+        puddle_values: [3] float32 (PUDDLE_REWARDS).
     """
 
     width: int
@@ -55,9 +59,9 @@ class World:
     next_state: torch.Tensor
     slip: float
     name: str = "custom"
-    is_puddle: torch.Tensor = None  # [S] bool, derived from cells
-    moved_direction: torch.Tensor = None  # [4, 3] long, see SLIP_DIRECTIONS
-    puddle_values: torch.Tensor = None  # [3] float32, PUDDLE_REWARDS
+    is_puddle: torch.Tensor = field(init=False)  # [S] bool, from cells
+    moved_direction: torch.Tensor = field(init=False)  # [4, 3] long, SLIP_DIRECTIONS
+    puddle_values: torch.Tensor = field(init=False)  # [3] float32, PUDDLE_REWARDS
 
     def __post_init__(self):
         # Derived constants, made once so the kernel allocates nothing per call.

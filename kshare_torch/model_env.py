@@ -192,7 +192,7 @@ class ModelEnv(EnvBase):
 
     def _cells(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """successor [S*4, w] (-1: empty), count [S*4, w], reward [S*4, w] of the group."""
-        md, S, w = self.model, self.n_states, self.model.width
+        md, S, w = self.model, self.n_states, self.model.n_successors
         n = S * N_ACTIONS
         cells = torch.arange(n * w, device=self.device)
         count = md.count[self.pair_base * w + cells].view(n, w)

@@ -4,7 +4,9 @@ Per group: transition counts N(s, a, s') and one exponential average R_hat_k(s, 
 COMMON reward kind, shared by every member. Per agent: the averages of the TASK-SPECIFIC kinds,
 learnt from the agent's own transitions only.
 
-Two storages behind one interface (`observe`, `sample`, `coverage`, `state_dict`):
+Two storages behind one interface (`observe`, `sample`, their `observe_pairs` / `sample_pairs`
+forms on precomputed pair indices, with `sample_pairs` returning a `PairSample`, `coverage`,
+`state_dict`):
 - `SlotModel` (the default) keeps at most `slots` observed successors per (s, a):
   memory O(S * 4 * slots). A fourth distinct successor is an error, never a silent drop.
 - `DenseModel` keeps the full (S, 4, S) table: the plain reading, for small maps and tests.
@@ -12,17 +14,35 @@ Both give the same counts, P_hat, R_hat and imaginary samples for the same draws
 `sample` walks the successors of a pair in increasing s' order in both.
 
 Indexing: rows are agents 0..N-1 (flat over runs and agents); `group[N]` maps each agent to
-its model, 0..G-1. A pair index is (g * S + s) * 4 + a; the tables carry one extra dummy row
-that the rows of agents that did not act write to.
+its model, 0..G-1. A pair index is (g * S + s) * 4 + a; each pair holds `n_successors` cells
+(`slots`, or S for the dense table), cell index pair * n_successors + k; the tables carry one
+extra dummy row that the rows of agents that did not act write to.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 
 from kshare_torch.sharing import CombinedRows, _arange, apply_ema, combine_rows
 
 N_ACTIONS = 4
+
+
+class PairSample(NamedTuple):
+    """What `sample_pairs` returns, the same in both storages (unpacks as a 4-tuple)."""
+
+    s_next: torch.Tensor
+    """[N] long, the imaginary successor drawn from P_hat(s, a, .)."""
+    reward: torch.Tensor
+    """[N] float32, sum_k R_hat_k(s, a, s_next)."""
+    observed: torch.Tensor
+    """[N] bool; False: the pair was never observed, nothing to imagine."""
+    succ: torch.Tensor
+    """[N, n_successors] long, the successor state held in each cell of the pairs (-1: an
+    empty slot). Pass it back as `observe_pairs(..., succ=)` for the same pairs to save the
+    lookup. DenseModel's cell k holds successor k (a view of arange(S))."""
 
 
 def draw_successor(cumulative: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -39,21 +59,23 @@ class _ModelBase:
     """What both storages share: the group layout, eta and the per-pair bookkeeping."""
 
     def __init__(self, group: torch.Tensor, n_states: int, valid_pairs: int, eta: float,
-                 n_common: int, n_task: int, width: int):
+                 n_common: int, n_task: int, n_successors: int):
         self.group = group  # [N]
         self.n_agents = group.shape[0]
         self.n_groups = int(group.max()) + 1
         self.n_states = n_states
         self.eta = eta
         self.valid_pairs = valid_pairs
-        self.width = width  # successors per pair held: slots, or S for the dense table
+        self.n_successors = n_successors
+        """Successor cells held per (s, a) pair: `slots` for SlotModel, S for DenseModel.
+        The cell tables (count, common, task) hold n_successors entries per pair."""
         dev = group.device
         self.n_pairs = self.n_groups * n_states * N_ACTIONS
         self.pairs_seen = torch.zeros(self.n_groups + 1, dtype=torch.long, device=dev)
         self.pair_count = torch.zeros(self.n_pairs + 1, dtype=torch.long, device=dev)
-        self.common = torch.zeros(self.n_pairs * width + 1, n_common, device=dev)
-        self.task = torch.zeros(self.n_agents * n_states * N_ACTIONS * width + 1, n_task,
-                                device=dev)
+        self.common = torch.zeros(self.n_pairs * n_successors + 1, n_common, device=dev)
+        self.task = torch.zeros(self.n_agents * n_states * N_ACTIONS * n_successors + 1,
+                                n_task, device=dev)
         # eta^m for m = 0..N, built by repeated products so eta^1 is exactly eta.
         powers = [torch.tensor(1.0)]
         for _ in range(self.n_agents):
@@ -146,18 +168,23 @@ class DenseModel(_ModelBase):
         task_cell = self.agent_pair_index(s, a) * self.n_states + s_next
         self._apply(cell, pair, task_cell, r_common, r_task, valid)
 
-    def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, extra=None):
-        """`observe` with pair = pair_index(s, a), agent_pair = agent_pair_index(s, a)."""
+    def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, succ=None):
+        """`observe` with pair = pair_index(s, a), agent_pair = agent_pair_index(s, a).
+
+        succ: as in SlotModel.observe_pairs; the dense table needs no lookup and ignores it.
+        """
         self._apply(pair * self.n_states + s_next, pair, agent_pair * self.n_states + s_next,
                     r_common, r_task, valid)
 
-    def sample_pairs(self, pair, agent_pair, u):
-        """`sample` from precomputed pair indices; also returns None (see SlotModel)."""
+    def sample_pairs(self, pair, agent_pair, u) -> PairSample:
+        """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample."""
         row = self.count[:-1].view(-1, self.n_states)[pair.clamp(max=self.n_pairs - 1)]
         s_next = draw_successor(row.cumsum(1), u).clamp(max=self.n_states - 1)
         reward = (self.common[pair * self.n_states + s_next].sum(1)
                   + self.task[agent_pair * self.n_states + s_next].sum(1))
-        return s_next, reward, self.pair_count[pair] > 0, None
+        return PairSample(s_next, reward, self.pair_count[pair] > 0,
+                          torch.arange(self.n_states, device=pair.device).expand(
+                              pair.shape[0], -1))
 
     def counts(self) -> torch.Tensor:
         """[G, S, 4, S] counts."""
@@ -275,10 +302,10 @@ class SlotModel(_ModelBase):
         """
         return self.sample_pairs(self.pair_index(s, a), self.agent_pair_index(s, a), u)[:3]
 
-    def sample_pairs(self, pair, agent_pair, u):
-        """`sample` from precomputed pair indices (all [N], pair < n_pairs).
+    def sample_pairs(self, pair, agent_pair, u) -> PairSample:
+        """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample.
 
-        Also returns the [N, slots] successor rows, which `observe_pairs` reuses.
+        Its `succ` is the [N, slots] successor rows, which `observe_pairs` reuses.
         """
         succ = self.successor.index_select(0, pair)  # [N, slots]
         order = torch.argsort(torch.where(succ >= 0, succ, self.n_states), dim=1)
@@ -288,10 +315,14 @@ class SlotModel(_ModelBase):
         s_next = succ.gather(1, slot[:, None])[:, 0].clamp(min=0)
         reward = (self.common.index_select(0, pair * self.slots + slot).sum(1)
                   + self.task.index_select(0, agent_pair * self.slots + slot).sum(1))
-        return s_next, reward, self.pair_count.index_select(0, pair) > 0, succ
+        return PairSample(s_next, reward, self.pair_count.index_select(0, pair) > 0, succ)
 
     def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, succ=None):
-        """`observe` from precomputed pair indices; succ: the rows `sample_pairs` returned."""
+        """`observe` from precomputed pair indices.
+
+        succ: the `PairSample.succ` that `sample_pairs` returned for the same pairs, or None
+        to look the rows up here.
+        """
         pair = torch.where(valid, pair, self.n_pairs)
         slot, valid = self._slot_of(pair, s_next, valid, succ)
         self._apply(pair * self.slots + slot, pair, agent_pair * self.slots + slot, r_common,

@@ -1,10 +1,27 @@
-"""A plain per-agent reference of the tabular trainer, written the simplest way.
+"""READ THIS FIRST: the plainest statement of the tabular algorithms, which the engine is
+tested against.
 
-Python loops over agents and ticks, dicts for the models, numpy float32 scalars wherever the
-rounding must match the batch (Q, R_hat, the products u * n that pick an index). It reads the
-same uniforms as the batch (`streams.uniforms(tick)`, the columns named by `trainers.tabular`)
-and the world's one kernel (`envs.world.transition`) for a real move, and applies SPEC 3-4
-literally:
+This file is the spec in code. `trainers.tabular.TabularBatch` (the torch engine) runs every
+agent of many configs as rows of a few tensors, with flat indices, dummy rows, compaction and
+two model storages; none of that is here. `Reference` is one config, a Python loop over agents
+and ticks, dicts for the models, and the rules of SPEC 3-4 written out literally. To learn what
+the engine computes, read this file; to learn how it computes it fast, read `trainers/`.
+
+How the engine is held to it: `run_side_by_side` steps a `TabularBatch` and a `Reference`
+together and, after every tick, `assert_same_state` compares Q, the trials done, every trial
+record, the model (counts and both R_hat, in the dense layout via `model_tables`, for either
+storage) and Dyna-Q's last observations. The comparison is bitwise; the one exception is
+`exact=False`, where two members of a group update one R_hat cell in the same tick (the
+batch's closed form of eq. 4 against the sequential updates here, within RTOL / ATOL). The
+users are tests/test_learners.py (Q-learning, Dyna-Q, the proposed method in step and trial
+mode, groups), tests/test_trainer.py and tests/test_models.py. The fused CPU engine
+(trainers/fused.py) is held to the torch engine bit for bit by tests/test_fused.py, so it
+meets this spec through it.
+
+What makes the comparison bitwise: it reads the same uniforms as the batch
+(`streams.uniforms(tick)`, the columns named by `trainers.tabular`), the world's one kernel
+(`envs.world.transition`) for a real move, and numpy float32 scalars wherever the rounding must
+match (Q, R_hat, the products u * n that pick an index). The rules, SPEC 3-4:
 
 - epsilon-greedy: explore if u_explore < epsilon with action floor(4 u_action), else the
   floor(u_tie * n_ties)-th of the tied maxima in action order;
@@ -17,6 +34,23 @@ literally:
   takes the first whose cumulative count exceeds floor(u * total); nothing happens at an
   unobserved pair. Real or imaginary, rollouts and trials follow SPEC 4 as `TabularBatch.step`
   does: every model sample of a tick sees the model as it was before that tick's real steps.
+
+How it differs from benchmarks/plain_loop.py, and why both exist. Both are per-agent Python
+loops over the same algorithms; they answer different questions.
+
+- This file checks correctness, exactly. It shares the engine's random streams and its float32
+  rounding, so any difference in one bit is a bug. Its cost is of no interest (it calls the
+  torch kernel once per agent and step) and it is never timed.
+- `benchmarks/plain_loop.py` (baseline A of issue 5) is the loop a researcher would write
+  without this library: float64 numpy arrays, numpy's `default_rng` drawn as needed, ties
+  broken at random, a dense model, step mode only, and a group member sees the transitions of
+  the members before it in the same tick (one shared array per group). It exists to be timed
+  (benchmarks/bench.py) and to show that the library does the same work, which
+  tests/test_bench.py checks statistically (learning curves within a few standard errors),
+  since it cannot be compared draw by draw.
+
+So a change to an algorithm goes here first (and the engine then must match it bit for bit);
+plain_loop.py only has to keep learning like the library.
 """
 
 from __future__ import annotations
@@ -299,7 +333,7 @@ def model_tables(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     [N, S, 4, S]) in the dense layout, for either storage (first reward kind of each sort)."""
     S, G, N = model.n_states, model.n_groups, model.n_agents
     counts = model.counts().cpu().numpy()
-    w = model.width
+    w = model.n_successors
     common = model.common[:-1, 0].view(G, S, 4, w).cpu().numpy()
     task = model.task[:-1, 0].view(N, S, 4, w).cpu().numpy()
     if w == S and not hasattr(model, "successor"):

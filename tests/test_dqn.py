@@ -224,7 +224,7 @@ def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(t
     assert (run.trials["imaginary_steps"] > 0).any()
     assert not (out / "checkpoint-0.pt").exists()
     # The optimality check reads the folder as it reads a tabular one.
-    from kshare_torch.report import optimality_table
+    from kshare_torch.optimality import optimality_table
 
     table = optimality_table({"case6": run}, episodes=3)
     assert len(table) == 2 * 3 and table["v_star"].notna().all()

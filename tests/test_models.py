@@ -6,7 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kshare_torch.models import DenseModel, SlotModel
+from kshare_torch.models import DenseModel, PairSample, SlotModel
 from kshare_torch.sharing import apply_ema, combine_rows
 from tests.reference import ATOL, RTOL, Reference, model_tables
 from tests.test_learners import AGENTS3, small_world
@@ -56,6 +56,28 @@ def test_slot_model_equals_dense_model_exactly_on_random_rows_with_duplicates():
                 n_sampled += int(ok1.sum())
     assert n_sampled > 500
     slot.check()
+
+
+@pytest.mark.parametrize("storage", [0, 1], ids=["slot", "dense"])
+def test_both_storages_share_the_pair_interface_and_its_successor_rows(storage):
+    """sample_pairs returns a PairSample in both storages, its succ names the drawn s', and
+    observe_pairs(..., succ=) gives bitwise the model that observe gives."""
+    group = [0, 0, 1, 0, 1, 2]
+    by_pairs, plain = make_models(group)[storage], make_models(group)[storage]
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(30):
+        s, a, s_next, r_common, r_task, valid = random_rows(gen, len(group))
+        pair, agent_pair = by_pairs.pair_index(s, a), by_pairs.agent_pair_index(s, a)
+        drawn = by_pairs.sample_pairs(pair, agent_pair, torch.rand(len(group), generator=gen))
+        assert isinstance(drawn, PairSample)
+        assert drawn.succ.shape == (len(group), by_pairs.n_successors)
+        ok = drawn.observed
+        assert (drawn.succ[ok] == drawn.s_next[ok, None]).any(1).all()
+        by_pairs.observe_pairs(pair, agent_pair, s_next, r_common, r_task, valid,
+                               succ=drawn.succ)
+        plain.observe(s, a, s_next, r_common, r_task, valid)
+    for got, want in zip(model_tables(by_pairs), model_tables(plain), strict=True):
+        np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.parametrize("storage", ["slot", "dense"])

@@ -106,3 +106,22 @@ def test_kernel_on_cuda_matches_cpu_for_the_same_draws():
     gpu = transition(world.to("cuda"), s.cuda(), a.cuda(), goal.cuda(), u.cuda())
     for x, y in zip(cpu, gpu, strict=True):
         assert torch.equal(x, y.cpu())
+
+
+def test_derived_fields_are_not_arguments_and_survive_copy_pickle_and_to():
+    import copy
+    import dataclasses
+    import pickle
+
+    world = load_map("maze9")
+    derived = {f.name for f in dataclasses.fields(World) if not f.init}
+    assert derived == {"is_puddle", "moved_direction", "puddle_values"}
+    with pytest.raises(TypeError):
+        World(world.width, world.height, world.cells, world.next_state, world.slip,
+              world.name, world.is_puddle)
+    for other in (pickle.loads(pickle.dumps(world)), copy.deepcopy(world), world.to("cpu"),
+                  dataclasses.replace(world, name="copy")):
+        for name in derived:
+            assert torch.equal(getattr(other, name), getattr(world, name)), name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        world.is_puddle = world.is_puddle

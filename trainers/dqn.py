@@ -318,7 +318,7 @@ class DQNBatch:
         if self.model is None:
             return {}
         md, R, A, G, S = self.model, self.R, self.A, self.n_groups, self.n_states
-        w = md.width
+        w = md.n_successors
         return {"common_reward": md.common[:-1].view(R, G, S, 4, w, -1).cpu(),
                 "task_reward": md.task[:-1].view(R, A, S, 4, w, -1).cpu(),
                 "group": (self.group - torch.arange(R, device=self.group.device
@@ -475,16 +475,13 @@ EXPERIMENT_CASES = {"dqn_q": dict(p=1.0, groups="none"),
 """Neural Q-learning without a model (p = 1), with the model alone, with the model shared."""
 
 
-def _claim_row(name: str, a: np.ndarray, b: np.ndarray, higher: bool = True,
-               margin: float = 0.0) -> str:
-    """One claim: mean(a) - mean(b) with its paired bootstrap CI over runs.
+def _claim_row(name: str, a: np.ndarray, b: np.ndarray, direction: str = "above") -> str:
+    """One claim: mean(a) - mean(b) with its paired bootstrap CI over runs, decided by the
+    rule of the tabular claims (`kshare_torch.claims.compare_runs`): "above", "below" or
+    "noninf" (the CI lies above -5% of |mean(b)|)."""
+    from kshare_torch.claims import compare_runs
 
-    higher: holds when the CI lies above -margin; otherwise when it lies below 0.
-    """
-    from kshare_torch.stats import bootstrap_diff_ci
-
-    est, lo, hi = bootstrap_diff_ci(a, b)
-    holds = lo > -margin if higher else hi < 0
+    est, lo, hi, holds = compare_runs(a, b, direction)
     return f"| {name} | {est:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {'yes' if holds else 'no'} |"
 
 
@@ -595,7 +592,7 @@ def dqn_report(out: str | Path) -> Path:
     in `out` (written by dqn_experiment; this reads them only, so it can be rerun)."""
     import matplotlib.pyplot as plt
 
-    from kshare_torch import stats
+    from kshare_torch import figures, stats
     from kshare_torch.runs import load_run
 
     out = Path(out)
@@ -645,30 +642,20 @@ def dqn_report(out: str | Path) -> Path:
               "| claim | estimate (difference of means over runs) | 95% bootstrap CI | holds |",
               "|---|---|---|---|",
               _claim_row("1a: model fewer trials to plateau than no model (sum over agents)",
-                         summed["dqn_model"], summed["dqn_q"], higher=False),
+                         summed["dqn_model"], summed["dqn_q"], "below"),
               _claim_row("1b: model early gain above no model", early["dqn_model"],
                          early["dqn_q"]),
               _claim_row("1c: model final gain at least no model's (CI above -5% of it)",
-                         final["dqn_model"], final["dqn_q"],
-                         margin=stats.NONINFERIORITY_MARGIN * abs(final["dqn_q"].mean())),
+                         final["dqn_model"], final["dqn_q"], "noninf"),
               _claim_row("3a: shared fewer trials to plateau than alone", summed["dqn_shared"],
-                         summed["dqn_model"], higher=False),
+                         summed["dqn_model"], "below"),
               _claim_row("3b: shared early gain above alone", early["dqn_shared"],
                          early["dqn_model"]), ""]
     (out / "DQN.md").write_text("\n".join(lines) + "\n")
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    x = np.arange(1, trials + 1)
-    for k in EXPERIMENT_CASES:
-        curves = stats.moving_average(g[k].mean(1), 5)
-        mean, lo, hi = stats.bootstrap_band(curves, n_boot=500)
-        (line,) = ax.plot(x, mean, label=k, lw=1.2)
-        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_xlabel("real trial")
-    ax.set_ylabel("gain (mean over agents; trailing mean of 5)")
-    ax.set_title("DQN: no model, model alone, model shared by all (95% bands over runs)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig = figures.gain_figure(
+        loaded, list(EXPERIMENT_CASES),
+        "DQN: no model, model alone, model shared by all (95% bands over runs)",
+        smooth=5, n_boot=500)
     fig.savefig(out / "dqn_gain.png", dpi=120)
     plt.close(fig)
     (out / "dqn_experiment.json").write_text(json.dumps(

@@ -324,7 +324,7 @@ class TabularBatch:
         if model is not None:
             imag = active & ~real
             pair = model.pair_of(qi - c.row4)
-            s_im, r_im, observed, seen = model.sample_pairs(pair, qi, u[:, U_MODEL])
+            s_im, r_im, observed, succ = model.sample_pairs(pair, qi, u[:, U_MODEL])
             stop_im = self.known_goal[self.row_base + s_im]
             imag_ok = imag & observed
             q_update_flat(self.q, qi, torch.where(real, r_real, r_im),
@@ -333,7 +333,7 @@ class TabularBatch:
                           cfg.gamma)
             model.observe_pairs(pair, qi, s_real, rewards.index_select(1, c.common_idx),
                                 rewards.index_select(1, c.task_idx),
-                                real_act & self.uses_model, seen)
+                                real_act & self.uses_model, succ=succ)
             # Rollouts end at a known own goal, an unobserved pair, or after the horizon.
             length = torch.where(imag_ok, self.im_len + 1, 0)
             rollout_end = imag & (~observed | stop_im | (length >= self.horizon))
@@ -456,7 +456,7 @@ class TabularBatch:
         G = m.n_groups
         g0, g1 = m.group_offset * S * 4, (m.group_offset + R * G) * S * 4
         a0, a1 = m.start * S * 4, m.stop * S * 4
-        w = md.width
+        w = md.n_successors
         # clone: a view would save the whole batch's table (every member and the dummy row
         # the torch engine writes to) into this member's final.pt.
         out = {"common_reward": md.common[g0 * w:g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
