@@ -8,6 +8,7 @@ Printed per N: capped trials (hit the 5000-step cap) after trial N, mean steps o
 
     python benchmarks/dqn_explore_sweep.py --runs 2 --trials 30 --explore 0 5 10 20
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,12 +31,14 @@ def sweep_one(explore: int, runs: int, trials: int, seed: int, folder: Path) -> 
     df = pd.read_csv(out / "trials.csv")
     after = df[df.trial >= explore]
     last = df[df.trial >= trials - 10]
-    return {"explore_trials": explore,
-            "capped after N": f"{int((after.reached_goal == 0).sum())} / {len(after)}",
-            "steps, last 10": round(last.steps.mean(), 1),
-            "gain, last 10": round(last.gain.mean(), 3),
-            "real steps": int(df.steps.sum()),
-            "wall s": round(wall)}
+    return {
+        "explore_trials": explore,
+        "capped after N": f"{int((after.reached_goal == 0).sum())} / {len(after)}",
+        "steps, last 10": round(last.steps.mean(), 1),
+        "gain, last 10": round(last.gain.mean(), 3),
+        "real steps": int(df.steps.sum()),
+        "wall s": round(wall),
+    }
 
 
 def main() -> None:

@@ -32,9 +32,26 @@ from envs.world import GOAL_REWARD, PUDDLE_PROBS, PUDDLE_REWARDS
 
 
 class _Agent:
-    __slots__ = ("start", "goal", "s", "q", "im_s", "im_len", "steps", "ret", "trials",
-                 "known_goal", "r_goal", "group", "last_next", "last_r", "last_term",
-                 "seen", "visited", "budget")
+    __slots__ = (
+        "start",
+        "goal",
+        "s",
+        "q",
+        "im_s",
+        "im_len",
+        "steps",
+        "ret",
+        "trials",
+        "known_goal",
+        "r_goal",
+        "group",
+        "last_next",
+        "last_r",
+        "last_term",
+        "seen",
+        "visited",
+        "budget",
+    )
 
 
 class PlainLoop:
@@ -50,10 +67,24 @@ class PlainLoop:
         Others: the hyperparameters of trainers.config.TrainConfig, same defaults.
     """
 
-    def __init__(self, world, agents, groups, learner: str, runs: int = 1, trials: int = 100,
-                 seed: int = 0, alpha: float = 0.5, gamma: float = 0.95, eta: float = 0.9,
-                 epsilon: float = 0.1, p: float = 1 / 11, horizon: int = 50,
-                 step_cap: int = 5000, planning_steps: int = 10):
+    def __init__(
+        self,
+        world,
+        agents,
+        groups,
+        learner: str,
+        runs: int = 1,
+        trials: int = 100,
+        seed: int = 0,
+        alpha: float = 0.5,
+        gamma: float = 0.95,
+        eta: float = 0.9,
+        epsilon: float = 0.1,
+        p: float = 1 / 11,
+        horizon: int = 50,
+        step_cap: int = 5000,
+        planning_steps: int = 10,
+    ):
         self.learner = learner
         self.alpha, self.gamma, self.eta, self.epsilon = alpha, gamma, eta, epsilon
         self.p, self.horizon, self.step_cap, self.n_plan = p, horizon, step_cap, planning_steps
@@ -72,8 +103,10 @@ class PlainLoop:
         for _ in range(runs):
             models = []
             if learner == "kshare":
-                models = [(np.zeros((S, 4, S), dtype=np.int64), np.zeros((S, 4, S)))
-                          for _ in range(n_local)]
+                models = [
+                    (np.zeros((S, 4, S), dtype=np.int64), np.zeros((S, 4, S)))
+                    for _ in range(n_local)
+                ]
                 self.group_models += models
             for (start, goal), g in zip(agents, groups, strict=True):
                 ag = _Agent()
@@ -190,8 +223,7 @@ class PlainLoop:
         n = len(ag.visited)
         for _ in range(self.n_plan):
             ps, pa = ag.visited[self.rng.integers(n)]
-            self.update(ag.q, ps, pa, ag.last_r[ps, pa], ag.last_next[ps, pa],
-                        ag.last_term[ps, pa])
+            self.update(ag.q, ps, pa, ag.last_r[ps, pa], ag.last_next[ps, pa], ag.last_term[ps, pa])
         self.n_imag += self.n_plan
 
     # --- driving and results ---------------------------------------------------------------
@@ -222,8 +254,9 @@ class PlainLoop:
             if self.learner == "kshare":
                 total += ag.r_goal.nbytes + ag.known_goal.nbytes
             if self.learner == "dyna":
-                total += (ag.last_next.nbytes + ag.last_r.nbytes + ag.last_term.nbytes
-                          + ag.seen.nbytes)
+                total += (
+                    ag.last_next.nbytes + ag.last_r.nbytes + ag.last_term.nbytes + ag.seen.nbytes
+                )
         return total
 
     def q_bytes(self) -> int:

@@ -39,21 +39,28 @@ def ref_configs() -> dict[str, tuple[list[TrainConfig], int | None]]:
     """
     small = dict(runs=2, trials=3, step_cap=100, seed=1)
     maze = dict(map="maze9", agents=MAZE_AGENTS, runs=2, trials=3, step_cap=300, seed=4)
-    out = {f"case{c}": ([TrainConfig(case=c, **small).resolved()], None)
-           for c in (1, 2, 3, 6, 7)}
+    out = {f"case{c}": ([TrainConfig(case=c, **small).resolved()], None) for c in (1, 2, 3, 6, 7)}
     out["case3_trial"] = ([TrainConfig(case=3, mode="trial", **small).resolved()], None)
-    out["case6_dense"] = ([TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100,
-                                       seed=2).resolved()], None)
+    out["case6_dense"] = (
+        [TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100, seed=2).resolved()],
+        None,
+    )
     out["maze_kshare"] = ([TrainConfig(learner="kshare", groups="all", **maze).resolved()], None)
-    out["maze_trial"] = ([TrainConfig(learner="kshare", groups="1,2;3,4", mode="trial",
-                                      **maze).resolved()], None)
+    out["maze_trial"] = (
+        [TrainConfig(learner="kshare", groups="1,2;3,4", mode="trial", **maze).resolved()],
+        None,
+    )
     out["maze_q"] = ([TrainConfig(learner="q", **maze).resolved()], None)
     out["maze_dyna"] = ([TrainConfig(learner="dyna", **maze).resolved()], None)
     # A mixed batch: Q-learning, kshare step and trial mode, different budgets, in one batch.
-    out["mixed"] = ([TrainConfig(case=1, runs=1, trials=4, step_cap=80, seed=3).resolved(),
-                     TrainConfig(case=4, runs=2, trials=2, step_cap=80, seed=3).resolved(),
-                     TrainConfig(case=6, mode="trial", runs=1, trials=3, step_cap=80,
-                                 seed=3).resolved()], None)
+    out["mixed"] = (
+        [
+            TrainConfig(case=1, runs=1, trials=4, step_cap=80, seed=3).resolved(),
+            TrainConfig(case=4, runs=2, trials=2, step_cap=80, seed=3).resolved(),
+            TrainConfig(case=6, mode="trial", runs=1, trials=3, step_cap=80, seed=3).resolved(),
+        ],
+        None,
+    )
     out["big_300"] = (bench_configs()["big_mixed"], 300)
     return out
 
@@ -61,9 +68,14 @@ def ref_configs() -> dict[str, tuple[list[TrainConfig], int | None]]:
 def outputs(batch: TabularBatch) -> dict[str, torch.Tensor]:
     # Dummy entries (the metrics column max_trials, the models' last rows) take the writes
     # of rows that did not act; they are never read, so they are not compared.
-    out = {"metrics": batch.metrics[:, :-1].clone(), "q": batch.q.clone(),
-           "trials_done": batch.trials_done.clone(), "n_real": batch.n_real.clone(),
-           "n_imag": batch.n_imag.clone(), "visits": batch.visits[:-1].clone()}  # not the dummy
+    out = {
+        "metrics": batch.metrics[:, :-1].clone(),
+        "q": batch.q.clone(),
+        "trials_done": batch.trials_done.clone(),
+        "n_real": batch.n_real.clone(),
+        "n_imag": batch.n_imag.clone(),
+        "visits": batch.visits[:-1].clone(),
+    }  # not the dummy
     if batch.model is not None:
         if batch.model.n_pairs * batch.model.n_states < 10**8:  # the dense view fits
             out["counts"] = batch.model.counts().clone()
@@ -101,8 +113,7 @@ def check(ref_path: str, names=None) -> bool:
     for name, outs in new.items():
         for k, v in ref[name].items():
             w = outs.get(k)
-            same = (w is not None and w.dtype == v.dtype and w.shape == v.shape
-                    and torch.equal(w, v))
+            same = w is not None and w.dtype == v.dtype and w.shape == v.shape and torch.equal(w, v)
             if not same:
                 ok = False
                 print(f"  MISMATCH {name}.{k}")
@@ -111,12 +122,15 @@ def check(ref_path: str, names=None) -> bool:
 
 
 def bench_configs() -> dict[str, list[TrainConfig]]:
-    big = ([TrainConfig(case=c, runs=32, trials=500).resolved() for c in (1, 3, 4, 5, 6, 7, 8, 9)]
-           + [TrainConfig(case=c, mode="trial", runs=32, trials=500).resolved() for c in (3, 6)])
-    return {"case3_r2": [TrainConfig(case=3, runs=2, trials=500).resolved()],
-            "case1_r2": [TrainConfig(case=1, runs=2, trials=500).resolved()],
-            "case2_r32": [TrainConfig(case=2, runs=32, trials=500).resolved()],
-            "big_mixed": big}
+    big = [
+        TrainConfig(case=c, runs=32, trials=500).resolved() for c in (1, 3, 4, 5, 6, 7, 8, 9)
+    ] + [TrainConfig(case=c, mode="trial", runs=32, trials=500).resolved() for c in (3, 6)]
+    return {
+        "case3_r2": [TrainConfig(case=3, runs=2, trials=500).resolved()],
+        "case1_r2": [TrainConfig(case=1, runs=2, trials=500).resolved()],
+        "case2_r32": [TrainConfig(case=2, runs=32, trials=500).resolved()],
+        "big_mixed": big,
+    }
 
 
 def time_config(cfgs, ticks: int, warmup: int, repeat: int, **kw) -> tuple[float, int, float]:
@@ -149,8 +163,11 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     import trainers.tabular
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"code {os.path.dirname(trainers.tabular.__file__)}")
+
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"code {os.path.dirname(trainers.tabular.__file__)}"
+    )
     if args.what == "record":
         torch.save(run_refs(args.only), args.ref)
         print(f"saved {args.ref}")
@@ -162,8 +179,10 @@ def main() -> None:
             if args.only and name not in args.only:
                 continue
             us, n, setup = time_config(cfgs, args.ticks, args.warmup, args.repeat)
-            print(f"  {name:10s} rows={n:5d}  {us:8.1f} us/tick  (setup+warmup {setup:.1f} s)",
-                  flush=True)
+            print(
+                f"  {name:10s} rows={n:5d}  {us:8.1f} us/tick  (setup+warmup {setup:.1f} s)",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

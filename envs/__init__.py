@@ -6,7 +6,17 @@ from envs.puddle_env import PuddleWorldEnv
 from envs.world import COMMON_KINDS, REWARD_KINDS, World, transition
 
 __all__ = [
-    "AGENT_SETS", "COMMON_KINDS", "MAP_NAMES", "MapError", "PuddleWorldEnv", "REWARD_KINDS",
-    "TABLE1", "World", "agent_tensors", "load_map", "parse_agents", "transition",
+    "AGENT_SETS",
+    "COMMON_KINDS",
+    "MAP_NAMES",
+    "MapError",
+    "PuddleWorldEnv",
+    "REWARD_KINDS",
+    "TABLE1",
+    "World",
+    "agent_tensors",
+    "load_map",
+    "parse_agents",
+    "transition",
     "validate_agents",
 ]

@@ -40,5 +40,6 @@ def parse_agents(text: str) -> tuple[AgentSpec, ...]:
     except ValueError:
         raise ValueError(
             f"agents {text!r}: give one of {sorted(AGENT_SETS)} or a list like "
-            "'2,2:22,22;22,22:2,2' (start x,y : goal x,y, agents separated by ';')") from None
+            "'2,2:22,22;22,22:2,2' (start x,y : goal x,y, agents separated by ';')"
+        ) from None
     return tuple(agents)

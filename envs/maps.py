@@ -60,18 +60,21 @@ def parse_map(text: str, name: str = "custom") -> np.ndarray:
         if len(line) != width:
             raise MapError(
                 f"map {name!r}: ragged lines: line {number} has {len(line)} cells, "
-                f"line 1 has {width}")
+                f"line 1 has {width}"
+            )
         for column, char in enumerate(line, start=1):
             if char not in CELL_CHARS:
                 raise MapError(
                     f"map {name!r}: unknown character {char!r} at line {number}, column "
-                    f"{column}; use '.' free, '~' puddle, '#' wall")
+                    f"{column}; use '.' free, '~' puddle, '#' wall"
+                )
         rows.append([CELL_CHARS[c] for c in line])
     return np.array(rows[::-1], dtype=np.int8)
 
 
-def load_map(name_or_path: str | Path = "puddle25", slip: float = 0.2,
-             device: str | torch.device = "cpu") -> World:
+def load_map(
+    name_or_path: str | Path = "puddle25", slip: float = 0.2, device: str | torch.device = "cpu"
+) -> World:
     """A World from a shipped map name (see MAP_NAMES) or from a map file path."""
     key = str(name_or_path)
     if key in MAP_NAMES:
@@ -80,11 +83,10 @@ def load_map(name_or_path: str | Path = "puddle25", slip: float = 0.2,
         path = Path(key)
         if not path.is_file():
             raise MapError(
-                f"unknown map {key!r}: not a file and not one of the shipped maps "
-                f"{list(MAP_NAMES)}")
+                f"unknown map {key!r}: not a file and not one of the shipped maps {list(MAP_NAMES)}"
+            )
         name = path.stem
-    return World.from_cells(parse_map(path.read_text(), name), slip=slip, name=name,
-                            device=device)
+    return World.from_cells(parse_map(path.read_text(), name), slip=slip, name=name, device=device)
 
 
 def reachable(world: World, start: int) -> np.ndarray:
@@ -102,8 +104,9 @@ def reachable(world: World, start: int) -> np.ndarray:
     return seen
 
 
-def validate_agents(world: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]]
-                    ) -> None:
+def validate_agents(
+    world: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]]
+) -> None:
     """Raise MapError naming the agent (1-based) and the problem if any agent is unusable.
 
     Problems: start or goal outside the grid, in a wall or in a puddle; start == goal; goal
@@ -115,7 +118,8 @@ def validate_agents(world: World, agents: Sequence[tuple[tuple[int, int], tuple[
             if not (0 <= x < world.width and 0 <= y < world.height):
                 raise MapError(
                     f"agent {number}: {what} ({x}, {y}) is outside the {world.width} x "
-                    f"{world.height} grid of map {world.name!r}")
+                    f"{world.height} grid of map {world.name!r}"
+                )
             kind = cells[world.state(x, y)]
             if kind == WALL:
                 raise MapError(f"agent {number}: {what} ({x}, {y}) is in a wall")
@@ -125,11 +129,15 @@ def validate_agents(world: World, agents: Sequence[tuple[tuple[int, int], tuple[
             raise MapError(f"agent {number}: start == goal {tuple(start)}")
         if not reachable(world, world.state(*start))[world.state(*goal)]:
             raise MapError(
-                f"agent {number}: goal {tuple(goal)} is unreachable from start {tuple(start)}")
+                f"agent {number}: goal {tuple(goal)} is unreachable from start {tuple(start)}"
+            )
 
 
-def agent_tensors(world: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]],
-                  device: str | torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def agent_tensors(
+    world: World,
+    agents: Sequence[tuple[tuple[int, int], tuple[int, int]]],
+    device: str | torch.device | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(start [A], goal [A]) long state indices of `agents`, on `device` (default: world's)."""
     device = world.device if device is None else device
     start = torch.tensor([world.state(*s) for s, _ in agents], dtype=torch.long, device=device)

@@ -13,8 +13,7 @@ from typing import Any
 try:
     from pettingzoo import ParallelEnv
 except ImportError as err:  # the extra is optional: say how to get it, in one line
-    raise ImportError(
-        "envs.pettingzoo_env needs PettingZoo: pip install -e .[pettingzoo]") from err
+    raise ImportError("envs.pettingzoo_env needs PettingZoo: pip install -e .[pettingzoo]") from err
 
 import numpy as np
 import torch
@@ -54,9 +53,13 @@ class PuddleParallelEnv(ParallelEnv):
 
     metadata = {"name": "puddle_world_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, world: World | None = None,
-                 agents: Sequence[tuple[tuple[int, int], tuple[int, int]]] | None = None,
-                 step_cap: int = 5000, render_mode: str | None = None):
+    def __init__(
+        self,
+        world: World | None = None,
+        agents: Sequence[tuple[tuple[int, int], tuple[int, int]]] | None = None,
+        step_cap: int = 5000,
+        render_mode: str | None = None,
+    ):
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r}: this env does not render")
         world = load_map("puddle25") if world is None else world
@@ -97,8 +100,9 @@ class PuddleParallelEnv(ParallelEnv):
     def _info(self, i: int) -> dict[str, Any]:
         return {"position": self.world.xy(int(self.s[i])), "step_count": self.step_count}
 
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict[str, int], dict[str, dict[str, Any]]]:
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, int], dict[str, dict[str, Any]]]:
         """Start a new trial for every agent; `seed` reseeds the kernel's draws."""
         if seed is not None:
             self.rng.manual_seed(int(seed))
@@ -122,8 +126,10 @@ class PuddleParallelEnv(ParallelEnv):
         live = self.agents
         if set(actions) != set(live):
             missing, extra = set(live) - set(actions), set(actions) - set(live)
-            raise ValueError(f"actions must name exactly the live agents; missing "
-                             f"{sorted(missing)}, not live {sorted(extra)}")
+            raise ValueError(
+                f"actions must name exactly the live agents; missing "
+                f"{sorted(missing)}, not live {sorted(extra)}"
+            )
         if uniforms is None:
             # Rows for all A agents every step, so an agent's draws sit at a fixed place in
             # the stream whoever else is still live.
@@ -131,8 +137,10 @@ class PuddleParallelEnv(ParallelEnv):
         else:
             u = torch.as_tensor(uniforms, dtype=torch.float32)
             if u.shape != (len(self.possible_agents), N_DRAWS):
-                raise ValueError(f"uniforms must have shape [{len(self.possible_agents)}, "
-                                 f"{N_DRAWS}], got {list(u.shape)}")
+                raise ValueError(
+                    f"uniforms must have shape [{len(self.possible_agents)}, "
+                    f"{N_DRAWS}], got {list(u.shape)}"
+                )
         idx = torch.tensor([self._index[a] for a in live], dtype=torch.long)
         acts = []
         for agent in live:
@@ -141,8 +149,8 @@ class PuddleParallelEnv(ParallelEnv):
                 raise ValueError(f"{agent}: action {actions[agent]!r} is not in 0..3")
             acts.append(a)
         s_next, rewards, terminated = transition(
-            self.world, self.s[idx], torch.tensor(acts, dtype=torch.long), self.goal[idx],
-            u[idx])
+            self.world, self.s[idx], torch.tensor(acts, dtype=torch.long), self.goal[idx], u[idx]
+        )
         self.s[idx] = s_next
         self.step_count += 1
         truncated = self.step_count >= self.step_cap
@@ -154,8 +162,7 @@ class PuddleParallelEnv(ParallelEnv):
             terms[agent] = bool(terminated[k])
             truncs[agent] = truncated and not terms[agent]
             infos[agent] = self._info(i)
-            infos[agent]["reward_kinds"] = dict(
-                zip(REWARD_KINDS, rewards[k].tolist(), strict=True))
+            infos[agent]["reward_kinds"] = dict(zip(REWARD_KINDS, rewards[k].tolist(), strict=True))
         self.agents = [a for a in live if not (terms[a] or truncs[a])]
         return obs, rew, terms, truncs, infos
 

@@ -16,8 +16,19 @@ from envs.world import N_ACTIONS, N_DRAWS, REWARD_KINDS, World, transition
 
 LAYOUTS = ("default", "marl")
 # Per-agent entries the marl layout moves between the flat [R, A] batch and the groups.
-_AGENT_KEYS = ("observation", "position", "step_count", "reward_kinds", "action", "noise",
-               "reward", "done", "terminated", "truncated", "_reset")
+_AGENT_KEYS = (
+    "observation",
+    "position",
+    "step_count",
+    "reward_kinds",
+    "action",
+    "noise",
+    "reward",
+    "done",
+    "terminated",
+    "truncated",
+    "_reset",
+)
 
 
 class PuddleWorldEnv(EnvBase):
@@ -66,11 +77,17 @@ class PuddleWorldEnv(EnvBase):
         torch.Size([4, 10, 3, 1])
     """
 
-    def __init__(self, world: World | None = None,
-                 agents: Sequence[tuple[tuple[int, int], tuple[int, int]]] | None = None,
-                 runs: int = 1, step_cap: int = 5000, device: str | torch.device = "cpu",
-                 seed: int | None = None, layout: str = "default",
-                 groups: Mapping[str, Sequence[int]] | Sequence[Sequence[int]] | None = None):
+    def __init__(
+        self,
+        world: World | None = None,
+        agents: Sequence[tuple[tuple[int, int], tuple[int, int]]] | None = None,
+        runs: int = 1,
+        step_cap: int = 5000,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        layout: str = "default",
+        groups: Mapping[str, Sequence[int]] | Sequence[Sequence[int]] | None = None,
+    ):
         world = load_map("puddle25") if world is None else world
         agents = TABLE1 if agents is None else tuple(agents)
         validate_agents(world, agents)
@@ -129,8 +146,9 @@ class PuddleWorldEnv(EnvBase):
         # Group-major order -> agent order, to regather the flat [R, A] batch.
         order = torch.tensor([i for idx in self.groups.values() for i in idx])
         self._flat_index = torch.argsort(order).to(self.device)
-        self._group_index = {g: torch.tensor(idx, device=self.device)
-                             for g, idx in self.groups.items()}
+        self._group_index = {
+            g: torch.tensor(idx, device=self.device) for g, idx in self.groups.items()
+        }
 
     def _make_specs(self) -> None:
         S = self.world.n_states
@@ -142,26 +160,39 @@ class PuddleWorldEnv(EnvBase):
                 position=Bounded(0, side, shape=(*shape, 2), dtype=torch.long),
                 step_count=Bounded(0, self.step_cap, shape=(*shape, 1), dtype=torch.long),
                 reward_kinds=Unbounded(shape=(*shape, len(REWARD_KINDS)), dtype=torch.float32),
-                shape=shape)
-            action = Composite(action=Categorical(N_ACTIONS, shape=shape, dtype=torch.long),
-                               shape=shape)
-            reward = Composite(reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
-                               shape=shape)
+                shape=shape,
+            )
+            action = Composite(
+                action=Categorical(N_ACTIONS, shape=shape, dtype=torch.long), shape=shape
+            )
+            reward = Composite(
+                reward=Unbounded(shape=(*shape, 1), dtype=torch.float32), shape=shape
+            )
             done = Composite(
-                {k: Categorical(2, shape=(*shape, 1), dtype=torch.bool)
-                 for k in ("done", "terminated", "truncated")}, shape=shape)
+                {
+                    k: Categorical(2, shape=(*shape, 1), dtype=torch.bool)
+                    for k in ("done", "terminated", "truncated")
+                },
+                shape=shape,
+            )
             return obs, action, reward, done
 
         if self.layout == "default":
             specs = agent_specs(self._flat_shape)
         else:
             R = self._flat_shape[0]
-            per_group = {g: agent_specs(torch.Size([R, len(idx)]))
-                         for g, idx in self.groups.items()}
-            specs = [Composite({g: s[k] for g, s in per_group.items()}, shape=(R,))
-                     for k in range(4)]
-        (self.full_observation_spec, self.full_action_spec, self.full_reward_spec,
-         self.full_done_spec) = specs
+            per_group = {
+                g: agent_specs(torch.Size([R, len(idx)])) for g, idx in self.groups.items()
+            }
+            specs = [
+                Composite({g: s[k] for g, s in per_group.items()}, shape=(R,)) for k in range(4)
+            ]
+        (
+            self.full_observation_spec,
+            self.full_action_spec,
+            self.full_reward_spec,
+            self.full_done_spec,
+        ) = specs
 
     def _position(self, s: torch.Tensor) -> torch.Tensor:
         return torch.stack([s % self.world.width, s // self.world.width], dim=-1)
@@ -177,8 +208,11 @@ class PuddleWorldEnv(EnvBase):
 
     def _from_flat(self, flat: TensorDictBase) -> TensorDict:
         """The [R, A] batch split into the marl layout's groups."""
-        return TensorDict({g: flat[:, idx] for g, idx in self._group_index.items()},
-                          batch_size=self.batch_size, device=self.device)
+        return TensorDict(
+            {g: flat[:, idx] for g, idx in self._group_index.items()},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if self.layout == "marl":
@@ -207,9 +241,16 @@ class PuddleWorldEnv(EnvBase):
                 kinds = torch.where(keep[..., None], tensordict["reward_kinds"], kinds)
         false = torch.zeros((*shape, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
-            observation=s, position=self._position(s), step_count=steps, reward_kinds=kinds,
-            done=false, terminated=false.clone(), truncated=false.clone(),
-            batch_size=shape, device=self.device)
+            observation=s,
+            position=self._position(s),
+            step_count=steps,
+            reward_kinds=kinds,
+            done=false,
+            terminated=false.clone(),
+            truncated=false.clone(),
+            batch_size=shape,
+            device=self.device,
+        )
 
     def _step_flat(self, tensordict: TensorDictBase) -> TensorDict:
         shape = self._flat_shape
@@ -223,10 +264,17 @@ class PuddleWorldEnv(EnvBase):
         terminated = terminated.unsqueeze(-1)
         truncated = (steps >= self.step_cap) & ~terminated
         return TensorDict(
-            observation=s_next, position=self._position(s_next), step_count=steps,
-            reward_kinds=rewards, reward=rewards.sum(-1, keepdim=True),
-            done=terminated | truncated, terminated=terminated, truncated=truncated,
-            batch_size=shape, device=self.device)
+            observation=s_next,
+            position=self._position(s_next),
+            step_count=steps,
+            reward_kinds=rewards,
+            reward=rewards.sum(-1, keepdim=True),
+            done=terminated | truncated,
+            terminated=terminated,
+            truncated=truncated,
+            batch_size=shape,
+            device=self.device,
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

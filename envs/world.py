@@ -71,8 +71,12 @@ class World:
         object.__setattr__(self, "puddle_values", torch.tensor(PUDDLE_REWARDS, device=dev))
 
     @staticmethod
-    def from_cells(cells: np.ndarray, slip: float = 0.2, name: str = "custom",
-                   device: str | torch.device = "cpu") -> World:
+    def from_cells(
+        cells: np.ndarray,
+        slip: float = 0.2,
+        name: str = "custom",
+        device: str | torch.device = "cpu",
+    ) -> World:
         """Build a world from a [height, width] array of FREE/PUDDLE/WALL, row index = y."""
         if not 0.0 <= slip <= 1.0:
             raise ValueError(f"slip must be in [0, 1], got {slip}")
@@ -87,8 +91,14 @@ class World:
             target = np.where(inside, ty.clip(0, height - 1) * width + tx.clip(0, width - 1), 0)
             blocked = ~inside | (flat[target] == WALL)
             nxt[:, a] = np.where(blocked, np.arange(width * height), target)
-        return World(width, height, torch.as_tensor(flat, device=device),
-                     torch.as_tensor(nxt, device=device), float(slip), name)
+        return World(
+            width,
+            height,
+            torch.as_tensor(flat, device=device),
+            torch.as_tensor(nxt, device=device),
+            float(slip),
+            name,
+        )
 
     @property
     def n_states(self) -> int:
@@ -103,8 +113,14 @@ class World:
         return self.cells == WALL
 
     def to(self, device: str | torch.device) -> World:
-        return World(self.width, self.height, self.cells.to(device),
-                     self.next_state.to(device), self.slip, self.name)
+        return World(
+            self.width,
+            self.height,
+            self.cells.to(device),
+            self.next_state.to(device),
+            self.slip,
+            self.name,
+        )
 
     def state(self, x: int, y: int) -> int:
         return y * self.width + x
@@ -120,8 +136,9 @@ class World:
         return float(np.dot(PUDDLE_REWARDS, PUDDLE_PROBS))
 
 
-def transition(world: World, s: torch.Tensor, a: torch.Tensor, goal: torch.Tensor,
-               u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def transition(
+    world: World, s: torch.Tensor, a: torch.Tensor, goal: torch.Tensor, u: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the world for any batch of agents: the kernel.
 
     Args:
@@ -145,8 +162,12 @@ def transition(world: World, s: torch.Tensor, a: torch.Tensor, goal: torch.Tenso
     level = (u[..., 1] >= low).long() + (u[..., 1] >= low + mid).long()
     puddle_reward = world.puddle_values[level]
     rewards = torch.stack(
-        [terminated.float() * GOAL_REWARD,
-         torch.where(world.is_puddle[s_next], puddle_reward, 0.0)], dim=-1)
+        [
+            terminated.float() * GOAL_REWARD,
+            torch.where(world.is_puddle[s_next], puddle_reward, 0.0),
+        ],
+        dim=-1,
+    )
     return s_next, rewards, terminated
 
 
@@ -161,8 +182,11 @@ def kernel_tables(world: World) -> tuple:
     p_intended, p_side, _ = world.slip_probs()
     low, mid, _ = PUDDLE_PROBS
     thresholds = np.array([p_intended, p_intended + p_side, low, low + mid], dtype=np.float32)
-    return (world.next_state.cpu().numpy().astype(np.int64),
-            world.moved_direction.cpu().numpy().astype(np.int64),
-            world.is_puddle.cpu().numpy().astype(np.bool_),
-            world.puddle_values.cpu().numpy().astype(np.float32), thresholds,
-            np.float32(GOAL_REWARD))
+    return (
+        world.next_state.cpu().numpy().astype(np.int64),
+        world.moved_direction.cpu().numpy().astype(np.int64),
+        world.is_puddle.cpu().numpy().astype(np.bool_),
+        world.puddle_values.cpu().numpy().astype(np.float32),
+        thresholds,
+        np.float32(GOAL_REWARD),
+    )

@@ -29,8 +29,19 @@ from kshare_torch.stats import (
     run_measures,
 )
 
-CASE_ORDER = ("case1", "case2", "case3", "case4", "case5", "case6", "case7", "case8", "case9",
-              "case3_trial", "case6_trial")
+CASE_ORDER = (
+    "case1",
+    "case2",
+    "case3",
+    "case4",
+    "case5",
+    "case6",
+    "case7",
+    "case8",
+    "case9",
+    "case3_trial",
+    "case6_trial",
+)
 NONINFERIORITY_MARGIN = 0.05
 """Claim 1c: case 3's final gain may fall below case 1's by at most 5% of case 1's."""
 OPTIMALITY_TOLERANCE = 0.05
@@ -78,19 +89,25 @@ class Claim:
 
 RULE_ABOVE = "A above B: the 95% interval of mean(A) - mean(B) lies above 0"
 RULE_BELOW = "A below B: the 95% interval of mean(A) - mean(B) lies below 0"
-RULE_NONINF = ("A at least as high as B (non-inferiority): the lower bound of the 95% interval "
-               "of mean(A) - mean(B) is above -{m:.0%} of mean(B)")
-RULE_OPT = ("near optimal: the lower bound of the 95% interval of the mean ratio is at least "
-            "{t:.2f}")
+RULE_NONINF = (
+    "A at least as high as B (non-inferiority): the lower bound of the 95% interval "
+    "of mean(A) - mean(B) is above -{m:.0%} of mean(B)"
+)
+RULE_OPT = "near optimal: the lower bound of the 95% interval of the mean ratio is at least {t:.2f}"
 
 
 def _not_evaluated(number: int, part: str, text: str, rule: str, why: str) -> Claim:
     return Claim(number, text, math.nan, math.nan, math.nan, None, why, part, rule)
 
 
-def compare_runs(a: np.ndarray, b: np.ndarray, direction: str,
-                 margin: float = NONINFERIORITY_MARGIN, n_boot: int = 2000, seed: int = 0
-                 ) -> tuple[float, float, float, bool]:
+def compare_runs(
+    a: np.ndarray,
+    b: np.ndarray,
+    direction: str,
+    margin: float = NONINFERIORITY_MARGIN,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float, float, bool]:
     """mean(a) - mean(b) over runs (a, b [R] per run), its 95% bootstrap interval
     (`stats.bootstrap_diff_ci`, paired when the run counts match) and whether it holds.
 
@@ -110,28 +127,46 @@ def compare_runs(a: np.ndarray, b: np.ndarray, direction: str,
     return est, low, high, bool(holds)
 
 
-def _compare(number: int, part: str, text: str, measures: Mapping[str, dict], key: str,
-             a: str, b: str, direction: str, n_boot: int, seed: int,
-             margin: float = NONINFERIORITY_MARGIN) -> Claim:
+def _compare(
+    number: int,
+    part: str,
+    text: str,
+    measures: Mapping[str, dict],
+    key: str,
+    a: str,
+    b: str,
+    direction: str,
+    n_boot: int,
+    seed: int,
+    margin: float = NONINFERIORITY_MARGIN,
+) -> Claim:
     """A claim about mean(measure of case a) - mean(measure of case b), over runs."""
-    rule = {"above": RULE_ABOVE, "below": RULE_BELOW,
-            "noninf": RULE_NONINF.format(m=margin)}[direction]
+    rule = {"above": RULE_ABOVE, "below": RULE_BELOW, "noninf": RULE_NONINF.format(m=margin)}[
+        direction
+    ]
     missing = [c for c in (a, b) if c not in measures or key not in measures[c]]
     if missing:
-        return _not_evaluated(number, part, text, rule,
-                              f"not evaluated: {', '.join(missing)} missing {key}")
+        return _not_evaluated(
+            number, part, text, rule, f"not evaluated: {', '.join(missing)} missing {key}"
+        )
     va, vb = measures[a][key], measures[b][key]
     est, low, high, holds = compare_runs(va, vb, direction, margin, n_boot, seed)
     pairing = "paired by run" if va.size == vb.size else "independent runs"
-    detail = (f"{key}: {a} {np.mean(va):.4g} vs {b} {np.mean(vb):.4g}, "
-              f"{a} - {b} ({va.size} vs {vb.size} runs, {pairing})")
+    detail = (
+        f"{key}: {a} {np.mean(va):.4g} vs {b} {np.mean(vb):.4g}, "
+        f"{a} - {b} ({va.size} vs {vb.size} runs, {pairing})"
+    )
     return Claim(number, text, est, low, high, bool(holds), detail, part, rule)
 
 
-def evaluate_claims(runs: Mapping[str, Any], optimality: pd.DataFrame | None = None,
-                    n_boot: int = 2000, seed: int = 0,
-                    margin: float = NONINFERIORITY_MARGIN,
-                    tolerance: float = OPTIMALITY_TOLERANCE) -> list[Claim]:
+def evaluate_claims(
+    runs: Mapping[str, Any],
+    optimality: pd.DataFrame | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+    margin: float = NONINFERIORITY_MARGIN,
+    tolerance: float = OPTIMALITY_TOLERANCE,
+) -> list[Claim]:
     """Test SPEC section 6's claims 1-5 on loaded runs; every verdict is computed from data.
 
     Args:
@@ -147,57 +182,133 @@ def evaluate_claims(runs: Mapping[str, Any], optimality: pd.DataFrame | None = N
     c = []
 
     def cmp(number, part, text, key, a, b, direction):
-        c.append(_compare(number, part, text, measures, key, a, b, direction, n_boot, seed,
-                          margin))
+        c.append(_compare(number, part, text, measures, key, a, b, direction, n_boot, seed, margin))
 
     t1 = "the proposed method (case 3) needs fewer real trials than Q-learning (case 1)"
-    cmp(1, "a", t1 + ": smaller summed trials to plateau", "plateau_sum", "case3", "case1",
-        "below")
+    cmp(1, "a", t1 + ": smaller summed trials to plateau", "plateau_sum", "case3", "case1", "below")
     cmp(1, "b", t1 + ": higher early gain", "early_gain", "case3", "case1", "above")
-    cmp(1, "c", "case 3's final gain is at least as high as case 1's", "final_gain", "case3",
-        "case1", "noninf")
-    cmp(2, "a", "Dyna-Q (case 2) rises fast: early gain above case 1", "early_gain", "case2",
-        "case1", "above")
-    cmp(2, "b", "Dyna-Q settles lower: final gain below case 1", "final_gain", "case2",
-        "case1", "below")
-    cmp(2, "c", "Dyna-Q settles lower: final gain below case 3", "final_gain", "case2",
-        "case3", "below")
+    cmp(
+        1,
+        "c",
+        "case 3's final gain is at least as high as case 1's",
+        "final_gain",
+        "case3",
+        "case1",
+        "noninf",
+    )
+    cmp(
+        2,
+        "a",
+        "Dyna-Q (case 2) rises fast: early gain above case 1",
+        "early_gain",
+        "case2",
+        "case1",
+        "above",
+    )
+    cmp(
+        2,
+        "b",
+        "Dyna-Q settles lower: final gain below case 1",
+        "final_gain",
+        "case2",
+        "case1",
+        "below",
+    )
+    cmp(
+        2,
+        "c",
+        "Dyna-Q settles lower: final gain below case 3",
+        "final_gain",
+        "case2",
+        "case3",
+        "below",
+    )
     steps = [("case4", "case3"), ("case5", "case4"), ("case6", "case5")]
     for i, (a, b) in enumerate(steps):
-        cmp(3, "abc"[i], f"sharing speeds learning: summed trials to plateau, {a} below {b}",
-            "plateau_sum", a, b, "below")
+        cmp(
+            3,
+            "abc"[i],
+            f"sharing speeds learning: summed trials to plateau, {a} below {b}",
+            "plateau_sum",
+            a,
+            b,
+            "below",
+        )
     for i, (a, b) in enumerate(steps):
-        cmp(3, "def"[i], f"sharing speeds learning: early gain, {a} above {b}", "early_gain",
-            a, b, "above")
+        cmp(
+            3,
+            "def"[i],
+            f"sharing speeds learning: early gain, {a} above {b}",
+            "early_gain",
+            a,
+            b,
+            "above",
+        )
     for i, (a, b) in enumerate([("case8", "case7"), ("case9", "case8")]):
-        cmp(4, "ab"[i], f"a shared model from more sides is complete sooner: agent 1's early "
-            f"coverage, {a} above {b}", "early_coverage", a, b, "above")
+        cmp(
+            4,
+            "ab"[i],
+            f"a shared model from more sides is complete sooner: agent 1's early "
+            f"coverage, {a} above {b}",
+            "early_coverage",
+            a,
+            b,
+            "above",
+        )
     for i, (a, b) in enumerate([("case8", "case7"), ("case9", "case8")]):
-        cmp(4, "cd"[i], f"so agent 1 learns faster: agent 1's early gain, {a} above {b}",
-            "agent1_early_gain", a, b, "above")
+        cmp(
+            4,
+            "cd"[i],
+            f"so agent 1 learns faster: agent 1's early gain, {a} above {b}",
+            "agent1_early_gain",
+            a,
+            b,
+            "above",
+        )
     c.extend(_optimality_claims(optimality, n_boot, seed, tolerance))
     return c
 
 
-def _optimality_claims(optimality: pd.DataFrame | None, n_boot: int, seed: int,
-                       tolerance: float, case: str = "case3") -> list[Claim]:
+def _optimality_claims(
+    optimality: pd.DataFrame | None, n_boot: int, seed: int, tolerance: float, case: str = "case3"
+) -> list[Claim]:
     rule = RULE_OPT.format(t=1 - tolerance)
-    parts = [("a", "value_ratio", "case 3's learned greedy policy is optimal: V_pi(start) / "
-              "V*(start), mean over agents"),
-             ("b", "gain_ratio", "case 3's learned policy is optimal: expected gain of its "
-              "epsilon-greedy policy / that of the optimal epsilon-greedy policy")]
+    parts = [
+        (
+            "a",
+            "value_ratio",
+            "case 3's learned greedy policy is optimal: V_pi(start) / V*(start), mean over agents",
+        ),
+        (
+            "b",
+            "gain_ratio",
+            "case 3's learned policy is optimal: expected gain of its "
+            "epsilon-greedy policy / that of the optimal epsilon-greedy policy",
+        ),
+    ]
     out = []
     for part, col, text in parts:
         if optimality is None or col not in optimality or not (optimality["case"] == case).any():
-            out.append(_not_evaluated(5, part, text, rule,
-                                      f"not evaluated: no optimality table for {case}"))
+            out.append(
+                _not_evaluated(
+                    5, part, text, rule, f"not evaluated: no optimality table for {case}"
+                )
+            )
             continue
-        per_run = (optimality[optimality["case"] == case].groupby("run")[col].mean()
-                   .sort_index().to_numpy())
+        per_run = (
+            optimality[optimality["case"] == case]
+            .groupby("run")[col]
+            .mean()
+            .sort_index()
+            .to_numpy()
+        )
         est, low, high = bootstrap_ci(per_run, n_boot=n_boot, seed=seed)
         holds = bool(low >= 1 - tolerance)
-        out.append(Claim(5, text, est, low, high, holds,
-                         f"{col} of {case}, {per_run.size} runs", part, rule))
+        out.append(
+            Claim(
+                5, text, est, low, high, holds, f"{col} of {case}, {per_run.size} runs", part, rule
+            )
+        )
     return out
 
 

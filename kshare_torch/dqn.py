@@ -58,8 +58,15 @@ class BatchedQNet(nn.Module):
     forward(s [N, B] long) -> Q [N, B, 4]; row n of s is evaluated by network n only.
     """
 
-    def __init__(self, n_nets: int, n_states: int, width: int, hidden: tuple[int, ...] = (64,),
-                 encoding: str = "onehot", seeds: tuple[int, list, list] | None = None):
+    def __init__(
+        self,
+        n_nets: int,
+        n_states: int,
+        width: int,
+        hidden: tuple[int, ...] = (64,),
+        encoding: str = "onehot",
+        seeds: tuple[int, list, list] | None = None,
+    ):
         super().__init__()
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding {encoding!r}: choose one of {ENCODINGS}")
@@ -77,8 +84,11 @@ class BatchedQNet(nn.Module):
             w = torch.empty(n_nets, fan_in, fan_out)
             b = torch.empty(n_nets, 1, fan_out)
             for n in range(n_nets):  # init only, never on the hot path
-                gen = None if seeds is None else _init_generator(seeds[0], int(seeds[1][n]),
-                                                                 int(seeds[2][n]) + 7919 * k)
+                gen = (
+                    None
+                    if seeds is None
+                    else _init_generator(seeds[0], int(seeds[1][n]), int(seeds[2][n]) + 7919 * k)
+                )
                 w[n].uniform_(-bound, bound, generator=gen)
                 b[n].uniform_(-bound, bound, generator=gen)
             if k == 0 and encoding == "onehot":
@@ -156,17 +166,36 @@ class DQNLearner:
         ...                       torch.ones(2, 4, dtype=torch.bool))
     """
 
-    def __init__(self, net: BatchedQNet, gamma: float, lr: float = 1e-3,
-                 loss: str = "smooth_l1", target: str = "soft", tau: float = 0.01,
-                 target_interval: int = 100):
+    def __init__(
+        self,
+        net: BatchedQNet,
+        gamma: float,
+        lr: float = 1e-3,
+        loss: str = "smooth_l1",
+        target: str = "soft",
+        tau: float = 0.01,
+        target_interval: int = 100,
+    ):
         self.net = net
-        self.actor = QValueActor(module=net, in_keys=["observation"],
-                                 spec=Categorical(N_ACTIONS), action_space="categorical")
-        self.loss = DQNLoss(self.actor, loss_function=loss, delay_value=True,
-                            action_space="categorical", reduction="none")
+        self.actor = QValueActor(
+            module=net,
+            in_keys=["observation"],
+            spec=Categorical(N_ACTIONS),
+            action_space="categorical",
+        )
+        self.loss = DQNLoss(
+            self.actor,
+            loss_function=loss,
+            delay_value=True,
+            action_space="categorical",
+            reduction="none",
+        )
         self.loss.make_value_estimator(gamma=gamma)
-        self.updater = (SoftUpdate(self.loss, tau=tau) if target == "soft"
-                        else HardUpdate(self.loss, value_network_update_interval=target_interval))
+        self.updater = (
+            SoftUpdate(self.loss, tau=tau)
+            if target == "soft"
+            else HardUpdate(self.loss, value_network_update_interval=target_interval)
+        )
         # fused: one kernel over each parameter instead of ~10 elementwise passes; the same
         # Adam update (measured 0.9 ms against 8.4 ms per step for 32 networks on puddle25,
         # where the one-hot layer holds 625 x 64 weights per network).
@@ -180,10 +209,20 @@ class DQNLearner:
         sum over n, so each network's gradient is that of its own loss alone, whatever N is.
         """
         n, b = s.shape
-        td = TensorDict({"observation": s, "action": a,
-                         "next": {"observation": s_next, "reward": r[..., None],
-                                  "done": stop[..., None], "terminated": stop[..., None]}},
-                        batch_size=[n, b], device=s.device)
+        td = TensorDict(
+            {
+                "observation": s,
+                "action": a,
+                "next": {
+                    "observation": s_next,
+                    "reward": r[..., None],
+                    "done": stop[..., None],
+                    "terminated": stop[..., None],
+                },
+            },
+            batch_size=[n, b],
+            device=s.device,
+        )
         per_sample = self.loss(td)["loss"].reshape(n, b)  # reduction none
         w = weight.float()
         loss = ((per_sample * w).sum(1) / w.sum(1).clamp(min=1)).sum()
@@ -202,5 +241,7 @@ class DQNLearner:
     def target_net(self) -> dict[str, torch.Tensor]:
         """The target network's parameters (name -> [N, ...])."""
         params = self.loss.target_value_network_params
-        return {k.split(".")[-1] if isinstance(k, str) else k[-1]: v.detach().clone()
-                for k, v in params.flatten_keys(".").items()}
+        return {
+            k.split(".")[-1] if isinstance(k, str) else k[-1]: v.detach().clone()
+            for k, v in params.flatten_keys(".").items()
+        }

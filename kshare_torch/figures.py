@@ -38,10 +38,16 @@ SMOOTH = 10
 N_BOOT = 1000
 
 LABELS = {
-    "case1": "case 1 (Q-learning)", "case2": "case 2 (Dyna-Q)",
-    "case3": "case 3 (no sharing)", "case4": "case 4 (pairs)", "case5": "case 5 (quads)",
-    "case6": "case 6 (all 8)", "case7": "case 7 (same side)", "case8": "case 8 (opposite)",
-    "case9": "case 9 (four corners)", "case3_trial": "case 3, trial mode",
+    "case1": "case 1 (Q-learning)",
+    "case2": "case 2 (Dyna-Q)",
+    "case3": "case 3 (no sharing)",
+    "case4": "case 4 (pairs)",
+    "case5": "case 5 (quads)",
+    "case6": "case 6 (all 8)",
+    "case7": "case 7 (same side)",
+    "case8": "case 8 (opposite)",
+    "case9": "case 9 (four corners)",
+    "case3_trial": "case 3, trial mode",
     "case6_trial": "case 6, trial mode",
 }
 
@@ -58,8 +64,9 @@ def _label(case: str) -> str:
     return LABELS.get(case, case)
 
 
-def _need(runs: Mapping[str, Any], cases: Sequence[str], what: str, at_least: int = 1
-          ) -> list[str] | None:
+def _need(
+    runs: Mapping[str, Any], cases: Sequence[str], what: str, at_least: int = 1
+) -> list[str] | None:
     """The present cases among `cases`, or None (logged) when fewer than `at_least`."""
     present = [c for c in cases if c in runs]
     missing = [c for c in cases if c not in runs]
@@ -71,8 +78,9 @@ def _need(runs: Mapping[str, Any], cases: Sequence[str], what: str, at_least: in
     return present
 
 
-def _band(ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0,
-          n_boot: int = N_BOOT) -> None:
+def _band(
+    ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0, n_boot: int = N_BOOT
+) -> None:
     """Mean of curves [R, T] with its bootstrap band."""
     mean, low, high = stats.bootstrap_band(curves, n_boot=n_boot, seed=seed)
     (line,) = ax.plot(x, mean, label=label, lw=1.2)
@@ -86,8 +94,13 @@ def _gain_curves(run: Any, agent: int | None = None, smooth: int = SMOOTH) -> np
     return stats.moving_average(g, smooth)
 
 
-def gain_figure(runs: Mapping[str, Any], cases: Sequence[str], title: str,
-                smooth: int = SMOOTH, n_boot: int = N_BOOT) -> Figure | None:
+def gain_figure(
+    runs: Mapping[str, Any],
+    cases: Sequence[str],
+    title: str,
+    smooth: int = SMOOTH,
+    n_boot: int = N_BOOT,
+) -> Figure | None:
     """Gain against real trial for `cases` (mean over agents, trailing mean of `smooth`),
     mean and 95% band over runs; None (logged) when every case is missing. Figs. 4 and 5,
     and the DQN experiment's figure, are this one."""
@@ -164,8 +177,9 @@ def fig7_visits_agent1_case3(runs: Mapping[str, Any]) -> Figure | None:
 PLATEAU_CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
 
 
-def plateau_table(runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
-                  ) -> list[dict] | None:
+def plateau_table(
+    runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
+) -> list[dict] | None:
     """Per case: summed trials to plateau (mean over runs, 95% interval), censored agent-runs.
 
     None when case 1 (which sets the levels) is missing.
@@ -182,9 +196,17 @@ def plateau_table(runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
             continue
         n, cens = stats.trials_to_plateau(g, levels)
         est, low, high = stats.bootstrap_ci(n.sum(axis=1))
-        rows.append({"case": case, "mean": est, "low": low, "high": high,
-                     "censored": int(cens.sum()), "agent_runs": int(cens.size),
-                     "trials": g.shape[-1]})
+        rows.append(
+            {
+                "case": case,
+                "mean": est,
+                "low": low,
+                "high": high,
+                "censored": int(cens.sum()),
+                "agent_runs": int(cens.size),
+                "trials": g.shape[-1],
+            }
+        )
     return rows
 
 
@@ -206,9 +228,13 @@ def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
     for bar, r in zip(bars, rows, strict=True):
         if r["censored"]:
             bar.set_hatch("//")
-            ax.annotate(f"{r['censored']}/{r['agent_runs']} censored",
-                        (bar.get_x() + bar.get_width() / 2, r["high"]), ha="center",
-                        va="bottom", fontsize=8)
+            ax.annotate(
+                f"{r['censored']}/{r['agent_runs']} censored",
+                (bar.get_x() + bar.get_width() / 2, r["high"]),
+                ha="center",
+                va="bottom",
+                fontsize=8,
+            )
     ax.set_xticks(x, [_label(r["case"]) for r in rows], rotation=20, ha="right")
     ax.set_ylabel("real trials to plateau, summed over agents")
     ax.set_title("Fig. 8: trials to plateau (90% of case 1's final gain)")
@@ -259,8 +285,13 @@ def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
     if present is None:
         return None
     ncol = max(len(snapshot_indices(runs[c].final["snapshot_trials"])) for c in present)
-    fig, axes = plt.subplots(len(present), ncol, figsize=(3.9 * ncol, 3.3 * len(present)),
-                             squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        len(present),
+        ncol,
+        figsize=(3.9 * ncol, 3.3 * len(present)),
+        squeeze=False,
+        layout="constrained",
+    )
     for i, case in enumerate(present):
         run = runs[case]
         snaps = list(run.final["snapshot_trials"])
@@ -285,8 +316,11 @@ def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
 
 def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
     """Step mode against trial mode (SPEC 4): gain of case 3 and case 6 in each mode."""
-    pairs = [(a, b) for a, b in (("case3", "case3_trial"), ("case6", "case6_trial"))
-             if a in runs and b in runs]
+    pairs = [
+        (a, b)
+        for a, b in (("case3", "case3_trial"), ("case6", "case6_trial"))
+        if a in runs and b in runs
+    ]
     if not pairs:
         log.info("skipping the step-vs-trial figure: no case with both modes")
         return None
@@ -294,8 +328,12 @@ def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure |
     for ax, pair in zip(axes[0], pairs, strict=True):
         for case in pair:
             c = _gain_curves(runs[case], smooth=smooth)
-            _band(ax, np.arange(1, c.shape[1] + 1), c,
-                  _label(case) + ("" if case.endswith("_trial") else ", step mode"))
+            _band(
+                ax,
+                np.arange(1, c.shape[1] + 1),
+                c,
+                _label(case) + ("" if case.endswith("_trial") else ", step mode"),
+            )
         ax.set_xlabel("real trial")
         ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
         ax.grid(alpha=0.3)
@@ -305,20 +343,23 @@ def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure |
     return fig
 
 
-def fig2_map(runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None = None
-             ) -> Figure | None:
+def fig2_map(
+    runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None = None
+) -> Figure | None:
     """Fig. 2: the map with the Table 1 agents, drawn by `kshare_torch.plots.plot_map`.
 
     None when plot_map (or the world loader) is not importable yet, the run's map cannot be
     loaded, or no case 1-6 is loaded.
     """
-    case = next((c for c in ("case1", "case3", "case6", "case2", "case4", "case5")
-                 if c in runs), None)
+    case = next(
+        (c for c in ("case1", "case3", "case6", "case2", "case4", "case5") if c in runs), None
+    )
     if case is None:
         log.info("skipping Fig. 2: no case with the Table 1 agents")
         return None
     try:
         from kshare_torch.plots import plot_map
+
         if world_loader is None:
             world_loader = default_world_loader
         world = world_loader(runs[case].config)

@@ -11,8 +11,13 @@ import torch
 N_ACTIONS = 4
 
 
-def epsilon_greedy(q_rows: torch.Tensor, u_explore: torch.Tensor, u_action: torch.Tensor,
-                   u_tie: torch.Tensor, epsilon: float) -> torch.Tensor:
+def epsilon_greedy(
+    q_rows: torch.Tensor,
+    u_explore: torch.Tensor,
+    u_action: torch.Tensor,
+    u_tie: torch.Tensor,
+    epsilon: float,
+) -> torch.Tensor:
     """Epsilon-greedy actions with ties among the maxima broken uniformly at random.
 
     Args:
@@ -29,9 +34,17 @@ def epsilon_greedy(q_rows: torch.Tensor, u_explore: torch.Tensor, u_action: torc
     return torch.where(u_explore < epsilon, random_action, greedy)
 
 
-def q_update(q: torch.Tensor, s: torch.Tensor, a: torch.Tensor, reward: torch.Tensor,
-             s_next: torch.Tensor, stop: torch.Tensor, valid: torch.Tensor, alpha: float,
-             gamma: float) -> None:
+def q_update(
+    q: torch.Tensor,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    reward: torch.Tensor,
+    s_next: torch.Tensor,
+    stop: torch.Tensor,
+    valid: torch.Tensor,
+    alpha: float,
+    gamma: float,
+) -> None:
     """Eq. 1 / 15 / 16 in place: Q(s,a) <- (1-alpha) Q(s,a) + alpha (r + gamma max Q(s',.)).
 
     Args:
@@ -40,13 +53,21 @@ def q_update(q: torch.Tensor, s: torch.Tensor, a: torch.Tensor, reward: torch.Te
     """
     n_rows, n_states, _ = q.shape
     row_base = torch.arange(n_rows, device=q.device) * n_states
-    q_update_flat(q, (row_base + s) * N_ACTIONS + a, reward, row_base + s_next, stop, valid,
-                  alpha, gamma)
+    q_update_flat(
+        q, (row_base + s) * N_ACTIONS + a, reward, row_base + s_next, stop, valid, alpha, gamma
+    )
 
 
-def q_update_flat(q: torch.Tensor, idx: torch.Tensor, reward: torch.Tensor,
-                  rs_next: torch.Tensor, stop: torch.Tensor, valid: torch.Tensor, alpha: float,
-                  gamma: float) -> None:
+def q_update_flat(
+    q: torch.Tensor,
+    idx: torch.Tensor,
+    reward: torch.Tensor,
+    rs_next: torch.Tensor,
+    stop: torch.Tensor,
+    valid: torch.Tensor,
+    alpha: float,
+    gamma: float,
+) -> None:
     """`q_update` on precomputed indices (the trainer's hot path; same arithmetic).
 
     Args:
@@ -78,8 +99,9 @@ class LastObservationModel:
         self.reward = torch.zeros(size, device=device)
         self.terminal = torch.zeros(size, dtype=torch.bool, device=device)
         self.seen = torch.zeros(size + 1, dtype=torch.bool, device=device)
-        self.visited = torch.zeros(n_rows, n_states * N_ACTIONS + 1, dtype=torch.long,
-                                   device=device)
+        self.visited = torch.zeros(
+            n_rows, n_states * N_ACTIONS + 1, dtype=torch.long, device=device
+        )
         self.n_visited = torch.zeros(n_rows, dtype=torch.long, device=device)
         self.rows = torch.arange(n_rows, device=device)
         self.row_base4 = self.rows * n_states * N_ACTIONS
@@ -87,8 +109,9 @@ class LastObservationModel:
     def observe(self, s, a, s_next, reward, terminal, valid) -> None:
         """Record one real step per row. All [N]; rows with valid False are ignored."""
         pair = s * N_ACTIONS + a
-        idx = torch.where(valid, self.rows * self.n_states * N_ACTIONS + pair,
-                          self.seen.shape[0] - 1)
+        idx = torch.where(
+            valid, self.rows * self.n_states * N_ACTIONS + pair, self.seen.shape[0] - 1
+        )
         new = valid & ~self.seen[idx]
         keep = idx.clamp(max=self.next_state.shape[0] - 1)
         self.next_state[keep] = torch.where(valid, s_next, self.next_state[keep])
@@ -105,8 +128,14 @@ class LastObservationModel:
         k = (u * self.n_visited).long().clamp(max=(self.n_visited - 1).clamp(min=0))
         pair = self.visited[self.rows, k]
         idx = self.rows * self.n_states * N_ACTIONS + pair
-        return (pair // N_ACTIONS, pair % N_ACTIONS, self.next_state[idx], self.reward[idx],
-                self.terminal[idx], self.n_visited > 0)
+        return (
+            pair // N_ACTIONS,
+            pair % N_ACTIONS,
+            self.next_state[idx],
+            self.reward[idx],
+            self.terminal[idx],
+            self.n_visited > 0,
+        )
 
     def draw_flat(self, u: torch.Tensor):
         """`draw` for K draws per row at once, as flat indices: u [N, K] ->
@@ -124,5 +153,8 @@ class LastObservationModel:
         return self.n_visited.float() / valid_pairs
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {"next_state": self.next_state.cpu(), "reward": self.reward.cpu(),
-                "n_visited": self.n_visited.cpu()}
+        return {
+            "next_state": self.next_state.cpu(),
+            "reward": self.reward.cpu(),
+            "n_visited": self.n_visited.cpu(),
+        }

@@ -62,8 +62,9 @@ def build_mdp(world: World, goal_state: int) -> TrueMDP:
     return TrueMDP(P, R, terminal, int(goal_state))
 
 
-def value_iteration(mdp: TrueMDP, gamma: float = 0.95, tol: float = 1e-10,
-                    max_iter: int = 100_000) -> np.ndarray:
+def value_iteration(
+    mdp: TrueMDP, gamma: float = 0.95, tol: float = 1e-10, max_iter: int = 100_000
+) -> np.ndarray:
     """Optimal q [S, 4]: iterate q = R + gamma P max_a q, V(terminal) = 0, to sup-change < tol."""
     q = np.zeros_like(mdp.R)
     for _ in range(max_iter):
@@ -78,8 +79,14 @@ def value_iteration(mdp: TrueMDP, gamma: float = 0.95, tol: float = 1e-10,
 
 def world_key(world: World) -> tuple:
     """What makes two World objects the same MDP (each case of a job loads its own copy)."""
-    return (world.width, world.height, float(world.slip), str(world.device),
-            world.cells.cpu().numpy().tobytes(), world.next_state.cpu().numpy().tobytes())
+    return (
+        world.width,
+        world.height,
+        float(world.slip),
+        str(world.device),
+        world.cells.cpu().numpy().tobytes(),
+        world.next_state.cpu().numpy().tobytes(),
+    )
 
 
 _OPTIMAL_Q: dict[tuple, np.ndarray] = {}
@@ -111,8 +118,9 @@ def epsilon_greedy_policy(q: np.ndarray, epsilon: float) -> np.ndarray:
     return epsilon / N_ACTIONS + (1.0 - epsilon) * greedy_policy(q)
 
 
-def greedy_route(world: World, q: np.ndarray, start: int, goal: int,
-                 max_steps: int | None = None) -> list[int]:
+def greedy_route(
+    world: World, q: np.ndarray, start: int, goal: int, max_steps: int | None = None
+) -> list[int]:
     """States visited following argmax q with intended moves (no slip), start included.
 
     Stops at the goal, after `max_steps` moves (default S) or when a state repeats.
@@ -141,8 +149,9 @@ def evaluate_policy(mdp: TrueMDP, policy: np.ndarray, gamma: float = 0.95) -> np
     return np.linalg.solve(np.eye(len(R_pi)) - gamma * P_pi, R_pi)
 
 
-def evaluate_policies(mdp: TrueMDP, policies: np.ndarray, gamma: float = 0.95,
-                      block: int | None = None) -> np.ndarray:
+def evaluate_policies(
+    mdp: TrueMDP, policies: np.ndarray, gamma: float = 0.95, block: int | None = None
+) -> np.ndarray:
     """Exact V [N, S] of N policies [N, S, 4], V(terminal) = 0: `evaluate_policy` in a batch.
 
     With `block` (the map's width), a grid move changes y by at most 1, so I - gamma P_pi is
@@ -174,7 +183,7 @@ def evaluate_policies(mdp: TrueMDP, policies: np.ndarray, gamma: float = 0.95,
     prev = None
     for k in range(K):
         d = eye - coupling(k, k)
-        b = R_pi[:, k * B:(k + 1) * B]
+        b = R_pi[:, k * B : (k + 1) * B]
         if prev is not None:
             low = -coupling(k, k - 1)
             d = d - low @ prev[0]
@@ -192,7 +201,7 @@ def evaluate_policies(mdp: TrueMDP, policies: np.ndarray, gamma: float = 0.95,
     for k in range(K - 1, -1, -1):
         du, db = solved[k]
         x = db if nxt is None else db - (du @ nxt[..., None])[..., 0]
-        v[:, k * B:(k + 1) * B] = x
+        v[:, k * B : (k + 1) * B] = x
         nxt = x
     return v
 
@@ -204,9 +213,16 @@ def _block_tridiagonal(P: np.ndarray, block: int) -> bool:
     return not P.any(axis=1)[far].any()
 
 
-def simulate(world: World, policy: np.ndarray | torch.Tensor, start: int, goal: int,
-             episodes: int, step_cap: int, seed: int, gamma: float = 1.0
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def simulate(
+    world: World,
+    policy: np.ndarray | torch.Tensor,
+    start: int,
+    goal: int,
+    episodes: int,
+    step_cap: int,
+    seed: int,
+    gamma: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run `episodes` trials at once through the kernel.
 
     Returns (reward sums [E], steps [E], discounted returns [E]), float64 on world.device.
@@ -239,17 +255,30 @@ def simulate(world: World, policy: np.ndarray | torch.Tensor, start: int, goal: 
     return total, steps, disc
 
 
-def monte_carlo_gain(world: World, policy: np.ndarray | torch.Tensor, start: int, goal: int,
-                     episodes: int = 1000, step_cap: int = 5000, seed: int = 0
-                     ) -> tuple[float, float]:
+def monte_carlo_gain(
+    world: World,
+    policy: np.ndarray | torch.Tensor,
+    start: int,
+    goal: int,
+    episodes: int = 1000,
+    step_cap: int = 5000,
+    seed: int = 0,
+) -> tuple[float, float]:
     """(mean gain, its standard error) over `episodes` trials; gain = reward sum / steps."""
     total, steps, _ = simulate(world, policy, start, goal, episodes, step_cap, seed)
     gain = total / steps
     return float(gain.mean()), float(gain.std() / episodes**0.5)
 
 
-def simulate_many(world: World, policies: np.ndarray | torch.Tensor, starts, goals,
-                  episodes: int, step_caps, seeds) -> tuple[torch.Tensor, torch.Tensor]:
+def simulate_many(
+    world: World,
+    policies: np.ndarray | torch.Tensor,
+    starts,
+    goals,
+    episodes: int,
+    step_caps,
+    seeds,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """`simulate` for N (policy, start, goal, step cap, seed) at once, with the same numbers.
 
     Args:
@@ -276,8 +305,9 @@ def simulate_many(world: World, policies: np.ndarray | torch.Tensor, starts, goa
         torch.set_num_threads(threads)
 
 
-def _simulate_many(world: World, policies, starts, goals, episodes: int, step_caps, seeds
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+def _simulate_many(
+    world: World, policies, starts, goals, episodes: int, step_caps, seeds
+) -> tuple[torch.Tensor, torch.Tensor]:
     dev = world.device
     n, E = len(seeds), int(episodes)
     S = world.n_states
@@ -311,14 +341,16 @@ def _simulate_many(world: World, policies, starts, goals, episodes: int, step_ca
     while alive.any():
         if alive.sum() < 0.75 * alive.numel():
             row, base, sd, at, s, goal, cap, acc = (
-                x[alive] for x in (row, base, sd, at, s, goal, cap, acc))
+                x[alive] for x in (row, base, sd, at, s, goal, cap, acc)
+            )
             alive = torch.ones_like(row, dtype=torch.bool)
             live = torch.bincount(sd, minlength=len(uniq)).nonzero().flatten().tolist()
         # Per seed, simulate's two draws of a step, in its order (actions, then the kernel).
         for j in live:
-            u_act[j * E:(j + 1) * E] = torch.rand(E, 1, dtype=torch.float64, generator=gens[j],
-                                                  device=dev)
-            u_all[j * E:(j + 1) * E] = torch.rand(E, N_DRAWS, generator=gens[j], device=dev)
+            u_act[j * E : (j + 1) * E] = torch.rand(
+                E, 1, dtype=torch.float64, generator=gens[j], device=dev
+            )
+            u_all[j * E : (j + 1) * E] = torch.rand(E, N_DRAWS, generator=gens[j], device=dev)
         a = torch.searchsorted(cdf.index_select(0, base + s), u_act.index_select(0, at))
         a = a.squeeze(1).clamp_max(N_ACTIONS - 1)
         s, rewards, terminated = transition(world, s, a, goal, u_all.index_select(0, at))
@@ -334,9 +366,16 @@ def _simulate_many(world: World, policies, starts, goals, episodes: int, step_ca
     return total.view(n, E), steps.view(n, E)
 
 
-def monte_carlo_gains(world: World, policies: np.ndarray | torch.Tensor, starts, goals,
-                      episodes: int, step_caps, seeds, max_rows: int = 1 << 20
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def monte_carlo_gains(
+    world: World,
+    policies: np.ndarray | torch.Tensor,
+    starts,
+    goals,
+    episodes: int,
+    step_caps,
+    seeds,
+    max_rows: int = 1 << 20,
+) -> tuple[np.ndarray, np.ndarray]:
     """`monte_carlo_gain` for N simulations at once (see `simulate_many`): mean [N], se [N].
 
     At most `max_rows` episodes run side by side (memory); a chunk of simulations gets the
@@ -347,25 +386,37 @@ def monte_carlo_gains(world: World, policies: np.ndarray | torch.Tensor, starts,
     chunk = max(1, max_rows // max(1, int(episodes)))
     for lo in range(0, n, chunk):
         part = slice(lo, min(n, lo + chunk))
-        total, steps = simulate_many(world, policies[part], np.asarray(starts)[part],
-                                     np.asarray(goals)[part], episodes,
-                                     np.asarray(step_caps)[part], np.asarray(seeds)[part])
+        total, steps = simulate_many(
+            world,
+            policies[part],
+            np.asarray(starts)[part],
+            np.asarray(goals)[part],
+            episodes,
+            np.asarray(step_caps)[part],
+            np.asarray(seeds)[part],
+        )
         # Row by row: each row reduces exactly as monte_carlo_gain's [E] tensor does.
         for i, g in enumerate(total / steps, start=lo):
             mean[i], se[i] = float(g.mean()), float(g.std() / episodes**0.5)
     return mean, se
 
 
-def monte_carlo_return(world: World, policy: np.ndarray | torch.Tensor, start: int, goal: int,
-                       gamma: float = 0.95, episodes: int = 1000, step_cap: int = 5000,
-                       seed: int = 0) -> tuple[float, float]:
+def monte_carlo_return(
+    world: World,
+    policy: np.ndarray | torch.Tensor,
+    start: int,
+    goal: int,
+    gamma: float = 0.95,
+    episodes: int = 1000,
+    step_cap: int = 5000,
+    seed: int = 0,
+) -> tuple[float, float]:
     """(mean discounted return, its standard error) over `episodes` trials from `start`."""
     _, _, disc = simulate(world, policy, start, goal, episodes, step_cap, seed, gamma)
     return float(disc.mean()), float(disc.std() / episodes**0.5)
 
 
-def optimal_routes(world: World, agents, gamma: float = 0.95
-                   ) -> list[tuple[list[int], np.ndarray]]:
+def optimal_routes(world: World, agents, gamma: float = 0.95) -> list[tuple[list[int], np.ndarray]]:
     """Per agent ((sx, sy), (gx, gy)): its greedy route under Q* and Q* itself [S, 4]."""
     out = []
     for start, goal in agents:

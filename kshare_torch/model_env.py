@@ -47,8 +47,10 @@ def _member_of(groups: list[int], group: int | None, agent: int | None) -> tuple
     if group is None:
         group = groups[agent]
     if groups[agent] != group:
-        raise ValueError(f"agent {agent} is in group {groups[agent]}, not {group}: the task "
-                         "reward must come from a member of the group")
+        raise ValueError(
+            f"agent {agent} is in group {groups[agent]}, not {group}: the task "
+            "reward must come from a member of the group"
+        )
     return group, agent
 
 
@@ -80,9 +82,18 @@ class ModelEnv(EnvBase):
         batch_size: B.  seed: seeds the generator (None: a random seed).
     """
 
-    def __init__(self, model: SlotModel | DenseModel, n_states: int, pair_base: int,
-                 agent_base: int, start: int, goal: int, horizon: int = 50,
-                 batch_size: int = 1, seed: int | None = None):
+    def __init__(
+        self,
+        model: SlotModel | DenseModel,
+        n_states: int,
+        pair_base: int,
+        agent_base: int,
+        start: int,
+        goal: int,
+        horizon: int = 50,
+        batch_size: int = 1,
+        seed: int | None = None,
+    ):
         device = model.count.device
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
         if horizon < 1:
@@ -117,10 +128,18 @@ class ModelEnv(EnvBase):
     # --- sources ---------------------------------------------------------------------------
 
     @classmethod
-    def from_run(cls, folder: str | Path | Run, run: int = 0, group: int | None = None,
-                 agent: int | None = None, start: int | None = None,
-                 horizon: int | None = None, batch_size: int = 1,
-                 device: str | torch.device = "cpu", seed: int | None = None) -> ModelEnv:
+    def from_run(
+        cls,
+        folder: str | Path | Run,
+        run: int = 0,
+        group: int | None = None,
+        agent: int | None = None,
+        start: int | None = None,
+        horizon: int | None = None,
+        batch_size: int = 1,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ) -> ModelEnv:
         """The env of group `group` of run `run` of a run folder (or a loaded `Run`).
 
         agent: the member whose task rewards (and start and goal) the env uses; default the
@@ -130,8 +149,10 @@ class ModelEnv(EnvBase):
         run_ = folder if isinstance(folder, Run) else load_run(folder)
         cfg, tables = run_.config, run_.final["model"]
         if "count" not in tables:
-            raise ValueError(f"{run_.path}: the {cfg.get('learner')} learner keeps no shared "
-                             "model; a model env needs a kshare run")
+            raise ValueError(
+                f"{run_.path}: the {cfg.get('learner')} learner keeps no shared "
+                "model; a model env needs a kshare run"
+            )
         R, G, S, _, w = tables["count"].shape
         if not 0 <= run < R:
             raise ValueError(f"run {run}: out of range (the folder has {R} runs)")
@@ -139,9 +160,14 @@ class ModelEnv(EnvBase):
         count = tables["count"][run, group].reshape(S * N_ACTIONS, w).to(device, torch.long)
         common = tables["common_reward"][run, group]
         task = tables["task_reward"][run, agent]
-        args = (torch.zeros(1, dtype=torch.long, device=device), S,
-                S * N_ACTIONS,  # valid_pairs: only coverage() reads it, which the env never calls
-                float(cfg["eta"]), common.shape[-1], task.shape[-1])
+        args = (
+            torch.zeros(1, dtype=torch.long, device=device),
+            S,
+            S * N_ACTIONS,  # valid_pairs: only coverage() reads it, which the env never calls
+            float(cfg["eta"]),
+            common.shape[-1],
+            task.shape[-1],
+        )
         # One group holding one agent: pair index = agent pair index = s * 4 + a.
         if "successor" in tables:
             model = SlotModel(*args, slots=w)
@@ -156,15 +182,31 @@ class ModelEnv(EnvBase):
         model.pairs_seen[0] = (count.sum(1) > 0).sum()
         sx, sy, gx, gy = cfg["agents"][agent]
         width = cfg["width"]
-        return cls(model, S, 0, 0, sy * width + sx if start is None else start,
-                   gy * width + gx, cfg["horizon"] if horizon is None else horizon,
-                   batch_size, seed)
+        return cls(
+            model,
+            S,
+            0,
+            0,
+            sy * width + sx if start is None else start,
+            gy * width + gx,
+            cfg["horizon"] if horizon is None else horizon,
+            batch_size,
+            seed,
+        )
 
     @classmethod
-    def from_batch(cls, batch, member: int = 0, run: int = 0, group: int | None = None,
-                   agent: int | None = None, start: int | None = None,
-                   horizon: int | None = None, batch_size: int = 1,
-                   seed: int | None = None) -> ModelEnv:
+    def from_batch(
+        cls,
+        batch,
+        member: int = 0,
+        run: int = 0,
+        group: int | None = None,
+        agent: int | None = None,
+        start: int | None = None,
+        horizon: int | None = None,
+        batch_size: int = 1,
+        seed: int | None = None,
+    ) -> ModelEnv:
         """The env of a group of a live `trainers.tabular.TabularBatch`, on its device.
 
         member: the config (batch.members index); run: 0-based within that config. The other
@@ -184,9 +226,17 @@ class ModelEnv(EnvBase):
         s0, goal = agent_tensors(batch.world, m.cfg.agent_specs(), "cpu")
         pair_base = (m.group_offset + run * m.n_groups + group) * S * N_ACTIONS
         agent_base = (m.start + run * m.n_agents + agent) * S * N_ACTIONS
-        return cls(model, S, pair_base, agent_base,
-                   int(s0[agent]) if start is None else start, int(goal[agent]),
-                   m.cfg.horizon if horizon is None else horizon, batch_size, seed)
+        return cls(
+            model,
+            S,
+            pair_base,
+            agent_base,
+            int(s0[agent]) if start is None else start,
+            int(goal[agent]),
+            m.cfg.horizon if horizon is None else horizon,
+            batch_size,
+            seed,
+        )
 
     # --- the model's tables for this group and agent ------------------------------------------
 
@@ -196,10 +246,12 @@ class ModelEnv(EnvBase):
         n = S * N_ACTIONS
         cells = torch.arange(n * w, device=self.device)
         count = md.count[self.pair_base * w + cells].view(n, w)
-        reward = (md.common[self.pair_base * w + cells].sum(1)
-                  + md.task[self.agent_base * w + cells].sum(1)).view(n, w)
+        reward = (
+            md.common[self.pair_base * w + cells].sum(1)
+            + md.task[self.agent_base * w + cells].sum(1)
+        ).view(n, w)
         if isinstance(md, SlotModel):
-            succ = md.successor[self.pair_base:self.pair_base + n]
+            succ = md.successor[self.pair_base : self.pair_base + n]
         else:
             succ = torch.arange(S, device=self.device).expand(n, S)
         return succ, count, reward
@@ -242,9 +294,16 @@ class ModelEnv(EnvBase):
                 steps = torch.where(keep[:, None], tensordict["step_count"], steps)
             if "unobserved" in tensordict.keys():
                 unobserved = torch.where(keep[:, None], tensordict["unobserved"], unobserved)
-        return TensorDict(observation=s, step_count=steps, unobserved=unobserved, done=false,
-                          terminated=false.clone(), truncated=false.clone(), batch_size=shape,
-                          device=self.device)
+        return TensorDict(
+            observation=s,
+            step_count=steps,
+            unobserved=unobserved,
+            done=false,
+            terminated=false.clone(),
+            truncated=false.clone(),
+            batch_size=shape,
+            device=self.device,
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = self.batch_size
@@ -252,8 +311,9 @@ class ModelEnv(EnvBase):
         sa = s * N_ACTIONS + tensordict["action"]
         u = torch.rand(shape, generator=self.rng, device=self.device)
         # The engine's own draw (not a copy): the trainer's imaginary step for this u.
-        s_next, reward, observed, _ = self.model.sample_pairs(self.pair_base + sa,
-                                                              self.agent_base + sa, u)
+        s_next, reward, observed, _ = self.model.sample_pairs(
+            self.pair_base + sa, self.agent_base + sa, u
+        )
         s_next = torch.where(observed, s_next, s)
         reward = torch.where(observed, reward, 0.0).float()[:, None]
         unobserved = ~observed[:, None]
@@ -261,10 +321,17 @@ class ModelEnv(EnvBase):
         terminated = (s_next == self.goal)[:, None] & ~unobserved
         truncated = ((steps >= self.horizon) | unobserved) & ~terminated
         # Clamped: stepping on past a truncation (no reset) stays inside the spec's bounds.
-        return TensorDict(observation=s_next, step_count=steps.clamp(max=self.horizon),
-                          unobserved=unobserved, reward=reward, done=terminated | truncated,
-                          terminated=terminated, truncated=truncated, batch_size=shape,
-                          device=self.device)
+        return TensorDict(
+            observation=s_next,
+            step_count=steps.clamp(max=self.horizon),
+            unobserved=unobserved,
+            reward=reward,
+            done=terminated | truncated,
+            terminated=terminated,
+            truncated=truncated,
+            batch_size=shape,
+            device=self.device,
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

@@ -58,8 +58,16 @@ def draw_successor(cumulative: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 class _ModelBase:
     """What both storages share: the group layout, eta and the per-pair bookkeeping."""
 
-    def __init__(self, group: torch.Tensor, n_states: int, valid_pairs: int, eta: float,
-                 n_common: int, n_task: int, n_successors: int):
+    def __init__(
+        self,
+        group: torch.Tensor,
+        n_states: int,
+        valid_pairs: int,
+        eta: float,
+        n_common: int,
+        n_task: int,
+        n_successors: int,
+    ):
         self.group = group  # [N]
         self.n_agents = group.shape[0]
         self.n_groups = int(group.max()) + 1
@@ -74,8 +82,9 @@ class _ModelBase:
         self.pairs_seen = torch.zeros(self.n_groups + 1, dtype=torch.long, device=dev)
         self.pair_count = torch.zeros(self.n_pairs + 1, dtype=torch.long, device=dev)
         self.common = torch.zeros(self.n_pairs * n_successors + 1, n_common, device=dev)
-        self.task = torch.zeros(self.n_agents * n_states * N_ACTIONS * n_successors + 1,
-                                n_task, device=dev)
+        self.task = torch.zeros(
+            self.n_agents * n_states * N_ACTIONS * n_successors + 1, n_task, device=dev
+        )
         # eta^m for m = 0..N, built by repeated products so eta^1 is exactly eta.
         powers = [torch.tensor(1.0)]
         for _ in range(self.n_agents):
@@ -100,8 +109,15 @@ class _ModelBase:
     def agent_pair_index(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return (self.agent_index * self.n_states + s) * N_ACTIONS + a
 
-    def _apply(self, cell: torch.Tensor, pair: torch.Tensor, task_cell: torch.Tensor,
-               r_common: torch.Tensor, r_task: torch.Tensor, valid: torch.Tensor) -> None:
+    def _apply(
+        self,
+        cell: torch.Tensor,
+        pair: torch.Tensor,
+        task_cell: torch.Tensor,
+        r_common: torch.Tensor,
+        r_task: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> None:
         """Parts 2 and 3 of sharing, common to both storages (see kshare_torch.sharing)."""
         dummy_cell = self.common.shape[0] - 1
         cell = torch.where(valid, cell, dummy_cell)
@@ -111,23 +127,31 @@ class _ModelBase:
             # one of its cell, and eq. 4 is one step per row, rounded as combine_rows does.
             row_pair = pair
             new_pair = valid & (self.pair_count.index_select(0, pair) == 0)
-            self.common.index_copy_(0, cell, self.eta_powers[1] * self.common.index_select(
-                0, cell) + self.single_weight * r_common)
+            self.common.index_copy_(
+                0,
+                cell,
+                self.eta_powers[1] * self.common.index_select(0, cell)
+                + self.single_weight * r_common,
+            )
         else:
-            rows: CombinedRows = combine_rows(cell, pair, r_common, valid, self.eta_powers,
-                                              self.eta)
+            rows: CombinedRows = combine_rows(
+                cell, pair, r_common, valid, self.eta_powers, self.eta
+            )
             row_pair = rows.pair
             new_pair = rows.first_of_pair & rows.valid & (self.pair_count[rows.pair] == 0)
             apply_ema(self.common, rows)
-        self.pairs_seen.index_put_((torch.where(new_pair, row_pair // (self.n_states * 4),
-                                                self.n_groups),), new_pair.long(),
-                                   accumulate=True)
+        self.pairs_seen.index_put_(
+            (torch.where(new_pair, row_pair // (self.n_states * 4), self.n_groups),),
+            new_pair.long(),
+            accumulate=True,
+        )
         self.pair_count.index_put_((pair,), valid.long(), accumulate=True)
         self._count_add(cell, valid)
         # The task kinds: each agent writes only its own row, so no two rows collide.
         task_cell = torch.where(valid, task_cell, self.task.shape[0] - 1)
-        self.task[task_cell] = (self.eta * self.task.index_select(0, task_cell)
-                                + (1 - self.eta) * r_task)
+        self.task[task_cell] = (
+            self.eta * self.task.index_select(0, task_cell) + (1 - self.eta) * r_task
+        )
 
     def coverage(self) -> torch.Tensor:
         """[N] share of (s, a) pairs (s not a wall) observed in each agent's model."""
@@ -155,8 +179,7 @@ class DenseModel(_ModelBase):
 
     def __init__(self, group, n_states, valid_pairs, eta, n_common=1, n_task=1):
         super().__init__(group, n_states, valid_pairs, eta, n_common, n_task, n_states)
-        self.count = torch.zeros(self.n_pairs * n_states + 1, dtype=torch.long,
-                                 device=group.device)
+        self.count = torch.zeros(self.n_pairs * n_states + 1, dtype=torch.long, device=group.device)
 
     def _count_add(self, cell, valid):
         self.count.index_put_((cell,), valid.long(), accumulate=True)
@@ -173,18 +196,28 @@ class DenseModel(_ModelBase):
 
         succ: as in SlotModel.observe_pairs; the dense table needs no lookup and ignores it.
         """
-        self._apply(pair * self.n_states + s_next, pair, agent_pair * self.n_states + s_next,
-                    r_common, r_task, valid)
+        self._apply(
+            pair * self.n_states + s_next,
+            pair,
+            agent_pair * self.n_states + s_next,
+            r_common,
+            r_task,
+            valid,
+        )
 
     def sample_pairs(self, pair, agent_pair, u) -> PairSample:
         """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample."""
         row = self.count[:-1].view(-1, self.n_states)[pair.clamp(max=self.n_pairs - 1)]
         s_next = draw_successor(row.cumsum(1), u).clamp(max=self.n_states - 1)
-        reward = (self.common[pair * self.n_states + s_next].sum(1)
-                  + self.task[agent_pair * self.n_states + s_next].sum(1))
-        return PairSample(s_next, reward, self.pair_count[pair] > 0,
-                          torch.arange(self.n_states, device=pair.device).expand(
-                              pair.shape[0], -1))
+        reward = self.common[pair * self.n_states + s_next].sum(1) + self.task[
+            agent_pair * self.n_states + s_next
+        ].sum(1)
+        return PairSample(
+            s_next,
+            reward,
+            self.pair_count[pair] > 0,
+            torch.arange(self.n_states, device=pair.device).expand(pair.shape[0], -1),
+        )
 
     def counts(self) -> torch.Tensor:
         """[G, S, 4, S] counts."""
@@ -262,7 +295,8 @@ class SlotModel(_ModelBase):
         ok = (key_s != big) & ~overflow
         write_pair = torch.where(ok, pair_s, self.n_pairs)
         self.successor[write_pair, slot_s.clamp(max=self.slots - 1)] = torch.where(
-            ok, key_s % self.n_states, -1)
+            ok, key_s % self.n_states, -1
+        )
         self.used.index_put_((write_pair,), (is_first & ok).long(), accumulate=True)
         slot_new = torch.empty_like(slot_s)
         slot_new[perm] = slot_s
@@ -284,12 +318,12 @@ class SlotModel(_ModelBase):
         if bool(self.overflowed):
             raise RuntimeError(
                 f"model overflow: a (state, action) pair reached more than {self.slots} "
-                "distinct successor states; raise --model-slots or use --model dense")
+                "distinct successor states; raise --model-slots or use --model dense"
+            )
 
     def counts(self) -> torch.Tensor:
         """[G, S, 4, S] counts, expanded to the dense layout (for tests and final.pt)."""
-        dense = torch.zeros(self.n_pairs, self.n_states, dtype=torch.long,
-                            device=self.count.device)
+        dense = torch.zeros(self.n_pairs, self.n_states, dtype=torch.long, device=self.count.device)
         succ = self.successor[:-1]
         cnt = self.count[:-1].view(self.n_pairs, self.slots)
         dense.scatter_add_(1, succ.clamp(min=0), torch.where(succ >= 0, cnt, 0))
@@ -313,8 +347,9 @@ class SlotModel(_ModelBase):
         k = draw_successor(cnt.gather(1, order).cumsum(1), u).clamp(max=self.slots - 1)
         slot = order.gather(1, k[:, None])[:, 0]
         s_next = succ.gather(1, slot[:, None])[:, 0].clamp(min=0)
-        reward = (self.common.index_select(0, pair * self.slots + slot).sum(1)
-                  + self.task.index_select(0, agent_pair * self.slots + slot).sum(1))
+        reward = self.common.index_select(0, pair * self.slots + slot).sum(
+            1
+        ) + self.task.index_select(0, agent_pair * self.slots + slot).sum(1)
         return PairSample(s_next, reward, self.pair_count.index_select(0, pair) > 0, succ)
 
     def observe_pairs(self, pair, agent_pair, s_next, r_common, r_task, valid, succ=None):
@@ -325,9 +360,13 @@ class SlotModel(_ModelBase):
         """
         pair = torch.where(valid, pair, self.n_pairs)
         slot, valid = self._slot_of(pair, s_next, valid, succ)
-        self._apply(pair * self.slots + slot, pair, agent_pair * self.slots + slot, r_common,
-                    r_task, valid)
+        self._apply(
+            pair * self.slots + slot, pair, agent_pair * self.slots + slot, r_common, r_task, valid
+        )
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {"successor": self.successor[:-1].cpu(), "count": self.count[:-1].cpu(),
-                "pairs_seen": self.pairs_seen[:-1].cpu()}
+        return {
+            "successor": self.successor[:-1].cpu(),
+            "count": self.count[:-1].cpu(),
+            "pairs_seen": self.pairs_seen[:-1].cpu(),
+        }

@@ -31,10 +31,13 @@ def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:
     return default
 
 
-def optimality_table(runs: Mapping[str, Any],
-                     world_loader: Callable[[Mapping], Any] = default_world_loader,
-                     cases: Sequence[str] | None = None, episodes: int = MC_EPISODES,
-                     seed: int = 0) -> pd.DataFrame:
+def optimality_table(
+    runs: Mapping[str, Any],
+    world_loader: Callable[[Mapping], Any] = default_world_loader,
+    cases: Sequence[str] | None = None,
+    episodes: int = MC_EPISODES,
+    seed: int = 0,
+) -> pd.DataFrame:
     """Score each final greedy policy against the true MDP's optimum.
 
     Per case, run and agent: the greedy policy of the final q (ties split evenly) is
@@ -82,33 +85,62 @@ def optimality_table(runs: Mapping[str, Any],
             okey = (wkey, gamma, eps, cap, start, goal)
             if okey not in optimum:
                 q_star = mdp.optimal_q(world, goal, gamma)
-                optimum[okey] = (float(q_star[start].max()),
-                                 job(wkey, mdp.epsilon_greedy_policy(q_star, eps), start, goal,
-                                     cap, seed))
+                optimum[okey] = (
+                    float(q_star[start].max()),
+                    job(wkey, mdp.epsilon_greedy_policy(q_star, eps), start, goal, cap, seed),
+                )
             v_star, opt_job = optimum[okey]
             q = q_all[:, a].astype(np.float64)  # [R, S, 4]
             v_pi = mdp.evaluate_policies(m, mdp.greedy_policy(q), gamma, block=world.width)
             eps_greedy = mdp.epsilon_greedy_policy(q, eps)
             for r in range(q.shape[0]):
-                pending.append(({"case": case, "run": r, "agent": a,
-                                 "v_pi": float(v_pi[r, start]), "v_star": v_star}, wkey,
-                                job(wkey, eps_greedy[r], start, goal, cap, seed + 1 + r),
-                                opt_job))
+                pending.append(
+                    (
+                        {
+                            "case": case,
+                            "run": r,
+                            "agent": a,
+                            "v_pi": float(v_pi[r, start]),
+                            "v_star": v_star,
+                        },
+                        wkey,
+                        job(wkey, eps_greedy[r], start, goal, cap, seed + 1 + r),
+                        opt_job,
+                    )
+                )
     gains = {}
     for wkey, spec in sims.items():
         policies, starts, goals, caps, seeds = zip(*spec, strict=True)
-        gains[wkey] = mdp.monte_carlo_gains(worlds[wkey], np.stack(policies), starts, goals,
-                                            episodes, caps, seeds)
+        gains[wkey] = mdp.monte_carlo_gains(
+            worlds[wkey], np.stack(policies), starts, goals, episodes, caps, seeds
+        )
     rows = []
     for row, wkey, i, j in pending:
         mean, se = gains[wkey]
         g_pi, g_opt = float(mean[i]), float(mean[j])
         v_pi, v_star = row["v_pi"], row["v_star"]
-        rows.append({
-            **row, "value_ratio": v_pi / v_star if v_star else math.nan,
-            "gain_pi": g_pi, "gain_pi_se": float(se[i]), "gain_opt": g_opt,
-            "gain_opt_se": float(se[j]), "gain_ratio": g_pi / g_opt if g_opt else math.nan,
-        })
-    cols = ["case", "run", "agent", "v_pi", "v_star", "value_ratio", "gain_pi", "gain_pi_se",
-            "gain_opt", "gain_opt_se", "gain_ratio"]
+        rows.append(
+            {
+                **row,
+                "value_ratio": v_pi / v_star if v_star else math.nan,
+                "gain_pi": g_pi,
+                "gain_pi_se": float(se[i]),
+                "gain_opt": g_opt,
+                "gain_opt_se": float(se[j]),
+                "gain_ratio": g_pi / g_opt if g_opt else math.nan,
+            }
+        )
+    cols = [
+        "case",
+        "run",
+        "agent",
+        "v_pi",
+        "v_star",
+        "value_ratio",
+        "gain_pi",
+        "gain_pi_se",
+        "gain_opt",
+        "gain_opt_se",
+        "gain_ratio",
+    ]
     return pd.DataFrame(rows, columns=cols)

@@ -43,8 +43,12 @@ def map_text(world: World, agents: Sequence | None = None) -> str:
     return "\n".join("".join(row) for row in rows[::-1])
 
 
-def plot_map(world: World, agents: Sequence | None = None,
-             routes: Sequence[Sequence[int]] | None = None, ax=None):
+def plot_map(
+    world: World,
+    agents: Sequence | None = None,
+    routes: Sequence[Sequence[int]] | None = None,
+    ax=None,
+):
     """Plot cells (free, puddle, wall), starts as circles, goals as stars, routes as lines.
 
     routes: one list of state indices per agent (e.g. `kshare_torch.mdp.greedy_route`).
@@ -52,8 +56,9 @@ def plot_map(world: World, agents: Sequence | None = None,
     """
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 6))
-    ax.imshow(_grid(world), origin="lower", cmap=CELL_COLOURS, vmin=0, vmax=2,
-              interpolation="nearest")
+    ax.imshow(
+        _grid(world), origin="lower", cmap=CELL_COLOURS, vmin=0, vmax=2, interpolation="nearest"
+    )
     colours = plt.get_cmap("tab10")
     for i, route in enumerate(routes or ()):
         xy = np.array([world.xy(int(s)) for s in route])

@@ -76,54 +76,92 @@ def _configuration(runs: Mapping[str, Any], cases: list[str]) -> str:
     shared, varying = [], []
     for k in keys:
         vals = {_json(runs[c].config.get(k)) for c in cases}
-        (shared if len(vals) == 1 and all(k in runs[c].config for c in cases)
-         else varying).append(k)
-    out = ["## Configuration", "",
-           "Settings shared by every case (each case folder's `config.json` has the rest):", "",
-           _table(["setting", "value"], [[k, _json(runs[cases[0]].config[k])] for k in shared]),
-           "", "Settings that differ between cases:", ""]
+        (shared if len(vals) == 1 and all(k in runs[c].config for c in cases) else varying).append(
+            k
+        )
+    out = [
+        "## Configuration",
+        "",
+        "Settings shared by every case (each case folder's `config.json` has the rest):",
+        "",
+        _table(["setting", "value"], [[k, _json(runs[cases[0]].config[k])] for k in shared]),
+        "",
+        "Settings that differ between cases:",
+        "",
+    ]
     if varying:
-        out.append(_table(["case"] + varying,
-                          [[c] + [_json(runs[c].config.get(k)) for k in varying]
-                           for c in cases]))
+        out.append(
+            _table(
+                ["case"] + varying,
+                [[c] + [_json(runs[c].config.get(k)) for k in varying] for c in cases],
+            )
+        )
     else:
         out.append("(none)")
     return "\n".join(out)
 
 
-def _timing(runs: Mapping[str, Any], cases: list[str], timings: Mapping[str, float] | None
-            ) -> str:
+def _timing(runs: Mapping[str, Any], cases: list[str], timings: Mapping[str, float] | None) -> str:
     rows = []
     for c in cases:
         s = runs[c].summary or {}
-        rows.append([c, _f(s.get("wall_seconds", math.nan), 1), s.get("real_steps", "n/a"),
-                     s.get("imaginary_steps", "n/a"), s.get("ticks", "n/a"),
-                     s.get("complete", "n/a")])
+        rows.append(
+            [
+                c,
+                _f(s.get("wall_seconds", math.nan), 1),
+                s.get("real_steps", "n/a"),
+                s.get("imaginary_steps", "n/a"),
+                s.get("ticks", "n/a"),
+                s.get("complete", "n/a"),
+            ]
+        )
     # Cases trained in one batch share its wall time: count each batch once.
-    batches = {(s.get("wall_seconds"), s.get("ticks"), s.get("batch_rows"))
-               for s in ((runs[c].summary or {}) for c in cases)}
+    batches = {
+        (s.get("wall_seconds"), s.get("ticks"), s.get("batch_rows"))
+        for s in ((runs[c].summary or {}) for c in cases)
+    }
     total = sum(float(w or 0.0) for w, _, _ in batches)
-    out = ["## Time per part", "",
-           "Training time of each case, from its `summary.json` (cases trained together in one "
-           "batch share its wall time and ticks):", "",
-           _table(["case", "wall seconds", "real steps", "imaginary steps", "ticks",
-                   "complete"], rows), "",
-           f"Training total: {total:.1f} s over {len(batches)} batches."]
+    out = [
+        "## Time per part",
+        "",
+        "Training time of each case, from its `summary.json` (cases trained together in one "
+        "batch share its wall time and ticks):",
+        "",
+        _table(
+            ["case", "wall seconds", "real steps", "imaginary steps", "ticks", "complete"], rows
+        ),
+        "",
+        f"Training total: {total:.1f} s over {len(batches)} batches.",
+    ]
     if timings:
-        out += ["", "Other parts:", "",
-                _table(["part", "seconds"], [[k, _f(float(v), 1)] for k, v in
-                                             sorted(timings.items())])]
+        out += [
+            "",
+            "Other parts:",
+            "",
+            _table(["part", "seconds"], [[k, _f(float(v), 1)] for k, v in sorted(timings.items())]),
+        ]
     return "\n".join(out)
 
 
 def _gain_rows(runs, cases, measures):
-    return [[c, runs[c].config.get("runs", len(measures[c]["final_gain"])),
-             _boot(measures[c]["early_gain"]), _boot(measures[c]["final_gain"])]
-            for c in cases if c in runs]
+    return [
+        [
+            c,
+            runs[c].config.get("runs", len(measures[c]["final_gain"])),
+            _boot(measures[c]["early_gain"]),
+            _boot(measures[c]["final_gain"]),
+        ]
+        for c in cases
+        if c in runs
+    ]
 
 
-GAIN_HEADER = ["case", "runs", f"early gain (first {stats.EARLY_TRIALS} trials)",
-               f"final gain (last {stats.FINAL_FRACTION:.0%} of trials)"]
+GAIN_HEADER = [
+    "case",
+    "runs",
+    f"early gain (first {stats.EARLY_TRIALS} trials)",
+    f"final gain (last {stats.FINAL_FRACTION:.0%} of trials)",
+]
 
 
 def upper_left_share(run: Any, agent: int = 0) -> np.ndarray:
@@ -136,13 +174,17 @@ def upper_left_share(run: Any, agent: int = 0) -> np.ndarray:
     return (v * above).sum(axis=1) / np.maximum(v.sum(axis=1), 1)
 
 
-def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel: str,
-                     measures: Mapping[str, dict]) -> str:
-    out = ["## Figures and the numbers behind them", "",
-           "Every number is the mean over runs of a per-run value (mean or sum over agents), "
-           "with a 95% percentile bootstrap interval over runs in brackets "
-           "(2000 resamples, seed 0). Curves in the figures are smoothed with a trailing "
-           "mean of 10 trials; the numbers use raw gains."]
+def _figure_sections(
+    runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel: str, measures: Mapping[str, dict]
+) -> str:
+    out = [
+        "## Figures and the numbers behind them",
+        "",
+        "Every number is the mean over runs of a per-run value (mean or sum over agents), "
+        "with a 95% percentile bootstrap interval over runs in brackets "
+        "(2000 resamples, seed 0). Curves in the figures are smoothed with a trailing "
+        "mean of 10 trials; the numbers use raw gains.",
+    ]
 
     def link(name, title):
         out.extend(["", f"### {title}", ""])
@@ -154,9 +196,9 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
 
     link("fig2_map", "Fig. 2: the map")
     for name, title, cases in [
-            ("fig4_gain_cases_1_3", "Fig. 4: gain, cases 1-3", ["case1", "case2", "case3"]),
-            ("fig5_gain_cases_3_6", "Fig. 5: gain, cases 3-6",
-             ["case3", "case4", "case5", "case6"])]:
+        ("fig4_gain_cases_1_3", "Fig. 4: gain, cases 1-3", ["case1", "case2", "case3"]),
+        ("fig5_gain_cases_3_6", "Fig. 5: gain, cases 3-6", ["case3", "case4", "case5", "case6"]),
+    ]:
         link(name, title)
         out.append(_table(GAIN_HEADER, _gain_rows(runs, cases, measures)))
 
@@ -168,14 +210,22 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
         steps = stats.metric_matrix(runs[c].trials, "steps").sum(axis=-1).mean(axis=1)
         im = measures[c]["imaginary_total"]
         rows.append([c, _boot(im, 0), _boot(im / np.maximum(steps, 1), 2)])
-    out.append(_table(["case", "imaginary steps per agent, whole run",
-                       "imaginary per real step"], rows))
+    out.append(
+        _table(["case", "imaginary steps per agent, whole run", "imaginary per real step"], rows)
+    )
 
     link("fig7_visits_agent1_case3", "Fig. 7: agent 1's visits, case 3")
     if "case3" in runs:
-        out.append(_table(["case", "share of agent 1's steps from cells with y > x "
-                           "(upper left of the start-goal diagonal)"],
-                          [["case3", _boot(upper_left_share(runs["case3"]))]]))
+        out.append(
+            _table(
+                [
+                    "case",
+                    "share of agent 1's steps from cells with y > x "
+                    "(upper left of the start-goal diagonal)",
+                ],
+                [["case3", _boot(upper_left_share(runs["case3"]))]],
+            )
+        )
 
     from kshare_torch.figures import plateau_table, snapshot_indices
 
@@ -183,26 +233,60 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
     levels = paper.case1_levels(runs)
     rows = plateau_table(runs)
     if rows:
-        out.append(_table(["case", "summed trials to plateau", "censored agent-runs",
-                           "trials per agent (censoring value)"],
-                          [[r["case"], _ci(r["mean"], r["low"], r["high"], 1),
-                            f"{r['censored']} of {r['agent_runs']}", r["trials"]]
-                           for r in rows]))
-        out += ["", "Plateau level per agent (90% of case 1's final gain, mean over runs): "
-                + ", ".join(f"agent {i + 1}: {lv:.3f}" for i, lv in enumerate(levels)) + ". "
-                "A censored agent counts T trials, so a case with censored agents has a "
-                "summed value that is a lower bound."]
+        out.append(
+            _table(
+                [
+                    "case",
+                    "summed trials to plateau",
+                    "censored agent-runs",
+                    "trials per agent (censoring value)",
+                ],
+                [
+                    [
+                        r["case"],
+                        _ci(r["mean"], r["low"], r["high"], 1),
+                        f"{r['censored']} of {r['agent_runs']}",
+                        r["trials"],
+                    ]
+                    for r in rows
+                ],
+            )
+        )
+        out += [
+            "",
+            "Plateau level per agent (90% of case 1's final gain, mean over runs): "
+            + ", ".join(f"agent {i + 1}: {lv:.3f}" for i, lv in enumerate(levels))
+            + ". "
+            "A censored agent counts T trials, so a case with censored agents has a "
+            "summed value that is a lower bound.",
+        ]
     else:
         out.append("(not computed: case 1, which sets the plateau levels, is missing)")
 
     link("fig12_cases_7_9", "Fig. 12: cases 7-9")
-    rows = [[c, _boot(measures[c]["agent1_early_gain"]), _boot(measures[c]["agent1_final_gain"]),
-             _boot(measures[c].get("early_coverage", np.array([]))),
-             _boot(measures[c].get("final_coverage", np.array([])))]
-            for c in ["case7", "case8", "case9"] if c in runs]
-    out.append(_table(["case", "agent 1 early gain", "agent 1 final gain",
-                       f"agent 1 coverage, mean over first {stats.EARLY_TRIALS} trials",
-                       "agent 1 coverage, last trial"], rows))
+    rows = [
+        [
+            c,
+            _boot(measures[c]["agent1_early_gain"]),
+            _boot(measures[c]["agent1_final_gain"]),
+            _boot(measures[c].get("early_coverage", np.array([]))),
+            _boot(measures[c].get("final_coverage", np.array([]))),
+        ]
+        for c in ["case7", "case8", "case9"]
+        if c in runs
+    ]
+    out.append(
+        _table(
+            [
+                "case",
+                "agent 1 early gain",
+                "agent 1 final gain",
+                f"agent 1 coverage, mean over first {stats.EARLY_TRIALS} trials",
+                "agent 1 coverage, last trial",
+            ],
+            rows,
+        )
+    )
 
     link("fig13_visits_cases_7_9", "Fig. 13: visits, cases 7-9")
     rows = []
@@ -222,62 +306,120 @@ def _figure_sections(runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel:
     for a, b in [("case3", "case3_trial"), ("case6", "case6_trial")]:
         if a in runs and b in runs:
             for key in ("early_gain", "final_gain"):
-                rows.append([f"{a} - {b}", key,
-                             _ci(*stats.bootstrap_diff_ci(measures[a][key], measures[b][key]))])
-    out.append(_table(GAIN_HEADER, _gain_rows(runs, ["case3", "case3_trial", "case6",
-                                                     "case6_trial"], measures)))
+                rows.append(
+                    [
+                        f"{a} - {b}",
+                        key,
+                        _ci(*stats.bootstrap_diff_ci(measures[a][key], measures[b][key])),
+                    ]
+                )
+    out.append(
+        _table(
+            GAIN_HEADER,
+            _gain_rows(runs, ["case3", "case3_trial", "case6", "case6_trial"], measures),
+        )
+    )
     if rows:
-        out += ["", _table(["difference", "measure", "step - trial [95% CI, paired by run]"],
-                           rows)]
+        out += ["", _table(["difference", "measure", "step - trial [95% CI, paired by run]"], rows)]
     return "\n".join(out)
 
 
 def _claims(claims: list[paper.Claim]) -> str:
     rules = sorted({c.rule for c in claims})
     verdicts = paper.claim_verdicts(claims)
-    out = ["## Claims of the paper (SPEC section 6)", "",
-           "Each verdict is computed from the runs by the rule in its row. Differences are "
-           "mean(A) - mean(B) of per-run values, bootstrapped over runs, paired by run index "
-           "when both cases have the same runs (run i of every case uses the same seed and "
-           "run index: common random numbers). Rules used:", ""]
+    out = [
+        "## Claims of the paper (SPEC section 6)",
+        "",
+        "Each verdict is computed from the runs by the rule in its row. Differences are "
+        "mean(A) - mean(B) of per-run values, bootstrapped over runs, paired by run index "
+        "when both cases have the same runs (run i of every case uses the same seed and "
+        "run index: common random numbers). Rules used:",
+        "",
+    ]
     out += [f"- {r}" for r in rules]
-    out += ["", "A claim holds when all its parts hold; a part whose case is missing is not "
-            "evaluated. With few runs the percentile bootstrap is too narrow; trust the "
-            "verdicts more the more runs there are.", "",
-            _table(["claim", "statement", "estimate [95% CI]", "verdict", "rule", "compared"],
-                   [[c.label, c.text, _ci(c.estimate, c.low, c.high), _verdict(c.holds),
-                     c.rule, c.detail] for c in claims]),
-            "", _table(["claim", "verdict"], [[n, _verdict(v)] for n, v in verdicts.items()])]
+    out += [
+        "",
+        "A claim holds when all its parts hold; a part whose case is missing is not "
+        "evaluated. With few runs the percentile bootstrap is too narrow; trust the "
+        "verdicts more the more runs there are.",
+        "",
+        _table(
+            ["claim", "statement", "estimate [95% CI]", "verdict", "rule", "compared"],
+            [
+                [
+                    c.label,
+                    c.text,
+                    _ci(c.estimate, c.low, c.high),
+                    _verdict(c.holds),
+                    c.rule,
+                    c.detail,
+                ]
+                for c in claims
+            ],
+        ),
+        "",
+        _table(["claim", "verdict"], [[n, _verdict(v)] for n, v in verdicts.items()]),
+    ]
     return "\n".join(out)
 
 
 def _optimality(optimality: pd.DataFrame | None) -> str:
     out = ["## Optimality of the learned policies", ""]
     if optimality is None or optimality.empty:
-        out.append("Not computed (no optimality table: the true-MDP tools or the maps were not "
-                   "available, or it was not asked for).")
+        out.append(
+            "Not computed (no optimality table: the true-MDP tools or the maps were not "
+            "available, or it was not asked for)."
+        )
         return "\n".join(out)
-    out += ["Per case and agent: V_pi(start) / V*(start), the exact discounted value of the "
-            "final greedy policy (ties split evenly) on the true MDP over the optimum from value "
-            "iteration; and the mean gain of the final epsilon-greedy policy against the "
-            "optimal epsilon-greedy one (Monte Carlo). Intervals are over runs.", ""]
+    out += [
+        "Per case and agent: V_pi(start) / V*(start), the exact discounted value of the "
+        "final greedy policy (ties split evenly) on the true MDP over the optimum from value "
+        "iteration; and the mean gain of the final epsilon-greedy policy against the "
+        "optimal epsilon-greedy one (Monte Carlo). Intervals are over runs.",
+        "",
+    ]
     rows = []
     order = {c: i for i, c in enumerate(ordered_cases(list(optimality["case"].unique())))}
     df = optimality.assign(_o=optimality["case"].map(order)).sort_values(["_o", "agent", "run"])
     for (_case, agent), grp in df.groupby(["_o", "agent"], sort=True):
         g = grp.sort_values("run")
-        rows.append([g["case"].iloc[0], agent + 1, len(g), _boot(g["value_ratio"].to_numpy()),
-                     _f(g["v_star"].iloc[0]), _boot(g["gain_pi"].to_numpy()),
-                     _f(g["gain_opt"].iloc[0]), _boot(g["gain_ratio"].to_numpy())])
-    out.append(_table(["case", "agent", "runs", "V_pi/V* [95% CI]", "V*(start)",
-                       "eps-greedy gain of learned q", "optimal eps-greedy gain",
-                       "gain ratio"], rows))
+        rows.append(
+            [
+                g["case"].iloc[0],
+                agent + 1,
+                len(g),
+                _boot(g["value_ratio"].to_numpy()),
+                _f(g["v_star"].iloc[0]),
+                _boot(g["gain_pi"].to_numpy()),
+                _f(g["gain_opt"].iloc[0]),
+                _boot(g["gain_ratio"].to_numpy()),
+            ]
+        )
+    out.append(
+        _table(
+            [
+                "case",
+                "agent",
+                "runs",
+                "V_pi/V* [95% CI]",
+                "V*(start)",
+                "eps-greedy gain of learned q",
+                "optimal eps-greedy gain",
+                "gain ratio",
+            ],
+            rows,
+        )
+    )
     return "\n".join(out)
 
 
-def write_report(results_dir: str | Path, runs: Mapping[str, Any],
-                 timings: Mapping[str, float] | None = None,
-                 optimality: pd.DataFrame | None = None, draw_figures: bool = True) -> Path:
+def write_report(
+    results_dir: str | Path,
+    runs: Mapping[str, Any],
+    timings: Mapping[str, float] | None = None,
+    optimality: pd.DataFrame | None = None,
+    draw_figures: bool = True,
+) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
     Args:
@@ -296,12 +438,20 @@ def write_report(results_dir: str | Path, runs: Mapping[str, Any],
     claims = paper.evaluate_claims(runs, optimality)
     parts = [
         "# Reproduction report: knowledge sharing in multi-agent Q-learning (Ito et al., 2003)",
-        "", f"Cases loaded: {', '.join(cases) if cases else '(none)'}.", "",
+        "",
+        f"Cases loaded: {', '.join(cases) if cases else '(none)'}.",
+        "",
         "Agent numbers follow the paper (agent 1 is agent index 0 in the run folders).",
     ]
     if cases:
-        parts += ["", _configuration(runs, cases), "", _timing(runs, cases, timings), "",
-                  _figure_sections(runs, figs, FIGURE_DIR, measures)]
+        parts += [
+            "",
+            _configuration(runs, cases),
+            "",
+            _timing(runs, cases, timings),
+            "",
+            _figure_sections(runs, figs, FIGURE_DIR, measures),
+        ]
     parts += ["", _claims(claims), "", _optimality(optimality), ""]
     path = results_dir / "REPORT.md"
     path.write_text("\n".join(parts), encoding="utf-8")
@@ -317,9 +467,12 @@ def load_results(results_dir: str | Path) -> dict[str, Any]:
     return {n: load_run(results_dir / n) for n in ordered_cases(names)}
 
 
-def render_report(results_dir: str | Path, optimality: bool = True,
-                  episodes: int = MC_EPISODES,
-                  world_loader: Callable[[Mapping], Any] = default_world_loader) -> Path:
+def render_report(
+    results_dir: str | Path,
+    optimality: bool = True,
+    episodes: int = MC_EPISODES,
+    world_loader: Callable[[Mapping], Any] = default_world_loader,
+) -> Path:
     """Load all case folders of `results_dir` and rewrite its figures and REPORT.md.
 
     The optimality table is read from `optimality.csv` when present, else computed (when

@@ -71,8 +71,9 @@ class Streams:
         One call per block instead of per tick: the hash is ~25 tensor ops, so the trainer
         draws many ticks at once (the values are the same element by element).
         """
-        salts = torch.tensor([_mix_int((tick + i) * _TICK_SALT + 7) for i in range(n_ticks)],
-                             device=self.key.device)
+        salts = torch.tensor(
+            [_mix_int((tick + i) * _TICK_SALT + 7) for i in range(n_ticks)], device=self.key.device
+        )
         base = mix32(self.key[None, :] ^ salts[:, None])  # [T, N]
         bits = mix32(base[:, :, None] ^ self.purpose_key)  # [T, N, P]
         return (bits >> 8).float() * (1.0 / (1 << 24))

@@ -16,10 +16,19 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-TRIAL_COLUMNS = ("run", "agent", "trial", "steps", "return", "gain", "puddle_hits",
-                 "reached_goal", "imaginary_steps", "coverage")
-INT_COLUMNS = ("run", "agent", "trial", "steps", "puddle_hits", "reached_goal",
-               "imaginary_steps")
+TRIAL_COLUMNS = (
+    "run",
+    "agent",
+    "trial",
+    "steps",
+    "return",
+    "gain",
+    "puddle_hits",
+    "reached_goal",
+    "imaginary_steps",
+    "coverage",
+)
+INT_COLUMNS = ("run", "agent", "trial", "steps", "puddle_hits", "reached_goal", "imaginary_steps")
 FINAL_KEYS = ("q", "visits", "visits_at", "snapshot_trials", "model")
 FILES = ("config.json", "trials.csv", "final.pt", "summary.json")
 
@@ -67,18 +76,24 @@ def trials_frame(columns: dict[str, torch.Tensor]) -> pd.DataFrame:
     return frame.sort_values(["run", "agent", "trial"], kind="stable").reset_index(drop=True)
 
 
-def write_run(out: str | Path, config: dict, trials: pd.DataFrame, final: dict,
-              summary: dict) -> Path:
+def write_run(
+    out: str | Path, config: dict, trials: pd.DataFrame, final: dict, summary: dict
+) -> Path:
     """Write a run folder; summary.json goes last and marks the folder complete."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "config.json",
-                  lambda p: p.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n"))
+    _atomic_write(
+        out / "config.json",
+        lambda p: p.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n"),
+    )
     _atomic_write(out / "trials.csv", lambda p: trials.to_csv(p, index=False))
     _atomic_write(out / "final.pt", lambda p: torch.save(final, p))
-    _atomic_write(out / "summary.json",
-                  lambda p: p.write_text(json.dumps({**summary, "complete": True}, indent=2,
-                                                    sort_keys=True) + "\n"))
+    _atomic_write(
+        out / "summary.json",
+        lambda p: p.write_text(
+            json.dumps({**summary, "complete": True}, indent=2, sort_keys=True) + "\n"
+        ),
+    )
     return out
 
 
@@ -101,14 +116,17 @@ def load_run(path: str | Path) -> Run:
         raise RunFolderError(f"{path}: not a folder; give a run folder written by kshare run")
     missing = [f for f in FILES if not (path / f).is_file()]
     if missing:
-        raise RunFolderError(f"{path}: missing {', '.join(missing)}; not a complete run folder "
-                             "(an interrupted run can be continued with kshare run --resume)")
+        raise RunFolderError(
+            f"{path}: missing {', '.join(missing)}; not a complete run folder "
+            "(an interrupted run can be continued with kshare run --resume)"
+        )
     try:
         config = json.loads((path / "config.json").read_text())
         summary = json.loads((path / "summary.json").read_text())
     except ValueError as err:
-        raise RunFolderError(f"{path}: config.json or summary.json is not valid JSON ({err})"
-                             ) from None
+        raise RunFolderError(
+            f"{path}: config.json or summary.json is not valid JSON ({err})"
+        ) from None
     for key in ("runs", "trials", "agents", "width", "height"):
         if key not in config:
             raise RunFolderError(f"{path / 'config.json'}: no '{key}'; not a kshare run folder")
@@ -121,15 +139,18 @@ def load_run(path: str | Path) -> Run:
         raise RunFolderError(f"{path / 'trials.csv'}: missing columns {absent}")
     expected = config["runs"] * len(config["agents"]) * config["trials"]
     if len(trials) != expected:
-        raise RunFolderError(f"{path / 'trials.csv'}: {len(trials)} rows, expected {expected} "
-                             "(runs x agents x trials); the file is truncated")
+        raise RunFolderError(
+            f"{path / 'trials.csv'}: {len(trials)} rows, expected {expected} "
+            "(runs x agents x trials); the file is truncated"
+        )
     try:
         # Memory-mapped: tensors are read when first touched, so the report, which never
         # touches the sharing model (most of the file, ~130 MB a case at 32 runs), skips it.
         final = torch.load(path / "final.pt", weights_only=True, mmap=True)
     except Exception as err:  # torch raises many types for a corrupt pickle/zip
-        raise RunFolderError(f"{path / 'final.pt'}: unreadable ({type(err).__name__}: {err})"
-                             ) from None
+        raise RunFolderError(
+            f"{path / 'final.pt'}: unreadable ({type(err).__name__}: {err})"
+        ) from None
     absent = [k for k in FINAL_KEYS if k not in final]
     if absent:
         raise RunFolderError(f"{path / 'final.pt'}: missing keys {absent}")

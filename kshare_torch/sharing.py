@@ -64,8 +64,14 @@ def _run_bounds(sorted_key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return start, end
 
 
-def combine_rows(cell: torch.Tensor, pair: torch.Tensor, values: torch.Tensor,
-                 valid: torch.Tensor, eta_powers: torch.Tensor, eta: float) -> CombinedRows:
+def combine_rows(
+    cell: torch.Tensor,
+    pair: torch.Tensor,
+    values: torch.Tensor,
+    valid: torch.Tensor,
+    eta_powers: torch.Tensor,
+    eta: float,
+) -> CombinedRows:
     """Part 2: merge one step's rows per model cell (see the module docstring).
 
     Args:
@@ -84,8 +90,9 @@ def combine_rows(cell: torch.Tensor, pair: torch.Tensor, values: torch.Tensor,
     pos = order
     m = end - start + 1
     weight = (1.0 - eta) * eta_powers[end - pos]  # (1-eta) eta^(m-1-j)
-    ema_sum = torch.zeros_like(values_s).index_put_((start,), weight[:, None] * values_s,
-                                                   accumulate=True)[start]
+    ema_sum = torch.zeros_like(values_s).index_put_(
+        (start,), weight[:, None] * values_s, accumulate=True
+    )[start]
     pair_start, _ = _run_bounds(pair_s)
     return CombinedRows(cell_s, pair_s, eta_powers[m], ema_sum, pair_start == pos, valid_s)
 
@@ -96,5 +103,6 @@ def apply_ema(table: torch.Tensor, rows: CombinedRows) -> None:
     table: [cells + 1, C], the last row a dummy for the rows of agents that did not act.
     """
     # Rows of one cell carry equal values, so duplicate indices write the same thing.
-    table.index_copy_(0, rows.cell,
-                      rows.decay[:, None] * table.index_select(0, rows.cell) + rows.ema_sum)
+    table.index_copy_(
+        0, rows.cell, rows.decay[:, None] * table.index_select(0, rows.cell) + rows.ema_sum
+    )

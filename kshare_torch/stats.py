@@ -49,14 +49,18 @@ def metric_matrix(trials: pd.DataFrame, column: str = "gain") -> np.ndarray:
     """
     # Run folders are written in this order already; skip the sort (the costly part when
     # the report asks for a column dozens of times) when a check finds it so.
-    df = trials if _is_sorted(trials) else trials.sort_values(["run", "agent", "trial"],
-                                                              kind="stable")
+    df = (
+        trials
+        if _is_sorted(trials)
+        else trials.sort_values(["run", "agent", "trial"], kind="stable")
+    )
     n_runs = df["run"].nunique()
     n_agents = df["agent"].nunique()
     n = len(df)
     if n_runs * n_agents == 0 or n % (n_runs * n_agents):
         raise ValueError(
-            f"trials table is not rectangular: {n} rows for {n_runs} runs x {n_agents} agents")
+            f"trials table is not rectangular: {n} rows for {n_runs} runs x {n_agents} agents"
+        )
     return df[column].to_numpy(dtype=np.float64).reshape(n_runs, n_agents, -1)
 
 
@@ -108,8 +112,9 @@ def plateau_levels(g_case1: np.ndarray, fraction: float = PLATEAU_FRACTION) -> n
     return fraction * final_gain(g_case1).mean(axis=0)
 
 
-def trials_to_plateau(g: np.ndarray, level: np.ndarray, window: int = PLATEAU_WINDOW
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def trials_to_plateau(
+    g: np.ndarray, level: np.ndarray, window: int = PLATEAU_WINDOW
+) -> tuple[np.ndarray, np.ndarray]:
     """First real trial at which the trailing `window`-trial average of gain reaches `level`.
 
     Args:
@@ -141,8 +146,13 @@ def _apply_stat(stat: Callable, x: np.ndarray) -> np.ndarray:
         return np.array([stat(row) for row in x], dtype=np.float64)
 
 
-def bootstrap_ci(values: np.ndarray, stat: Callable = np.mean, n_boot: int = 2000,
-                 level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_ci(
+    values: np.ndarray,
+    stat: Callable = np.mean,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
     """Percentile bootstrap interval of `stat` over runs.
 
     Args:
@@ -161,9 +171,14 @@ def bootstrap_ci(values: np.ndarray, stat: Callable = np.mean, n_boot: int = 200
     return float(stat(v)), float(low), float(high)
 
 
-def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, paired: bool | None = None,
-                      n_boot: int = 2000, level: float = 0.95, seed: int = 0
-                      ) -> tuple[float, float, float]:
+def bootstrap_diff_ci(
+    a: np.ndarray,
+    b: np.ndarray,
+    paired: bool | None = None,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
     """Percentile bootstrap interval of mean(a) - mean(b), a [Ra] and b [Rb] per run.
 
     paired=None (default) pairs the runs whenever Ra == Rb: run i of every case draws its
@@ -186,15 +201,17 @@ def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, paired: bool | None = None,
         d = a - b
         boots = d[_boot_indices(d.size, n_boot, rng)].mean(axis=-1)
     else:
-        boots = (a[_boot_indices(a.size, n_boot, rng)].mean(axis=-1)
-                 - b[_boot_indices(b.size, n_boot, rng)].mean(axis=-1))
+        boots = a[_boot_indices(a.size, n_boot, rng)].mean(axis=-1) - b[
+            _boot_indices(b.size, n_boot, rng)
+        ].mean(axis=-1)
     q = (1 - level) / 2
     low, high = np.quantile(boots, [q, 1 - q])
     return float(a.mean() - b.mean()), float(low), float(high)
 
 
-def bootstrap_band(curves: np.ndarray, n_boot: int = 1000, level: float = 0.95, seed: int = 0
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def bootstrap_band(
+    curves: np.ndarray, n_boot: int = 1000, level: float = 0.95, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pointwise percentile bootstrap band of the mean curve over runs.
 
     curves [R, T] -> (mean [T], low [T], high [T]). Vectorised: a resample is a vector of

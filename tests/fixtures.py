@@ -25,12 +25,23 @@ class SyntheticRun:
     summary: dict = field(default_factory=dict)
 
 
-def make_synthetic_run(n_runs: int = 4, n_agents: int = 8, n_trials: int = 100,
-                       final: float = 4.0, start: float = -2.0, tau: float = 20.0,
-                       noise: float = 0.3, coverage_tau: float = 10.0,
-                       imaginary_per_trial: int = 100, width: int = 6, height: int = 5,
-                       learner: str = "proposed", groups: list[int] | None = None,
-                       seed: int = 0, name: str = "synthetic") -> SyntheticRun:
+def make_synthetic_run(
+    n_runs: int = 4,
+    n_agents: int = 8,
+    n_trials: int = 100,
+    final: float = 4.0,
+    start: float = -2.0,
+    tau: float = 20.0,
+    noise: float = 0.3,
+    coverage_tau: float = 10.0,
+    imaginary_per_trial: int = 100,
+    width: int = 6,
+    height: int = 5,
+    learner: str = "proposed",
+    groups: list[int] | None = None,
+    seed: int = 0,
+    name: str = "synthetic",
+) -> SyntheticRun:
     """A run whose gain curve is start + (final - start)(1 - exp(-t / tau)) plus noise.
 
     `final`, `start`, `tau` may also be per-agent sequences. The final state holds random
@@ -46,19 +57,28 @@ def make_synthetic_run(n_runs: int = 4, n_agents: int = 8, n_trials: int = 100,
         return np.broadcast_to(np.asarray(x, dtype=np.float64), (n_agents,))[None, :, None]
 
     f, s0, ta = per_agent(final), per_agent(start), per_agent(tau)
-    g = s0 + (f - s0) * (1 - np.exp(-t / ta)) + noise * rng.standard_normal(
-        (n_runs, n_agents, n_trials))
+    g = (
+        s0
+        + (f - s0) * (1 - np.exp(-t / ta))
+        + noise * rng.standard_normal((n_runs, n_agents, n_trials))
+    )
     steps = np.maximum(1, (200.0 / np.maximum(g + 3.0, 0.5))).astype(np.int64)
     cov = np.broadcast_to(1 - np.exp(-(t + 1) / coverage_tau), g.shape)
     r, a, tt = np.meshgrid(np.arange(n_runs), np.arange(n_agents), t, indexing="ij")
-    trials = pd.DataFrame({
-        "run": r.ravel(), "agent": a.ravel(), "trial": tt.ravel(),
-        "steps": steps.ravel(), "return": (g * steps).ravel(), "gain": g.ravel(),
-        "puddle_hits": np.zeros(g.size, dtype=np.int64),
-        "reached_goal": np.ones(g.size, dtype=np.int64),
-        "imaginary_steps": np.full(g.size, imaginary_per_trial, dtype=np.int64),
-        "coverage": cov.ravel(),
-    })
+    trials = pd.DataFrame(
+        {
+            "run": r.ravel(),
+            "agent": a.ravel(),
+            "trial": tt.ravel(),
+            "steps": steps.ravel(),
+            "return": (g * steps).ravel(),
+            "gain": g.ravel(),
+            "puddle_hits": np.zeros(g.size, dtype=np.int64),
+            "reached_goal": np.ones(g.size, dtype=np.int64),
+            "imaginary_steps": np.full(g.size, imaginary_per_trial, dtype=np.int64),
+            "coverage": cov.ravel(),
+        }
+    )
     n_states = width * height
     snaps = sorted({max(1, n_trials // 10), max(1, n_trials // 2), n_trials})
     gen = torch.Generator().manual_seed(seed)
@@ -66,19 +86,33 @@ def make_synthetic_run(n_runs: int = 4, n_agents: int = 8, n_trials: int = 100,
         "q": torch.rand(n_runs, n_agents, n_states, 4, generator=gen),
         "visits": torch.randint(0, 50, (n_runs, n_agents, n_states), generator=gen),
         "visits_at": torch.cumsum(
-            torch.randint(0, 10, (n_runs, n_agents, len(snaps), n_states), generator=gen),
-            dim=2),
+            torch.randint(0, 10, (n_runs, n_agents, len(snaps), n_states), generator=gen), dim=2
+        ),
         "snapshot_trials": snaps,
         "model": {},
     }
     agents = [[0, 0, width - 1, height - 1] for _ in range(n_agents)]
     config = {
-        "learner": learner, "runs": n_runs, "trials": n_trials, "seed": seed,
-        "agents": agents, "groups": list(groups if groups is not None else range(n_agents)),
-        "width": width, "height": height, "snapshot_trials": snaps,
-        "gamma": 0.95, "epsilon": 0.1, "map": "synthetic", "slip": 0.2,
+        "learner": learner,
+        "runs": n_runs,
+        "trials": n_trials,
+        "seed": seed,
+        "agents": agents,
+        "groups": list(groups if groups is not None else range(n_agents)),
+        "width": width,
+        "height": height,
+        "snapshot_trials": snaps,
+        "gamma": 0.95,
+        "epsilon": 0.1,
+        "map": "synthetic",
+        "slip": 0.2,
         "versions": {"kshare_torch": "0.1.0", "torch": "synthetic"},
     }
-    summary = {"wall_seconds": 1.5, "ticks": int(steps.sum()), "real_steps": int(steps.sum()),
-               "imaginary_steps": int(imaginary_per_trial * g.size), "complete": True}
+    summary = {
+        "wall_seconds": 1.5,
+        "ticks": int(steps.sum()),
+        "real_steps": int(steps.sum()),
+        "imaginary_steps": int(imaginary_per_trial * g.size),
+        "complete": True,
+    }
     return SyntheticRun(Path(name), config, trials, final_state, summary)

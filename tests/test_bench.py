@@ -39,26 +39,45 @@ def _per_run(values: np.ndarray, runs: int) -> np.ndarray:
 def _agree(lib: np.ndarray, plain: np.ndarray, what: str, k: float = 4.0) -> None:
     se = np.sqrt(lib.var(ddof=1) / len(lib) + plain.var(ddof=1) / len(plain))
     diff = lib.mean() - plain.mean()
-    assert abs(diff) <= k * se, (f"{what}: library {lib.mean():.3f} vs plain loop "
-                                 f"{plain.mean():.3f}, difference {diff:.3f} > {k} x {se:.3f}")
+    assert abs(diff) <= k * se, (
+        f"{what}: library {lib.mean():.3f} vs plain loop "
+        f"{plain.mean():.3f}, difference {diff:.3f} > {k} x {se:.3f}"
+    )
 
 
-@pytest.mark.parametrize("learner,p,trials,runs", [("q", 1 / 11, 30, 16),
-                                                   ("kshare", 0.25, 20, 12)])
+@pytest.mark.parametrize("learner,p,trials,runs", [("q", 1 / 11, 30, 16), ("kshare", 0.25, 20, 12)])
 def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
     world = World.from_cells(parse_map(SMALL7), name="small7")
-    cfg = TrainConfig(learner=learner, agents="0,0:6,6;6,6:0,0", groups="all", runs=runs,
-                      trials=trials, step_cap=300, p=p, seed=3).resolved()
+    cfg = TrainConfig(
+        learner=learner,
+        agents="0,0:6,6;6,6:0,0",
+        groups="all",
+        runs=runs,
+        trials=trials,
+        step_cap=300,
+        p=p,
+        seed=3,
+    ).resolved()
     batch = TabularBatch([cfg], world=world)
     batch.run(sync_every=64)
     m = batch.metrics[:, :trials].numpy()
-    loop = PlainLoop(world, cfg.agent_specs(), cfg.group_index(), learner, runs=runs,
-                     trials=trials, seed=3, p=p, step_cap=300)
+    loop = PlainLoop(
+        world,
+        cfg.agent_specs(),
+        cfg.group_index(),
+        learner,
+        runs=runs,
+        trials=trials,
+        seed=3,
+        p=p,
+        step_cap=300,
+    )
     loop.run()
     assert loop.done()
     _agree(_per_run(m[..., 1] / m[..., 0], runs), _per_run(loop.gains(), runs), "mean gain")
-    _agree(_per_run(m[..., 0], runs), _per_run(loop.steps_per_trial(), runs),
-           "mean steps per trial")
+    _agree(
+        _per_run(m[..., 0], runs), _per_run(loop.steps_per_trial(), runs), "mean steps per trial"
+    )
     if learner == "kshare":
         # The same imaginary work per real step (rollouts end at the same places).
         lib_ratio = int(batch.n_imag) / int(batch.n_real)
@@ -88,22 +107,29 @@ def test_bench_functions_run_on_a_tiny_plan():
     assert bench.groups_text(8, 2) == "1,2,3,4;5,6,7,8"
     tiny = dict(ticks=20, warmup=5, runs=1)
     res = {
-        "throughput": [bench.run_isolated(dict(impl="library", case=c, **tiny), inline=True)
-                       for c in (1, 2, 6)],
-        "plain": [bench.run_isolated(dict(impl="plain", case=c, **tiny), inline=True)
-                  for c in (1, 2, 6)],
-        "env": [bench.run_isolated(dict(impl=i, case=1, **tiny), inline=True)
-                for i in ("library", "env")],
-        "world": [bench.run_isolated(dict(impl="library", case=6, size=30, **tiny),
-                                     inline=True)],
-        "target": [bench.run_isolated(dict(impl="library", case=6, size=30, agents=8,
-                                           groups=2, **tiny), inline=True)],
+        "throughput": [
+            bench.run_isolated(dict(impl="library", case=c, **tiny), inline=True) for c in (1, 2, 6)
+        ],
+        "plain": [
+            bench.run_isolated(dict(impl="plain", case=c, **tiny), inline=True) for c in (1, 2, 6)
+        ],
+        "env": [
+            bench.run_isolated(dict(impl=i, case=1, **tiny), inline=True)
+            for i in ("library", "env")
+        ],
+        "world": [bench.run_isolated(dict(impl="library", case=6, size=30, **tiny), inline=True)],
+        "target": [
+            bench.run_isolated(
+                dict(impl="library", case=6, size=30, agents=8, groups=2, **tiny), inline=True
+            )
+        ],
     }
     for sec in res.values():
         for r in sec:
             assert r["updates"] > 0 and r["ups"] > 0 and r["peak_rss_mib"] > 0
-    assert res["plain"][2]["model_bytes_per_agent"] > res["throughput"][2][
-        "model_bytes_per_agent"]  # dense against slots
+    assert (
+        res["plain"][2]["model_bytes_per_agent"] > res["throughput"][2]["model_bytes_per_agent"]
+    )  # dense against slots
     text = bench.report(res, quick=True, wall=1.0)
     assert "### Ratios against the targets" in text and "| case 6 at R = 64" in text
     assert len(bench.plan(quick=True)["throughput"]) == 9
@@ -116,15 +142,18 @@ def test_fused_rows_are_produced_on_a_tiny_size():
         assert r["repeats"] == 2 and r["updates"] > 0 and r["ups"] > 0 and r["torch_ups"] > 0
         assert r["same_updates"], r  # the engines are bitwise equal: same seed, same updates
         assert r["by_threads"]["1"]["updates"] == r["updates"]
-    duo = bench.run_isolated(dict(tiny, case=6, runs=2, threads=[1, 2], torch=False),
-                             inline=True)
+    duo = bench.run_isolated(dict(tiny, case=6, runs=2, threads=[1, 2], torch=False), inline=True)
     assert set(duo["by_threads"]) == {"1", "2"} and "torch_ups" not in duo
     # Same seeds and windows: the thread count changes the speed, never the work.
     assert duo["by_threads"]["1"]["updates"] == duo["by_threads"]["2"]["updates"] > 0
-    plain = [bench.run_isolated(dict(impl="plain", case=6, ticks=20, warmup=5, runs=1),
-                                inline=True)]
-    text = "\n".join(bench.report_fused({"fused": rows + [duo], "plain": plain},
-                                        {6: plain[0]["ups"]}, quick=True))
+    plain = [
+        bench.run_isolated(dict(impl="plain", case=6, ticks=20, warmup=5, runs=1), inline=True)
+    ]
+    text = "\n".join(
+        bench.report_fused(
+            {"fused": rows + [duo], "plain": plain}, {6: plain[0]["ups"]}, quick=True
+        )
+    )
     assert "### Fused engine against the targets (issue 13)" in text
     assert "| case 6 at R = 1, fused vs the plain loop |" in text
     assert "| fused 2 threads vs 1 thread, case 6, R = 2 |" in text
@@ -132,24 +161,29 @@ def test_fused_rows_are_produced_on_a_tiny_size():
     assert "WARNING" not in text
     quick = bench.plan(quick=True)["fused"]
     assert {(s["case"], s["runs"]) for s in quick if s.get("torch", True)} == {
-        (c, R) for c in (1, 2, 3, 6) for R in (1, 64)}
+        (c, R) for c in (1, 2, 3, 6) for R in (1, 64)
+    }
     assert {s["runs"] for s in bench.plan(quick=False)["fused"]} == {1, 8, 64, 512}
 
 
 def test_the_cuda_plan_adds_the_large_batches_and_keeps_the_plain_loop_on_the_cpu():
     cpu, gpu = bench.plan(quick=False), bench.plan(quick=False, device="cuda")
     assert {s["runs"] for s in gpu["throughput"]} - {s["runs"] for s in cpu["throughput"]} == {
-        4096, 32768}
+        4096,
+        32768,
+    }
     assert all(s["device"] == "cuda" for specs in gpu.values() for s in specs)
     world, cfg = bench._world_and_cfg(dict(gpu["plain"][0]))
     assert cfg.device == "cpu" and world.device.type == "cpu"
     assert "fused" in cpu and "fused" not in gpu  # the fused engine runs on the CPU only
     assert "Skipped: the fused engine runs on the CPU only" in "\n".join(
-        bench.report_fused({}, {}, quick=False, device="cuda"))
+        bench.report_fused({}, {}, quick=False, device="cuda")
+    )
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_a_benchmark_configuration_runs_on_cuda():
-    r = bench.run_isolated(dict(impl="library", case=6, ticks=20, warmup=5, runs=2,
-                                device="cuda"), inline=True)
+    r = bench.run_isolated(
+        dict(impl="library", case=6, ticks=20, warmup=5, runs=2, device="cuda"), inline=True
+    )
     assert r["updates"] > 0 and r["peak_gpu_mib"] > 0

@@ -17,19 +17,42 @@ MAZE = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--step-cap", "
 
 
 def kshare(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainers.cli", *args], capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "trainers.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_run_writes_a_folder_that_load_run_reads(tmp_path):
     out = tmp_path / "run"
-    main(["run", "--runs", "2", "--trials", "3", "--groups", "1,2;3", *MAZE,
-          "--out", str(out), "--no-progress"])
+    main(
+        [
+            "run",
+            "--runs",
+            "2",
+            "--trials",
+            "3",
+            "--groups",
+            "1,2;3",
+            *MAZE,
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     run = load_run(out)
     assert run.shape == (2, 3, 3)
-    assert list(run.trials.columns) == ["run", "agent", "trial", "steps", "return", "gain",
-                                        "puddle_hits", "reached_goal", "imaginary_steps",
-                                        "coverage"]
+    assert list(run.trials.columns) == [
+        "run",
+        "agent",
+        "trial",
+        "steps",
+        "return",
+        "gain",
+        "puddle_hits",
+        "reached_goal",
+        "imaginary_steps",
+        "coverage",
+    ]
     assert len(run.trials) == 2 * 3 * 3
     assert run.final["q"].shape == (2, 3, 81, 4)
     assert run.final["visits"].shape == (2, 3, 81)
@@ -43,37 +66,67 @@ def test_run_writes_a_folder_that_load_run_reads(tmp_path):
 
 def test_same_seed_gives_byte_identical_trials_csv(tmp_path):
     for name in ("a", "b"):
-        main(["run", "--case", "6", "--runs", "2", "--trials", "2", *MAZE, "--seed", "3",
-              "--out", str(tmp_path / name), "--no-progress"])
-    assert (tmp_path / "a" / "trials.csv").read_bytes() == \
-        (tmp_path / "b" / "trials.csv").read_bytes()
+        main(
+            [
+                "run",
+                "--case",
+                "6",
+                "--runs",
+                "2",
+                "--trials",
+                "2",
+                *MAZE,
+                "--seed",
+                "3",
+                "--out",
+                str(tmp_path / name),
+                "--no-progress",
+            ]
+        )
+    assert (tmp_path / "a" / "trials.csv").read_bytes() == (
+        tmp_path / "b" / "trials.csv"
+    ).read_bytes()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--p", "0"], "--p 0"),
-    (["--p", "1.5"], "must be in (0, 1]"),
-    (["--alpha", "0"], "--alpha"),
-    (["--gamma", "1"], "--gamma"),
-    (["--eta", "1"], "--eta"),
-    (["--epsilon", "-0.1"], "--epsilon"),
-    (["--runs", "0"], "--runs"),
-    (["--trials", "0"], "--trials"),
-    (["--horizon", "0"], "--horizon"),
-    (["--case", "12"], "unknown case"),
-    (["--groups", "1,2;2,3"], "in two groups"),
-    (["--groups", "1,2"], "in no group"),
-    (["--groups", "1,9"], "agent 9 is unknown"),
-    (["--map", "nosuchmap"], "nosuchmap"),
-    (["--agents", "0,0:30,30"], "agent 1"),
-    (["--device", "cuda:0"] if not torch.cuda.is_available() else ["--p", "-1"], "--"),
-    (["--out", "/proc/kshare/run"], "cannot create"),
-    (["--case", "2", "--learner", "dqn"], "--case 2 --learner dqn: Dyna-Q has no DQN variant"),
-    (["--learner", "dqn", "--dqn.lr", "0"], "--dqn.lr 0.0: must be > 0"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--p", "0"], "--p 0"),
+        (["--p", "1.5"], "must be in (0, 1]"),
+        (["--alpha", "0"], "--alpha"),
+        (["--gamma", "1"], "--gamma"),
+        (["--eta", "1"], "--eta"),
+        (["--epsilon", "-0.1"], "--epsilon"),
+        (["--runs", "0"], "--runs"),
+        (["--trials", "0"], "--trials"),
+        (["--horizon", "0"], "--horizon"),
+        (["--case", "12"], "unknown case"),
+        (["--groups", "1,2;2,3"], "in two groups"),
+        (["--groups", "1,2"], "in no group"),
+        (["--groups", "1,9"], "agent 9 is unknown"),
+        (["--map", "nosuchmap"], "nosuchmap"),
+        (["--agents", "0,0:30,30"], "agent 1"),
+        (["--device", "cuda:0"] if not torch.cuda.is_available() else ["--p", "-1"], "--"),
+        (["--out", "/proc/kshare/run"], "cannot create"),
+        (["--case", "2", "--learner", "dqn"], "--case 2 --learner dqn: Dyna-Q has no DQN variant"),
+        (["--learner", "dqn", "--dqn.lr", "0"], "--dqn.lr 0.0: must be > 0"),
+    ],
+)
 def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args, message):
     with pytest.raises(SystemExit) as exit_info:
-        main(["run", "--trials", "1", "--runs", "1", "--out", str(tmp_path / "o"),
-              "--no-progress", *args])
+        main(
+            [
+                "run",
+                "--trials",
+                "1",
+                "--runs",
+                "1",
+                "--out",
+                str(tmp_path / "o"),
+                "--no-progress",
+                *args,
+            ]
+        )
     err = capsys.readouterr().err
     assert exit_info.value.code == 2, err
     assert message in err
@@ -90,8 +143,7 @@ def test_bad_input_in_a_real_process_prints_no_traceback(tmp_path):
 
 def test_a_non_empty_out_folder_is_refused_unless_forced(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("x")
-    args = ["run", "--trials", "1", "--runs", "1", *MAZE, "--out", str(tmp_path),
-            "--no-progress"]
+    args = ["run", "--trials", "1", "--runs", "1", *MAZE, "--out", str(tmp_path), "--no-progress"]
     with pytest.raises(SystemExit) as exit_info:
         main(args)
     assert exit_info.value.code == 2 and "not empty" in capsys.readouterr().err

@@ -92,8 +92,14 @@ def test_a_dqn_update_through_torchrl_moves_only_the_networks_with_samples():
     s = torch.randint(0, 15, (6, 4))
     weight = torch.zeros(6, 4, dtype=torch.bool)
     weight[2] = True
-    learner.update(s, torch.randint(0, 4, (6, 4)), torch.ones(6, 4), s,
-                   torch.zeros(6, 4, dtype=torch.bool), weight)
+    learner.update(
+        s,
+        torch.randint(0, 4, (6, 4)),
+        torch.ones(6, 4),
+        s,
+        torch.zeros(6, 4, dtype=torch.bool),
+        weight,
+    )
     for k, v in net.state_dict().items():
         if k == "xy":
             continue
@@ -104,8 +110,16 @@ def test_a_dqn_update_through_torchrl_moves_only_the_networks_with_samples():
 def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(tiny_map):
     # Deterministic 5 x 3 world, agent (0,0) -> (4,0) under a puddle row: the optimal route
     # runs along the bottom. Budget: 60 trials, 2 runs, p = 1, under 20 s on one CPU thread.
-    cfg = dqn_config(map=tiny_map, agents="0,0:4,0", slip=0.0, runs=2, trials=60, step_cap=200,
-                    p=1.0, epsilon=0.1)
+    cfg = dqn_config(
+        map=tiny_map,
+        agents="0,0:4,0",
+        slip=0.0,
+        runs=2,
+        trials=60,
+        step_cap=200,
+        p=1.0,
+        epsilon=0.1,
+    )
     batch = DQNBatch(cfg)
     batch.run()
     world = load_map(tiny_map, slip=0.0)
@@ -118,8 +132,15 @@ def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(ti
 
 
 def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny_map):
-    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
-                    trials=3, step_cap=40, p=0.3)
+    cfg = dqn_config(
+        map=tiny_map,
+        agents="0,0:4,0;4,0:0,0;0,2:4,2",
+        groups="1,2;3",
+        runs=2,
+        trials=3,
+        step_cap=40,
+        p=0.3,
+    )
     batch = DQNBatch(cfg)
     batch.run()
     ring, model = batch.imag_ring, batch.model
@@ -135,10 +156,16 @@ def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny
     assert torch.all(counts[g, s, a, s_next] > 0)  # and so was the successor
 
 
-def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabular_does(
-        tiny_map):
-    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,0:0,0;0,2:4,2", groups="1,2;3", runs=2,
-                    trials=3, step_cap=40, p=0.5)
+def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabular_does(tiny_map):
+    cfg = dqn_config(
+        map=tiny_map,
+        agents="0,0:4,0;4,0:0,0;0,2:4,2",
+        groups="1,2;3",
+        runs=2,
+        trials=3,
+        step_cap=40,
+        p=0.5,
+    )
     batch = DQNBatch(cfg)
     batch.run()
     ring, S = batch.real_ring, batch.n_states
@@ -150,8 +177,14 @@ def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabul
     for t in range(n_steps):
         idx = ring.base + t
         valid = ring.count > t
-        fresh.observe(ring.s[idx], ring.a[idx], ring.s_next[idx], torch.zeros(batch.n_rows, 1),
-                      torch.zeros(batch.n_rows, 1), valid)
+        fresh.observe(
+            ring.s[idx],
+            ring.a[idx],
+            ring.s_next[idx],
+            torch.zeros(batch.n_rows, 1),
+            torch.zeros(batch.n_rows, 1),
+            valid,
+        )
     assert torch.equal(fresh.counts(), batch.model.counts())
     # Groups (1,2) of each run share one model, agent 3 has its own; runs never share.
     counts = batch.model.counts().sum((1, 2, 3))  # [G]
@@ -161,8 +194,16 @@ def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabul
 
 
 def test_a_tiny_dqn_run_writes_a_run_folder_that_load_run_reads(tiny_map, tmp_path):
-    cfg = dqn_config(map=tiny_map, agents="0,0:4,0;4,2:0,2", groups="all", runs=2, trials=3,
-                    step_cap=20, p=0.5, hidden=(8,))
+    cfg = dqn_config(
+        map=tiny_map,
+        agents="0,0:4,0;4,2:0,2",
+        groups="all",
+        runs=2,
+        trials=3,
+        step_cap=20,
+        p=0.5,
+        hidden=(8,),
+    )
     run = load_run(train_dqn(cfg, tmp_path / "run"))
     assert run.shape == (2, 2, 3)
     assert run.final["q"].shape == (2, 2, 15, 4)
@@ -176,25 +217,38 @@ def test_a_tiny_dqn_run_writes_a_run_folder_that_load_run_reads(tiny_map, tmp_pa
 
 
 def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
-    cfg = dqn_config(map=tiny_map, agents="0,0:4,0", runs=1, trials=3, step_cap=20, p=0.5,
-                    hidden=(8,))
+    cfg = dqn_config(
+        map=tiny_map, agents="0,0:4,0", runs=1, trials=3, step_cap=20, p=0.5, hidden=(8,)
+    )
     a = load_run(train_dqn(cfg, tmp_path / "a")).trials
     b = load_run(train_dqn(cfg, tmp_path / "b")).trials
     assert a.equals(b)
 
 
-@pytest.mark.parametrize("field, value, words", [
-    ("p", 0.0, "--p"), ("lr", -1.0, "--dqn.lr"), ("encoding", "pixels", "--dqn.encoding"),
-    ("hidden", (0,), "--dqn.hidden"), ("hidden", (), "--dqn.hidden"),
-    ("target", "lazy", "--dqn.target"), ("groups", "1;1", "--groups"),
-    ("batch_size", 0, "--dqn.batch-size"), ("tau", 0.0, "--dqn.tau"),
-    ("loss", "l1", "--dqn.loss"), ("buffer_size", 0, "--dqn.buffer-size"),
-    ("imag_buffer_size", 0, "--dqn.imag-buffer-size"), ("train_every", 0, "--dqn.train-every"),
-    ("warmup", -1, "--dqn.warmup"), ("target_interval", 0, "--dqn.target-interval"),
-    ("reward_scale", 0.0, "--dqn.reward-scale"), ("mode", "trial", "--mode trial"),
-    ("explore_trials", -1, "--dqn.explore-trials"),
-    ("model", "dense", "--model dense"),
-])
+@pytest.mark.parametrize(
+    "field, value, words",
+    [
+        ("p", 0.0, "--p"),
+        ("lr", -1.0, "--dqn.lr"),
+        ("encoding", "pixels", "--dqn.encoding"),
+        ("hidden", (0,), "--dqn.hidden"),
+        ("hidden", (), "--dqn.hidden"),
+        ("target", "lazy", "--dqn.target"),
+        ("groups", "1;1", "--groups"),
+        ("batch_size", 0, "--dqn.batch-size"),
+        ("tau", 0.0, "--dqn.tau"),
+        ("loss", "l1", "--dqn.loss"),
+        ("buffer_size", 0, "--dqn.buffer-size"),
+        ("imag_buffer_size", 0, "--dqn.imag-buffer-size"),
+        ("train_every", 0, "--dqn.train-every"),
+        ("warmup", -1, "--dqn.warmup"),
+        ("target_interval", 0, "--dqn.target-interval"),
+        ("reward_scale", 0.0, "--dqn.reward-scale"),
+        ("mode", "trial", "--mode trial"),
+        ("explore_trials", -1, "--dqn.explore-trials"),
+        ("model", "dense", "--model dense"),
+    ],
+)
 def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, words):
     with pytest.raises(ConfigError, match=words):
         dqn_config(agents="0,0:4,0", **{field: value})
@@ -202,14 +256,39 @@ def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, wo
 
 # --- kshare run --learner dqn -------------------------------------------------------------
 
-MAZE = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--dqn.hidden", "8",
-        "--no-progress"]
+MAZE = [
+    "--map",
+    "maze9",
+    "--agents",
+    "0,0:8,8;8,8:0,0;0,8:8,0",
+    "--dqn.hidden",
+    "8",
+    "--no-progress",
+]
 
 
 def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(tmp_path):
     out = tmp_path / "c6"
-    main(["run", "--case", "6", "--learner", "dqn", "--runs", "2", "--trials", "2", *MAZE,
-          "--step-cap", "60", "--dqn.train-every", "2", "--out", str(out)])
+    main(
+        [
+            "run",
+            "--case",
+            "6",
+            "--learner",
+            "dqn",
+            "--runs",
+            "2",
+            "--trials",
+            "2",
+            *MAZE,
+            "--step-cap",
+            "60",
+            "--dqn.train-every",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     run = load_run(out)
     assert run.shape == (2, 3, 2)
     assert run.final["q"].shape == (2, 3, 81, 4) and run.final["q"].dtype == torch.float32
@@ -232,8 +311,22 @@ def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(t
 
 def test_case_1_with_the_dqn_learner_is_neural_q_learning_without_a_model(tmp_path):
     out = tmp_path / "c1"
-    main(["dqn", "--case", "1", "--runs", "1", "--trials", "2", *MAZE, "--step-cap", "60",
-          "--out", str(out)])
+    main(
+        [
+            "dqn",
+            "--case",
+            "1",
+            "--runs",
+            "1",
+            "--trials",
+            "2",
+            *MAZE,
+            "--step-cap",
+            "60",
+            "--out",
+            str(out),
+        ]
+    )
     run = load_run(out)
     assert run.config["learner"] == "dqn" and run.config["p"] == 1.0
     assert run.final["model"] == {}
@@ -242,8 +335,18 @@ def test_case_1_with_the_dqn_learner_is_neural_q_learning_without_a_model(tmp_pa
 
 def test_case_2_with_the_dqn_learner_is_refused_with_the_fix(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["run", "--case", "2", "--learner", "dqn", "--out", str(tmp_path / "o"),
-              "--no-progress"])
+        main(
+            [
+                "run",
+                "--case",
+                "2",
+                "--learner",
+                "dqn",
+                "--out",
+                str(tmp_path / "o"),
+                "--no-progress",
+            ]
+        )
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "Traceback" not in err
     assert "--case 2 --learner dqn" in err and "--case 1" in err
@@ -253,8 +356,16 @@ def test_case_2_with_the_dqn_learner_is_refused_with_the_fix(tmp_path, capsys):
 def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
     # An interruption is simulated by the state a checkpoint at tick 256 would hold: the
     # folder of `kshare run` (config.json) plus checkpoint-0.pt, then kshare run --resume.
-    cfg = dqn_config(map="maze9", agents="0,0:8,8;8,8:0,0;0,8:8,0", groups="all", runs=2,
-                     trials=4, step_cap=60, p=0.5, hidden=(8,))
+    cfg = dqn_config(
+        map="maze9",
+        agents="0,0:8,8;8,8:0,0;0,8:8,0",
+        groups="all",
+        runs=2,
+        trials=4,
+        step_cap=60,
+        p=0.5,
+        hidden=(8,),
+    )
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     train_dqn(cfg, whole)
     cut.mkdir()
@@ -263,8 +374,11 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
     for _ in range(256):
         batch.step()
     assert 0 < int(batch.trials_done.sum()) < batch.n_rows * cfg.trials
-    save_checkpoint(batch, cut / CHECKPOINT_NAME,
-                    {"config": _config_text(run_config_dict(cfg, batch.world)), "elapsed": 0.0})
+    save_checkpoint(
+        batch,
+        cut / CHECKPOINT_NAME,
+        {"config": _config_text(run_config_dict(cfg, batch.world)), "elapsed": 0.0},
+    )
     main(["run", "--resume", str(cut), "--no-progress"])
     assert (cut / "trials.csv").read_bytes() == (whole / "trials.csv").read_bytes()
     assert (cut / "config.json").read_bytes() == (whole / "config.json").read_bytes()
@@ -279,20 +393,60 @@ def test_a_dqn_run_writes_checkpoints_while_it_trains(tmp_path, monkeypatch):
 
     saved = []
     real_save = dqn.save_checkpoint
-    monkeypatch.setattr(dqn, "save_checkpoint",
-                        lambda b, path, extra: (saved.append(b.tick), real_save(b, path, extra)))
+    monkeypatch.setattr(
+        dqn,
+        "save_checkpoint",
+        lambda b, path, extra: (saved.append(b.tick), real_save(b, path, extra)),
+    )
     out = tmp_path / "ck"
-    main(["run", "--learner", "dqn", "--runs", "1", "--trials", "4", *MAZE, "--groups", "all",
-          "--p", "0.5", "--step-cap", "60", "--checkpoint-trials", "1",
-          "--checkpoint-minutes", "0", "--out", str(out)])
+    main(
+        [
+            "run",
+            "--learner",
+            "dqn",
+            "--runs",
+            "1",
+            "--trials",
+            "4",
+            *MAZE,
+            "--groups",
+            "all",
+            "--p",
+            "0.5",
+            "--step-cap",
+            "60",
+            "--checkpoint-trials",
+            "1",
+            "--checkpoint-minutes",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
     assert saved and all(t % 256 == 0 for t in saved)  # at sync points only
     assert load_run(out).summary["complete"] and not (out / CHECKPOINT_NAME).exists()
 
 
 def test_resume_of_a_complete_dqn_run_is_refused(tmp_path, capsys):
     out = tmp_path / "done"
-    main(["run", "--learner", "dqn", "--runs", "1", "--trials", "1", *MAZE, "--p", "1",
-          "--step-cap", "30", "--out", str(out)])
+    main(
+        [
+            "run",
+            "--learner",
+            "dqn",
+            "--runs",
+            "1",
+            "--trials",
+            "1",
+            *MAZE,
+            "--p",
+            "1",
+            "--step-cap",
+            "30",
+            "--out",
+            str(out),
+        ]
+    )
     with pytest.raises(SystemExit) as exit_info:
         main(["run", "--resume", str(out)])
     assert exit_info.value.code == 2 and "already complete" in capsys.readouterr().err
@@ -300,8 +454,9 @@ def test_resume_of_a_complete_dqn_run_is_refused(tmp_path, capsys):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_the_same_code_runs_on_cuda(tiny_map):
-    batch = DQNBatch(dqn_config(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50,
-                               device="cuda"))
+    batch = DQNBatch(
+        dqn_config(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50, device="cuda")
+    )
     batch.run()
     assert batch.greedy_q().shape == (2, 1, 15, 4)
 
@@ -331,8 +486,17 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
     # the batch trains every network until the slow agent is done, yet final.pt's q and
     # weights of agent 1 are its network at the end of its own last trial.
     # Constant epsilon (explore_trials 0) keeps the slow agent slow, so the batch trains on.
-    kw = dict(map=tiny_map, slip=0.0, runs=1, trials=4, step_cap=30, p=1.0, hidden=(8,),
-              train_every=1, explore_trials=0)
+    kw = dict(
+        map=tiny_map,
+        slip=0.0,
+        runs=1,
+        trials=4,
+        step_cap=30,
+        p=1.0,
+        hidden=(8,),
+        train_every=1,
+        explore_trials=0,
+    )
     alone = DQNBatch(dqn_config(agents="0,0:1,0", **kw))
     alone.run()
     both = DQNBatch(dqn_config(agents="0,0:1,0;0,2:4,0", **kw))
@@ -362,10 +526,23 @@ def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, mon
 
     seen = []
     real = dqn.epsilon_greedy
-    monkeypatch.setattr(dqn, "epsilon_greedy",
-                        lambda q, ue, ua, ut, eps: (seen.append(eps), real(q, ue, ua, ut, eps))[1])
-    batch = DQNBatch(dqn_config(map=tiny_map, agents="0,0:1,0;0,2:4,0", runs=1, trials=6,
-                                step_cap=30, p=1.0, hidden=(8,), explore_trials=4))
+    monkeypatch.setattr(
+        dqn,
+        "epsilon_greedy",
+        lambda q, ue, ua, ut, eps: (seen.append(eps), real(q, ue, ua, ut, eps))[1],
+    )
+    batch = DQNBatch(
+        dqn_config(
+            map=tiny_map,
+            agents="0,0:1,0;0,2:4,0",
+            runs=1,
+            trials=6,
+            step_cap=30,
+            p=1.0,
+            hidden=(8,),
+            explore_trials=4,
+        )
+    )
     batch.run()
     eps = torch.stack(seen)  # [ticks, 2]
     assert torch.equal(eps[0], torch.ones(2))

@@ -27,8 +27,10 @@ def test_marl_layout_passes_check_env_specs(groups):
 
 def test_group_map_is_the_partition_and_passes_torchrl_grouping_check():
     env = PuddleWorldEnv(runs=2, seed=0, layout="marl", groups=GROUPS)
-    assert env.group_map == {"group_0": ["agent_1", "agent_3", "agent_6"],
-                             "group_1": ["agent_2", "agent_4", "agent_5", "agent_7", "agent_8"]}
+    assert env.group_map == {
+        "group_0": ["agent_1", "agent_3", "agent_6"],
+        "group_1": ["agent_2", "agent_4", "agent_5", "agent_7", "agent_8"],
+    }
     check_marl_grouping(env.group_map, env.agent_names)
     default = PuddleWorldEnv(runs=2, seed=0, layout="marl")
     assert default.group_map == {"agents": [f"agent_{i + 1}" for i in range(A)]}
@@ -63,8 +65,6 @@ def test_marl_rollout_nests_every_key_under_its_group_with_an_agent_dimension():
         assert torch.equal(nxt["step_count"][..., 0], counts)
 
 
-
-
 def _agent_order(env, td, key):
     """The group entries `key` [R, ..., n, *] regathered as [R, ..., A, *] in agent order."""
     cat = torch.cat([td[g, key] for g in env.groups], dim=td.ndim)
@@ -91,8 +91,15 @@ def test_marl_trajectories_equal_the_default_layout_for_the_same_seed(explicit_n
                 td_m[g, "noise"] = u[:, idx]
         out_f, td_f = flat.step_and_maybe_reset(td_f)
         out_m, td_m = marl.step_and_maybe_reset(td_m)
-        for key in ("observation", "step_count", "reward", "reward_kinds", "terminated",
-                    "truncated", "done"):
+        for key in (
+            "observation",
+            "step_count",
+            "reward",
+            "reward_kinds",
+            "terminated",
+            "truncated",
+            "done",
+        ):
             assert torch.equal(_agent_order(marl, out_m["next"], key), out_f["next", key]), key
         for key in ("observation", "step_count"):
             assert torch.equal(_agent_order(marl, td_m, key), td_f[key]), key
@@ -126,15 +133,28 @@ def _policy(env):
     S = env.world.n_states
     modules = []
     for g, idx in env.groups.items():
-        onehot = TensorDictModule(lambda s: torch.nn.functional.one_hot(s, S).float(),
-                                  in_keys=[(g, "observation")], out_keys=[(g, "features")])
-        mlp = MultiAgentMLP(n_agent_inputs=S, n_agent_outputs=4, n_agents=len(idx),
-                            centralized=False, share_params=True, depth=1, num_cells=16)
+        onehot = TensorDictModule(
+            lambda s: torch.nn.functional.one_hot(s, S).float(),
+            in_keys=[(g, "observation")],
+            out_keys=[(g, "features")],
+        )
+        mlp = MultiAgentMLP(
+            n_agent_inputs=S,
+            n_agent_outputs=4,
+            n_agents=len(idx),
+            centralized=False,
+            share_params=True,
+            depth=1,
+            num_cells=16,
+        )
         logits = TensorDictModule(mlp, in_keys=[(g, "features")], out_keys=[(g, "logits")])
         actor = ProbabilisticActor(
-            TensorDictSequential(onehot, logits), in_keys={"logits": (g, "logits")},
-            out_keys=[(g, "action")], distribution_class=Categorical,
-            spec=env.full_action_spec[g, "action"])
+            TensorDictSequential(onehot, logits),
+            in_keys={"logits": (g, "logits")},
+            out_keys=[(g, "action")],
+            distribution_class=Categorical,
+            spec=env.full_action_spec[g, "action"],
+        )
         modules.append(actor)
     return TensorDictSequential(*modules)
 
@@ -143,10 +163,14 @@ def test_collector_with_a_multiagent_mlp_policy_resets_episodes_per_agent():
     torch.manual_seed(0)
     R, cap, T = 4, 8, 60
     groups = [[0, 4, 5], [1, 2, 3, 6, 7]]
-    env = PuddleWorldEnv(agents=MIXED, runs=R, seed=0, step_cap=cap, layout="marl",
-                         groups=groups)
-    collector = Collector(env, _policy(env), frames_per_batch=R * T, total_frames=2 * R * T,
-                          auto_register_policy_transforms=False)
+    env = PuddleWorldEnv(agents=MIXED, runs=R, seed=0, step_cap=cap, layout="marl", groups=groups)
+    collector = Collector(
+        env,
+        _policy(env),
+        frames_per_batch=R * T,
+        total_frames=2 * R * T,
+        auto_register_policy_transforms=False,
+    )
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2
@@ -166,8 +190,10 @@ def test_collector_with_a_multiagent_mlp_policy_resets_episodes_per_agent():
         # After a done, that agent alone starts over from its start cell; the others go on.
         assert torch.equal(count[:, 1:], torch.where(done[:, :-1], 0, count[:, :-1] + 1))
         restarted = done[:, :-1]
-        assert torch.equal(data[g, "observation"][:, 1:][restarted],
-                           env.start[:, idx][:, None].expand(R, 2 * T - 1, n)[restarted])
+        assert torch.equal(
+            data[g, "observation"][:, 1:][restarted],
+            env.start[:, idx][:, None].expand(R, 2 * T - 1, n)[restarted],
+        )
         assert nxt["terminated"].any() and nxt["truncated"].any()
         desynced |= bool((restarted.any(-1) & ~restarted.all(-1)).any())
     assert desynced  # some agents restarted while others of the same run did not

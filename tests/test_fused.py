@@ -37,13 +37,14 @@ def test_the_fused_streams_equal_kshare_torch_rng():
 
 
 def _configs() -> dict[str, TrainConfig]:
-    cfgs = {f"case{c}_{mode}": TrainConfig(case=c, mode=mode, **SMALL)
-            for c in range(1, 10) for mode in ("step", "trial")}
-    cfgs["case6_dense"] = TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100,
-                                      seed=2)
+    cfgs = {
+        f"case{c}_{mode}": TrainConfig(case=c, mode=mode, **SMALL)
+        for c in range(1, 10)
+        for mode in ("step", "trial")
+    }
+    cfgs["case6_dense"] = TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100, seed=2)
     cfgs["maze_all"] = TrainConfig(learner="kshare", groups="all", **MAZE)
-    cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial",
-                                           **MAZE)
+    cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial", **MAZE)
     cfgs["maze_dyna"] = TrainConfig(learner="dyna", **MAZE)
     return cfgs
 
@@ -51,15 +52,16 @@ def _configs() -> dict[str, TrainConfig]:
 def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
     cfgs = _configs()
     for engine in ("torch", "fused"):
-        resolved = [TrainConfig(**{**c.__dict__, "engine": engine}).resolved()
-                    for c in cfgs.values()]
-        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False,
-                   workers=2)
+        resolved = [
+            TrainConfig(**{**c.__dict__, "engine": engine}).resolved() for c in cfgs.values()
+        ]
+        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False, workers=2)
     for name in cfgs:
         torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
         for file in ("trials.csv", "final.pt"):
             assert (torch_run / file).read_bytes() == (fused_run / file).read_bytes(), (
-                f"{name}/{file}")
+                f"{name}/{file}"
+            )
         assert '"engine": "fused"' in (fused_run / "config.json").read_text()
 
 
@@ -69,9 +71,11 @@ def _state(batch: TabularBatch) -> dict:
 
 @pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
 def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
-    cfgs = [TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100,
-                        seed=1).resolved(),
-            TrainConfig(case=4, **SMALL).resolved(), TrainConfig(case=1, **SMALL).resolved()]
+    cfgs = [
+        TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100, seed=1).resolved(),
+        TrainConfig(case=4, **SMALL).resolved(),
+        TrainConfig(case=1, **SMALL).resolved(),
+    ]
     whole = TabularBatch(cfgs)
     whole.run()
     part = TabularBatch(cfgs)
@@ -122,8 +126,20 @@ def test_auto_picks_fused_on_the_cpu_and_torch_for_dqn():
 
 def test_the_cli_refuses_the_fused_engine_for_dqn_with_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["run", "--case", "6", "--learner", "dqn", "--engine", "fused", "--out",
-              str(tmp_path / "r"), "--no-progress"])
+        main(
+            [
+                "run",
+                "--case",
+                "6",
+                "--learner",
+                "dqn",
+                "--engine",
+                "fused",
+                "--out",
+                str(tmp_path / "r"),
+                "--no-progress",
+            ]
+        )
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "the fused engine runs the tabular learners" in err and "Traceback" not in err

@@ -37,14 +37,17 @@ def table1_routes(puddle25):
     return routes
 
 
-@pytest.mark.parametrize(("text", "problem", "line"), [
-    ("", "empty file", "line 1"),
-    ("\n\n", "empty file", "line 1"),
-    ("...\n..\n...\n", "ragged lines", "line 2"),
-    ("...\n...\n\n...\n", "ragged lines", "line 3"),
-    ("...\n.x.\n", "unknown character 'x'", "line 2, column 2"),
-    ("..\t\n", "unknown character '\\t'", "line 1, column 3"),
-])
+@pytest.mark.parametrize(
+    ("text", "problem", "line"),
+    [
+        ("", "empty file", "line 1"),
+        ("\n\n", "empty file", "line 1"),
+        ("...\n..\n...\n", "ragged lines", "line 2"),
+        ("...\n...\n\n...\n", "ragged lines", "line 3"),
+        ("...\n.x.\n", "unknown character 'x'", "line 2, column 2"),
+        ("..\t\n", "unknown character '\\t'", "line 1, column 3"),
+    ],
+)
 def test_each_kind_of_bad_map_fails_naming_the_problem_and_the_line(text, problem, line):
     with pytest.raises(MapError) as err:
         parse_map(text, "bad")
@@ -76,13 +79,16 @@ def test_load_map_reads_a_file_path_and_shipped_maps_round_trip_through_map_text
         assert np.array_equal(world.cells.numpy(), load_map(name).cells.numpy())
 
 
-@pytest.mark.parametrize(("agents", "problem"), [
-    ([((2, 2), (22, 22)), ((25, 2), (2, 2))], "agent 2: start (25, 2) is outside"),
-    ([((2, 2), (2, -1))], "agent 1: goal (2, -1) is outside"),
-    ([((12, 12), (2, 2))], "agent 1: start (12, 12) is in a puddle"),
-    ([((2, 2), (12, 12))], "agent 1: goal (12, 12) is in a puddle"),
-    ([((2, 2), (2, 2))], "agent 1: start == goal"),
-])
+@pytest.mark.parametrize(
+    ("agents", "problem"),
+    [
+        ([((2, 2), (22, 22)), ((25, 2), (2, 2))], "agent 2: start (25, 2) is outside"),
+        ([((2, 2), (2, -1))], "agent 1: goal (2, -1) is outside"),
+        ([((12, 12), (2, 2))], "agent 1: start (12, 12) is in a puddle"),
+        ([((2, 2), (12, 12))], "agent 1: goal (12, 12) is in a puddle"),
+        ([((2, 2), (2, 2))], "agent 1: start == goal"),
+    ],
+)
 def test_bad_agents_fail_naming_the_agent_and_the_problem(puddle25, agents, problem):
     with pytest.raises(MapError, match=problem.replace("(", r"\(").replace(")", r"\)")):
         validate_agents(puddle25, agents)
@@ -132,8 +138,12 @@ def test_puddles_block_every_straight_line_between_a_start_and_its_goal(puddle25
 
 def test_every_agent_has_a_puddle_free_path(puddle25):
     dry = World.from_cells(
-        np.where(puddle25.cells.numpy().reshape(25, 25) == PUDDLE, WALL,
-                 puddle25.cells.numpy().reshape(25, 25)))
+        np.where(
+            puddle25.cells.numpy().reshape(25, 25) == PUDDLE,
+            WALL,
+            puddle25.cells.numpy().reshape(25, 25),
+        )
+    )
     validate_agents(dry, TABLE1)  # puddles made walls: goals still reachable
 
 

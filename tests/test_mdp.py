@@ -65,8 +65,9 @@ def test_monte_carlo_discounted_return_matches_exact_value_within_4_standard_err
     world, mdp, q, start, goal = agent1
     policy = epsilon_greedy_policy(q, 0.1)  # exploration makes puddles and slips matter
     exact = evaluate_policy(mdp, policy, GAMMA)[start]
-    mean, se = monte_carlo_return(world, policy, start, goal, GAMMA, episodes=4000,
-                                  step_cap=2000, seed=0)
+    mean, se = monte_carlo_return(
+        world, policy, start, goal, GAMMA, episodes=4000, step_cap=2000, seed=0
+    )
     assert abs(mean - exact) < 4 * se, (mean, exact, se)
 
 
@@ -84,8 +85,9 @@ def test_monte_carlo_gain_in_a_deterministic_world_is_200_over_the_route_length(
 
 def test_monte_carlo_gain_under_slip_lies_below_the_slip_free_gain(agent1):
     world, _, q, start, goal = agent1
-    mean, se = monte_carlo_gain(world, greedy_policy(q), start, goal, episodes=2000,
-                                step_cap=2000, seed=1)
+    mean, se = monte_carlo_gain(
+        world, greedy_policy(q), start, goal, episodes=2000, step_cap=2000, seed=1
+    )
     steps = len(greedy_route(world, q, start, goal)) - 1
     assert steps == 40  # the Manhattan distance: no trial can be shorter
     # Slips can only add steps (or puddles) to a shortest route, so the gain must fall.
@@ -132,14 +134,15 @@ def test_batched_simulations_draw_and_score_exactly_as_one_at_a_time(agent1):
     seeds = np.array([0, 1, 1, 0, 2, 1, 1])  # shared seeds share one generator
     total, steps = simulate_many(world, policies, starts, goals, 30, caps, seeds)
     for i in range(n):
-        t, k, _ = simulate(world, policies[i], int(starts[i]), int(goals[i]), 30, int(caps[i]),
-                           int(seeds[i]))
+        t, k, _ = simulate(
+            world, policies[i], int(starts[i]), int(goals[i]), 30, int(caps[i]), int(seeds[i])
+        )
         assert torch.equal(total[i], t) and torch.equal(steps[i], k), i
     mean, se = monte_carlo_gains(world, policies, starts, goals, 30, caps, seeds, max_rows=60)
     for i in range(n):  # chunks of two simulations give the numbers of one at a time
-        assert (mean[i], se[i]) == monte_carlo_gain(world, policies[i], int(starts[i]),
-                                                    int(goals[i]), 30, int(caps[i]),
-                                                    int(seeds[i])), i
+        assert (mean[i], se[i]) == monte_carlo_gain(
+            world, policies[i], int(starts[i]), int(goals[i]), 30, int(caps[i]), int(seeds[i])
+        ), i
     assert steps[0].max() < 300 and (steps[2] == 40).all()
 
 

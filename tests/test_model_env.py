@@ -11,8 +11,9 @@ from trainers.config import TrainConfig
 from trainers.run import train
 from trainers.tabular import TabularBatch
 
-CFG = TrainConfig(map="maze9", agents="0,0:8,8;8,8:0,0", groups="all", runs=2, trials=3,
-                  step_cap=300)
+CFG = TrainConfig(
+    map="maze9", agents="0,0:8,8;8,8:0,0", groups="all", runs=2, trials=3, step_cap=300
+)
 N = 20000  # samples of one pair: 4 standard errors of a share are <= 0.014
 
 
@@ -40,7 +41,8 @@ def _pair_with_successors(count):
     """The observed (s, a) with >= 2 successors whose rarest successor is most frequent."""
     total = count.sum(-1)
     rarest = torch.where(count > 0, count, total.max() + 1).min(-1).values.float() / total.clamp(
-        min=1)
+        min=1
+    )
     rarest = torch.where((count > 0).sum(-1) >= 2, rarest, -1.0)
     s, a = divmod(int(rarest.argmax()), 4)
     assert rarest[s, a] > 0, "the tiny run has no pair with two successors"
@@ -115,8 +117,9 @@ def test_folder_and_live_batch_give_the_same_model(folder, batch):
         assert torch.equal(a.p_hat(), b.p_hat())
         assert torch.equal(a.r_hat(), b.r_hat())
         assert (a.start, a.goal) == (b.start, b.goal)
-    assert not torch.equal(ModelEnv.from_run(folder, run=1).counts(),
-                           ModelEnv.from_run(folder, run=0).counts())
+    assert not torch.equal(
+        ModelEnv.from_run(folder, run=1).counts(), ModelEnv.from_run(folder, run=0).counts()
+    )
 
 
 def test_a_step_is_the_trainers_imaginary_draw_for_the_same_uniforms(batch):
@@ -142,8 +145,9 @@ def test_rollouts_start_at_the_agents_start_and_end_by_goal_or_horizon(folder):
     td = env.rollout(6, break_when_any_done=False)
     assert (td["observation"][:, 0] == env.start).all()
     nxt = td["next"]
-    assert torch.equal(nxt["terminated"][..., 0],
-                       (nxt["observation"] == env.goal) & ~nxt["unobserved"][..., 0])
+    assert torch.equal(
+        nxt["terminated"][..., 0], (nxt["observation"] == env.goal) & ~nxt["unobserved"][..., 0]
+    )
     assert torch.equal(nxt["done"], nxt["terminated"] | nxt["truncated"])
     at_horizon = nxt["step_count"][..., 0] == 6
     assert (nxt["done"][..., 0] | ~at_horizon).all()
@@ -154,11 +158,16 @@ def test_seeding_repeats_the_rollout_and_partial_reset_keeps_the_rest(folder):
     def policy(td):  # fixed actions: only the env's own draws vary
         return td.set("action", (td["observation"] + td["step_count"][:, 0]) % 4)
 
-    a, b = (ModelEnv.from_run(folder, batch_size=16, seed=5).rollout(
-        20, policy, break_when_any_done=False) for _ in range(2))
+    a, b = (
+        ModelEnv.from_run(folder, batch_size=16, seed=5).rollout(
+            20, policy, break_when_any_done=False
+        )
+        for _ in range(2)
+    )
     assert torch.equal(a["next", "observation"], b["next", "observation"])
-    c = ModelEnv.from_run(folder, batch_size=16, seed=6).rollout(20, policy,
-                                                                 break_when_any_done=False)
+    c = ModelEnv.from_run(folder, batch_size=16, seed=6).rollout(
+        20, policy, break_when_any_done=False
+    )
     assert not torch.equal(a["next", "observation"], c["next", "observation"])
     env = ModelEnv.from_run(folder, batch_size=4, seed=0)
     td = env.reset()

@@ -73,8 +73,7 @@ def test_both_storages_share_the_pair_interface_and_its_successor_rows(storage):
         assert drawn.succ.shape == (len(group), by_pairs.n_successors)
         ok = drawn.observed
         assert (drawn.succ[ok] == drawn.s_next[ok, None]).any(1).all()
-        by_pairs.observe_pairs(pair, agent_pair, s_next, r_common, r_task, valid,
-                               succ=drawn.succ)
+        by_pairs.observe_pairs(pair, agent_pair, s_next, r_common, r_task, valid, succ=drawn.succ)
         plain.observe(s, a, s_next, r_common, r_task, valid)
     for got, want in zip(model_tables(by_pairs), model_tables(plain), strict=True):
         np.testing.assert_array_equal(got, want)

@@ -73,14 +73,16 @@ def test_one_step_equals_the_kernel_for_given_uniforms():
         u = torch.rand(len(TABLE1), N_DRAWS, generator=gen)
         s_next, rewards, term = transition(world, s, a, goal, u)
         obs, rew, terms, truncs, infos = env.step(
-            {f"agent_{i + 1}": int(a[i]) for i in range(len(TABLE1))}, uniforms=u)
+            {f"agent_{i + 1}": int(a[i]) for i in range(len(TABLE1))}, uniforms=u
+        )
         for i in range(len(TABLE1)):
             name = f"agent_{i + 1}"
             assert obs[name] == int(s_next[i])
             assert rew[name] == float(rewards[i].sum())
             assert terms[name] == bool(term[i])
             assert infos[name]["reward_kinds"] == dict(
-                zip(REWARD_KINDS, rewards[i].tolist(), strict=True))
+                zip(REWARD_KINDS, rewards[i].tolist(), strict=True)
+            )
             assert infos[name]["position"] == world.xy(int(s_next[i]))
         s = s_next
 

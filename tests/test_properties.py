@@ -21,16 +21,25 @@ from kshare_torch.mdp import (
 from trainers.config import TrainConfig
 from trainers.tabular import TabularBatch
 
-SETTINGS = settings(max_examples=15, deadline=None,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+SETTINGS = settings(
+    max_examples=15,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 
 
 @st.composite
 def small_worlds(draw, n_agents=(2, 4)):
     """A random map up to 6x6 with puddles and walls, and agents whose goals are reachable."""
     w, h = draw(st.integers(3, 6)), draw(st.integers(3, 6))
-    cells = np.array(draw(st.lists(st.sampled_from([FREE, FREE, FREE, PUDDLE, WALL]),
-                                   min_size=w * h, max_size=w * h)), dtype=np.int8)
+    cells = np.array(
+        draw(
+            st.lists(
+                st.sampled_from([FREE, FREE, FREE, PUDDLE, WALL]), min_size=w * h, max_size=w * h
+            )
+        ),
+        dtype=np.int8,
+    )
     world = World.from_cells(cells.reshape(h, w), slip=draw(st.sampled_from([0.0, 0.2, 0.5])))
     free = [s for s in range(w * h) if cells[s] == FREE]
     a = draw(st.integers(*n_agents))
@@ -43,9 +52,11 @@ def small_worlds(draw, n_agents=(2, 4)):
         agents.append((world.xy(start), world.xy(draw(st.sampled_from(goals)))))
     if len(agents) < n_agents[0]:
         from hypothesis import reject
+
         reject()
-    groups = draw(st.lists(st.integers(0, len(agents) - 1), min_size=len(agents),
-                           max_size=len(agents)))
+    groups = draw(
+        st.lists(st.integers(0, len(agents) - 1), min_size=len(agents), max_size=len(agents))
+    )
     return world, agents, groups
 
 
@@ -61,8 +72,16 @@ def partition(groups):
 
 
 def trained(world, agents, groups, ticks=600):
-    cfg = TrainConfig(learner="kshare", agents=text(agents), groups=partition(groups), runs=2,
-                      trials=50, step_cap=60, p=0.5, seed=1).resolved()
+    cfg = TrainConfig(
+        learner="kshare",
+        agents=text(agents),
+        groups=partition(groups),
+        runs=2,
+        trials=50,
+        step_cap=60,
+        p=0.5,
+        seed=1,
+    ).resolved()
     batch = TabularBatch([cfg], world=world)
     for _ in range(ticks):
         batch.step()
@@ -113,8 +132,11 @@ def test_value_iteration_satisfies_the_bellman_equation(case):
     assert np.abs(q - backup)[live].max() < 1e-6
 
 
-@settings(max_examples=6, deadline=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@settings(
+    max_examples=6,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 @given(small_worlds(n_agents=(1, 1)), st.integers(0, 2**16))
 def test_exact_policy_evaluation_agrees_with_monte_carlo(case, seed):
     world, agents, _ = case
@@ -124,8 +146,9 @@ def test_exact_policy_evaluation_agrees_with_monte_carlo(case, seed):
     policy = epsilon_greedy_policy(rng.normal(size=(world.n_states, 4)), 0.3)
     exact = evaluate_policy(mdp, policy, 0.95)[start]
     # 400 steps: the truncated tail is below 0.95**400 * 200 / 0.05, about 1e-5.
-    mean, se = monte_carlo_return(world, policy, start, goal, gamma=0.95, episodes=3000,
-                                  step_cap=400, seed=seed)
+    mean, se = monte_carlo_return(
+        world, policy, start, goal, gamma=0.95, episodes=3000, step_cap=400, seed=seed
+    )
     assert abs(mean - exact) <= 4 * se + 1e-6, (mean, exact, se)
 
 

@@ -26,12 +26,20 @@ W, H = 6, 5
 
 def _tiny_runs() -> dict:
     def run(seed, n_agents=8):
-        return make_synthetic_run(n_runs=3, n_agents=n_agents, n_trials=60, width=W, height=H,
-                                  seed=seed, name=f"case{seed}")
+        return make_synthetic_run(
+            n_runs=3,
+            n_agents=n_agents,
+            n_trials=60,
+            width=W,
+            height=H,
+            seed=seed,
+            name=f"case{seed}",
+        )
 
     runs = {f"case{i}": run(i) for i in range(1, 7)}
-    runs.update(case7=run(7, 2), case8=run(8, 2), case9=run(9, 4), case3_trial=run(13),
-                case6_trial=run(16))
+    runs.update(
+        case7=run(7, 2), case8=run(8, 2), case9=run(9, 4), case3_trial=run(13), case6_trial=run(16)
+    )
     return runs
 
 
@@ -41,8 +49,9 @@ def tiny_runs():
 
 
 def _open_world(config) -> World:
-    return World.from_cells(np.zeros((config["height"], config["width"]), dtype=np.int8),
-                            slip=config["slip"])
+    return World.from_cells(
+        np.zeros((config["height"], config["width"]), dtype=np.int8), slip=config["slip"]
+    )
 
 
 @pytest.mark.parametrize("name", [n for n in figures.FIGURES if n != "fig2_map"])
@@ -93,23 +102,47 @@ def test_save_all_writes_one_png_per_drawn_figure(tiny_runs, tmp_path):
 
 # ----------------------------------------------------------------------------- report
 
-SECTIONS = ["# Reproduction report", "## Configuration", "## Time per part",
-            "## Figures and the numbers behind them", "### Fig. 4", "### Fig. 5", "### Fig. 6",
-            "### Fig. 7", "### Fig. 8", "### Fig. 12", "### Fig. 13",
-            "### Step mode vs trial mode", "## Claims of the paper",
-            "## Optimality of the learned policies"]
+SECTIONS = [
+    "# Reproduction report",
+    "## Configuration",
+    "## Time per part",
+    "## Figures and the numbers behind them",
+    "### Fig. 4",
+    "### Fig. 5",
+    "### Fig. 6",
+    "### Fig. 7",
+    "### Fig. 8",
+    "### Fig. 12",
+    "### Fig. 13",
+    "### Step mode vs trial mode",
+    "## Claims of the paper",
+    "## Optimality of the learned policies",
+]
 
 
 def _fake_optimality(runs) -> pd.DataFrame:
-    rows = [{"case": c, "run": r, "agent": a, "v_pi": 9.0, "v_star": 10.0, "value_ratio": 0.9,
-             "gain_pi": 1.0, "gain_pi_se": 0.1, "gain_opt": 1.1, "gain_opt_se": 0.1,
-             "gain_ratio": 1 / 1.1}
-            for c in ("case1", "case3") for r in range(3) for a in range(8)]
+    rows = [
+        {
+            "case": c,
+            "run": r,
+            "agent": a,
+            "v_pi": 9.0,
+            "v_star": 10.0,
+            "value_ratio": 0.9,
+            "gain_pi": 1.0,
+            "gain_pi_se": 0.1,
+            "gain_opt": 1.1,
+            "gain_opt_se": 0.1,
+            "gain_ratio": 1 / 1.1,
+        }
+        for c in ("case1", "case3")
+        for r in range(3)
+        for a in range(8)
+    ]
     return pd.DataFrame(rows)
 
 
-def test_write_report_has_every_section_and_is_identical_when_written_twice(tiny_runs,
-                                                                            tmp_path):
+def test_write_report_has_every_section_and_is_identical_when_written_twice(tiny_runs, tmp_path):
     opt = _fake_optimality(tiny_runs)
     p1 = report.write_report(tmp_path / "a", tiny_runs, {"optimality": 2.5}, opt)
     p2 = report.write_report(tmp_path / "b", tiny_runs, {"optimality": 2.5}, opt)
@@ -171,8 +204,10 @@ def test_optimality_table_gives_the_numbers_of_the_one_policy_at_a_time_tools():
     from kshare_torch import mdp
 
     world = _open_world({"height": H, "width": W, "slip": 0.2})
-    runs = {"case1": _optimal_and_random_run(world, seed=1),
-            "case3": _optimal_and_random_run(world, seed=3)}
+    runs = {
+        "case1": _optimal_and_random_run(world, seed=1),
+        "case3": _optimal_and_random_run(world, seed=3),
+    }
     runs["case3"].config["step_cap"] = 40  # another cap: its own optimum Monte Carlo
     table = optimality_table(runs, _open_world, episodes=50, seed=5)
     for row in table.itertuples():
@@ -183,10 +218,12 @@ def test_optimality_table_gives_the_numbers_of_the_one_policy_at_a_time_tools():
         q_star = mdp.value_iteration(m, 0.95)
         q = runs[row.case].final["q"][row.run, row.agent].numpy().astype(np.float64)
         v_pi = mdp.evaluate_policy(m, mdp.greedy_policy(q), 0.95)[start]
-        gain = mdp.monte_carlo_gain(world, mdp.epsilon_greedy_policy(q, 0.1), start, goal, 50,
-                                    cap, 5 + 1 + row.run)
-        opt = mdp.monte_carlo_gain(world, mdp.epsilon_greedy_policy(q_star, 0.1), start, goal,
-                                   50, cap, 5)
+        gain = mdp.monte_carlo_gain(
+            world, mdp.epsilon_greedy_policy(q, 0.1), start, goal, 50, cap, 5 + 1 + row.run
+        )
+        opt = mdp.monte_carlo_gain(
+            world, mdp.epsilon_greedy_policy(q_star, 0.1), start, goal, 50, cap, 5
+        )
         assert row.v_star == q_star[start].max()
         assert row.v_pi == pytest.approx(v_pi, rel=1e-10, abs=1e-9)
         # Batched Monte Carlo draws what one policy at a time draws: equal, not close.
@@ -207,15 +244,18 @@ def _write_run_folder(run, path: Path) -> None:
 
 def _fake_load_run(path):
     path = Path(path)
-    return SyntheticRun(path, json.loads((path / "config.json").read_text()),
-                              pd.read_csv(path / "trials.csv"),
-                              torch.load(path / "final.pt"),
-                              json.loads((path / "summary.json").read_text()))
+    return SyntheticRun(
+        path,
+        json.loads((path / "config.json").read_text()),
+        pd.read_csv(path / "trials.csv"),
+        torch.load(path / "final.pt"),
+        json.loads((path / "summary.json").read_text()),
+    )
 
 
-def test_render_report_loads_every_case_folder_and_rewrites_the_same_report(tiny_runs,
-                                                                           tmp_path,
-                                                                           monkeypatch):
+def test_render_report_loads_every_case_folder_and_rewrites_the_same_report(
+    tiny_runs, tmp_path, monkeypatch
+):
     try:
         importlib.import_module("kshare_torch.runs")
     except ImportError:

@@ -14,16 +14,38 @@ from kshare_torch.runs import load_run
 from trainers.cli import main
 
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "learning_curves.ipynb"
-FIGURES = ("fig2_map", "fig4_gain_cases_1_3", "fig5_gain_cases_3_6", "fig6_imaginary_steps",
-           "fig7_visits_agent1_case3", "fig8_trials_to_plateau", "fig12_cases_7_9",
-           "fig13_visits_cases_7_9", "fig_step_vs_trial")
+FIGURES = (
+    "fig2_map",
+    "fig4_gain_cases_1_3",
+    "fig5_gain_cases_3_6",
+    "fig6_imaginary_steps",
+    "fig7_visits_agent1_case3",
+    "fig8_trials_to_plateau",
+    "fig12_cases_7_9",
+    "fig13_visits_cases_7_9",
+    "fig_step_vs_trial",
+)
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("results")
-    main(["reproduce", "--runs", "2", "--trials", "6", "--step-cap", "40",
-          "--optimality-episodes", "4", "--out", str(out), "--no-progress"])
+    main(
+        [
+            "reproduce",
+            "--runs",
+            "2",
+            "--trials",
+            "6",
+            "--step-cap",
+            "40",
+            "--optimality-episodes",
+            "4",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     return out
 
 
@@ -46,21 +68,43 @@ def test_report_on_an_existing_folder_reproduces_the_same_report(results):
 
 def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys):
     stamp = (results / "case1" / "trials.csv").stat().st_mtime_ns
-    main(["reproduce", "--runs", "2", "--trials", "6", "--step-cap", "40",
-          "--optimality-episodes", "4", "--out", str(results), "--no-progress"])
+    main(
+        [
+            "reproduce",
+            "--runs",
+            "2",
+            "--trials",
+            "6",
+            "--step-cap",
+            "40",
+            "--optimality-episodes",
+            "4",
+            "--out",
+            str(results),
+            "--no-progress",
+        ]
+    )
     assert "already complete" in capsys.readouterr().out
     assert (results / "case1" / "trials.csv").stat().st_mtime_ns == stamp
 
 
 def test_the_notebook_runs_on_a_tiny_results_folder(results):
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    assert not any(c.get("outputs") for c in nb.cells if c.cell_type == "code"), \
+    assert not any(c.get("outputs") for c in nb.cells if c.cell_type == "code"), (
         "commit the notebook without outputs"
+    )
     os.environ["KSHARE_RESULTS"] = str(results)
     try:
-        NotebookClient(nb, timeout=300, kernel_name="python3",
-                       resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
+        NotebookClient(
+            nb,
+            timeout=300,
+            kernel_name="python3",
+            resources={"metadata": {"path": str(NOTEBOOK.parent)}},
+        ).execute()
     finally:
         del os.environ["KSHARE_RESULTS"]
-    assert any("sharing helps long routes" in "".join(o.get("text", "") for o in c.outputs)
-               for c in nb.cells if c.cell_type == "code")
+    assert any(
+        "sharing helps long routes" in "".join(o.get("text", "") for o in c.outputs)
+        for c in nb.cells
+        if c.cell_type == "code"
+    )

@@ -14,21 +14,58 @@ import torch
 
 from trainers.cli import main
 
-ARGS = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0", "--groups", "all",
-        "--runs", "2", "--trials", "12", "--step-cap", "300", "--seed", "5", "--no-progress"]
+ARGS = [
+    "--map",
+    "maze9",
+    "--agents",
+    "0,0:8,8;8,8:0,0;0,8:8,0",
+    "--groups",
+    "all",
+    "--runs",
+    "2",
+    "--trials",
+    "12",
+    "--step-cap",
+    "300",
+    "--seed",
+    "5",
+    "--no-progress",
+]
 TORCH_ARGS = [*ARGS, "--engine", "torch"]
 # The fused engine makes this run in a fraction of a second: a bigger one (~3 s here) leaves
 # time to kill it between its checkpoints (one after each chunk of ticks).
-FUSED_ARGS = ["--case", "3", "--runs", "12", "--trials", "300", "--seed", "5", "--no-progress",
-              "--engine", "fused"]
+FUSED_ARGS = [
+    "--case",
+    "3",
+    "--runs",
+    "12",
+    "--trials",
+    "300",
+    "--seed",
+    "5",
+    "--no-progress",
+    "--engine",
+    "fused",
+]
 # The DQN learner's ticks cost ~10x the tabular one's: fewer trials keep the test short
 # (two runs of ~10 s here) while its checkpoints still come before the end.
-DQN_ARGS = [*ARGS[:ARGS.index("--trials")], "--trials", "4", "--step-cap", "200", "--seed", "5",
-            "--no-progress", "--learner", "dqn"]
+DQN_ARGS = [
+    *ARGS[: ARGS.index("--trials")],
+    "--trials",
+    "4",
+    "--step-cap",
+    "200",
+    "--seed",
+    "5",
+    "--no-progress",
+    "--learner",
+    "dqn",
+]
 
 
 def same_final(a, b) -> bool:
     fa, fb = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
+
     def flat(d: dict, prefix: str = "") -> dict:  # nested dicts: model, DQN weights
         out = {}
         for k, v in d.items():
@@ -37,18 +74,33 @@ def same_final(a, b) -> bool:
 
     fa, fb = flat(fa), flat(fb)
     return fa.keys() == fb.keys() and all(
-        torch.equal(fa[k], fb[k]) if isinstance(fa[k], torch.Tensor) else fa[k] == fb[k]
-        for k in fa)
+        torch.equal(fa[k], fb[k]) if isinstance(fa[k], torch.Tensor) else fa[k] == fb[k] for k in fa
+    )
 
 
-@pytest.mark.parametrize("args", [TORCH_ARGS, FUSED_ARGS, DQN_ARGS],
-                         ids=["tabular-torch", "tabular-fused", "dqn"])
+@pytest.mark.parametrize(
+    "args", [TORCH_ARGS, FUSED_ARGS, DQN_ARGS], ids=["tabular-torch", "tabular-fused", "dqn"]
+)
 def test_a_run_killed_after_a_checkpoint_resumes_to_byte_identical_results(tmp_path, args):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     main(["run", *args, "--out", str(whole)])
-    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "run", *args, "--out",
-                             str(cut), "--checkpoint-trials", "1", "--checkpoint-minutes", "0"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "trainers.cli",
+            "run",
+            *args,
+            "--out",
+            str(cut),
+            "--checkpoint-trials",
+            "1",
+            "--checkpoint-minutes",
+            "0",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     deadline = time.monotonic() + 240
     while not (cut / "checkpoint-0.pt").is_file():
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -68,8 +120,24 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_byte_identical_results(tmp_p
 
 
 def test_resume_of_a_complete_run_is_refused_with_a_message(tmp_path, capsys):
-    main(["run", "--map", "maze9", "--agents", "0,0:8,8", "--trials", "1", "--runs", "1",
-          "--step-cap", "50", "--out", str(tmp_path / "r"), "--no-progress"])
+    main(
+        [
+            "run",
+            "--map",
+            "maze9",
+            "--agents",
+            "0,0:8,8",
+            "--trials",
+            "1",
+            "--runs",
+            "1",
+            "--step-cap",
+            "50",
+            "--out",
+            str(tmp_path / "r"),
+            "--no-progress",
+        ]
+    )
     with pytest.raises(SystemExit) as exit_info:
         main(["run", "--resume", str(tmp_path / "r")])
     assert exit_info.value.code == 2

@@ -13,8 +13,9 @@ from tests.fixtures import make_synthetic_run
 
 def _long(g: np.ndarray) -> pd.DataFrame:
     r, a, t = np.meshgrid(*(np.arange(n) for n in g.shape), indexing="ij")
-    return pd.DataFrame({"run": r.ravel(), "agent": a.ravel(), "trial": t.ravel(),
-                         "gain": g.ravel()})
+    return pd.DataFrame(
+        {"run": r.ravel(), "agent": a.ravel(), "trial": t.ravel(), "gain": g.ravel()}
+    )
 
 
 def test_gain_matrix_puts_a_shuffled_long_table_into_runs_agents_trials_order():
@@ -39,7 +40,7 @@ def test_final_gain_averages_the_last_fifth_and_early_gain_the_first_fifty_trial
 def test_moving_average_is_trailing_and_matches_a_naive_loop():
     g = np.random.default_rng(1).standard_normal((2, 3, 30))
     ma = stats.moving_average(g, 5)
-    naive = np.stack([g[..., max(0, t - 4): t + 1].mean(-1) for t in range(30)], -1)
+    naive = np.stack([g[..., max(0, t - 4) : t + 1].mean(-1) for t in range(30)], -1)
     np.testing.assert_allclose(ma, naive)
     full = stats.moving_average(g, 5, full_only=True)
     assert np.isnan(full[..., :4]).all()
@@ -135,16 +136,16 @@ def _table1(seed, **kw):
 
 
 def _corner(seed, n_agents, **kw):
-    return make_synthetic_run(n_runs=N_RUNS, n_agents=n_agents, n_trials=N_TRIALS, seed=seed,
-                              **kw)
+    return make_synthetic_run(n_runs=N_RUNS, n_agents=n_agents, n_trials=N_TRIALS, seed=seed, **kw)
 
 
 def _optimality(ratio: float, seed: int = 0) -> pd.DataFrame:
     rng = np.random.default_rng(seed)
     r, a = np.meshgrid(np.arange(N_RUNS), np.arange(8), indexing="ij")
     vr = np.clip(ratio + 0.005 * rng.standard_normal(r.size), None, 1.0)
-    return pd.DataFrame({"case": "case3", "run": r.ravel(), "agent": a.ravel(),
-                         "value_ratio": vr, "gain_ratio": vr})
+    return pd.DataFrame(
+        {"case": "case3", "run": r.ravel(), "agent": a.ravel(), "value_ratio": vr, "gain_ratio": vr}
+    )
 
 
 def _paper_like_runs():
@@ -193,15 +194,34 @@ def test_every_claim_fails_on_curves_that_contradict_the_paper():
 
 def test_claim_labels_follow_the_spec_order():
     labels = [c.label for c in evaluate_claims(_paper_like_runs())]
-    assert labels == ["1a", "1b", "1c", "2a", "2b", "2c", "3a", "3b", "3c", "3d", "3e", "3f",
-                      "4a", "4b", "4c", "4d", "5a", "5b"]
+    assert labels == [
+        "1a",
+        "1b",
+        "1c",
+        "2a",
+        "2b",
+        "2c",
+        "3a",
+        "3b",
+        "3c",
+        "3d",
+        "3e",
+        "3f",
+        "4a",
+        "4b",
+        "4c",
+        "4d",
+        "5a",
+        "5b",
+    ]
 
 
 @pytest.mark.parametrize("shortfall, holds", [(0.02, True), (0.15, False)])
-def test_final_gain_of_case3_is_non_inferior_only_within_five_percent_of_case1(shortfall,
-                                                                               holds):
-    runs = {"case1": _table1(1, noise=0.1),
-            "case3": _table1(3, final=4.0 * (1 - shortfall), noise=0.1)}
+def test_final_gain_of_case3_is_non_inferior_only_within_five_percent_of_case1(shortfall, holds):
+    runs = {
+        "case1": _table1(1, noise=0.1),
+        "case3": _table1(3, final=4.0 * (1 - shortfall), noise=0.1),
+    }
     (c1c,) = [c for c in evaluate_claims(runs) if c.label == "1c"]
     assert c1c.holds is holds
     assert c1c.estimate < 0
@@ -220,8 +240,12 @@ def test_missing_cases_leave_their_claims_not_evaluated_without_raising():
 
 
 def test_a_claim_fails_as_a_whole_when_one_part_fails_even_if_another_is_missing():
-    claims = [Claim(1, "", 0, 0, 0, True, "", "a"), Claim(1, "", 0, 0, 0, None, "", "b"),
-              Claim(2, "", 0, 0, 0, False, "", "a"), Claim(2, "", 0, 0, 0, None, "", "b")]
+    claims = [
+        Claim(1, "", 0, 0, 0, True, "", "a"),
+        Claim(1, "", 0, 0, 0, None, "", "b"),
+        Claim(2, "", 0, 0, 0, False, "", "a"),
+        Claim(2, "", 0, 0, 0, None, "", "b"),
+    ]
     assert claim_verdicts(claims) == {1: None, 2: False}
 
 

@@ -14,8 +14,19 @@ from kshare_torch.claims import evaluate_claims
 from trainers.cli import main
 from trainers.tracking import METRICS, log_reproduction
 
-TINY = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0", "--runs", "2", "--trials", "3",
-        "--step-cap", "100", "--no-progress"]
+TINY = [
+    "--map",
+    "maze9",
+    "--agents",
+    "0,0:8,8;8,8:0,0",
+    "--runs",
+    "2",
+    "--trials",
+    "3",
+    "--step-cap",
+    "100",
+    "--no-progress",
+]
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +64,7 @@ def test_csv_logger_writes_the_means_of_trials_csv_and_changes_no_result_file(pl
 
 def test_tensorboard_event_files_read_back_give_the_same_scalars(tmp_path):
     out, logdir = tmp_path / "run", tmp_path / "tb"
-    main(["run", *TINY, "--out", str(out), "--logger", "tensorboard",
-          "--logger-dir", str(logdir)])
+    main(["run", *TINY, "--out", str(out), "--logger", "tensorboard", "--logger-dir", str(logdir)])
     assert not (out / "logs").exists()
     acc = EventAccumulator(str(logdir / "run")).Reload()
     want = expected(load_run(out).trials)
@@ -68,10 +78,12 @@ def test_tensorboard_event_files_read_back_give_the_same_scalars(tmp_path):
 
 @pytest.mark.parametrize("command", ["run", "reproduce"])
 def test_a_missing_extra_fails_with_the_install_command_before_training(
-        command, tmp_path, monkeypatch, capsys):
+    command, tmp_path, monkeypatch, capsys
+):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "wandb" else real(name, *a))
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a)
+    )
     out = tmp_path / "out"
     args = TINY if command == "run" else ["--runs", "2", "--trials", "3", "--no-progress"]
     with pytest.raises(SystemExit) as exit_:
@@ -85,8 +97,22 @@ def test_a_missing_extra_fails_with_the_install_command_before_training(
 def test_log_reproduction_logs_each_case_and_the_claims_verdicts(tmp_path):
     results = tmp_path / "results"
     for case in (1, 3):
-        main(["run", "--case", str(case), "--runs", "2", "--trials", "6", "--step-cap", "40",
-              "--out", str(results / f"case{case}"), "--no-progress"])
+        main(
+            [
+                "run",
+                "--case",
+                str(case),
+                "--runs",
+                "2",
+                "--trials",
+                "6",
+                "--step-cap",
+                "40",
+                "--out",
+                str(results / f"case{case}"),
+                "--no-progress",
+            ]
+        )
     logs = log_reproduction(results, "csv", settings={"runs": 2, "out": results})
     assert logs == results / "logs"
     gain = pd.read_csv(logs / "case3" / "scalars" / "gain" / "mean.csv", names=["t", "v"])
@@ -96,8 +122,9 @@ def test_log_reproduction_logs_each_case_and_the_claims_verdicts(tmp_path):
     evaluated = [c for c in claims if c.holds is not None]
     assert [c.label for c in evaluated] == ["1a", "1b", "1c"]  # the rest need other cases
     for c in evaluated:
-        got = pd.read_csv(logs / "claims" / "scalars" / "claims" / f"{c.label}.csv",
-                          names=["t", "v"])
+        got = pd.read_csv(
+            logs / "claims" / "scalars" / "claims" / f"{c.label}.csv", names=["t", "v"]
+        )
         assert got.v.tolist() == [float(c.holds)]
     assert (logs / "claims" / "scalars" / "claims" / "1.csv").is_file()
     assert not (logs / "claims" / "scalars" / "claims" / "2.csv").exists()  # not evaluated

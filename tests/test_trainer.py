@@ -184,19 +184,29 @@ def test_run_r_alone_equals_run_r_in_a_batch_of_four(learner):
 def compaction_batch() -> TabularBatch:
     """Rows that finish at very different ticks: budgets 2 to 6, three learners' modes."""
     world = small_world()
-    cfgs = [TrainConfig(**KSHARE, groups="1,2;3", runs=2, trials=2, seed=23),
-            TrainConfig(**KSHARE, groups="all", mode="trial", runs=2, trials=6, seed=23),
-            TrainConfig(learner="q", agents=AGENTS3, step_cap=40, runs=1, trials=4, seed=23)]
+    cfgs = [
+        TrainConfig(**KSHARE, groups="1,2;3", runs=2, trials=2, seed=23),
+        TrainConfig(**KSHARE, groups="all", mode="trial", runs=2, trials=6, seed=23),
+        TrainConfig(learner="q", agents=AGENTS3, step_cap=40, runs=1, trials=4, seed=23),
+    ]
     return TabularBatch([c.resolved() for c in cfgs], world=world)
 
 
 def final_tables(batch: TabularBatch) -> dict[str, torch.Tensor]:
     """What a run folder is made of (dummy entries, never read, left out)."""
     m = batch.model
-    return {"metrics": batch.metrics[:, :-1], "q": batch.q, "visits": batch.visits[:-1],
-            "known_goal": batch.known_goal[:-1], "counts": m.counts(), "common": m.common[:-1],
-            "task": m.task[:-1], "trials_done": batch.trials_done,
-            "real_steps": batch.real_steps, "imag_steps": batch.imag_steps}
+    return {
+        "metrics": batch.metrics[:, :-1],
+        "q": batch.q,
+        "visits": batch.visits[:-1],
+        "known_goal": batch.known_goal[:-1],
+        "counts": m.counts(),
+        "common": m.common[:-1],
+        "task": m.task[:-1],
+        "trials_done": batch.trials_done,
+        "real_steps": batch.real_steps,
+        "imag_steps": batch.imag_steps,
+    }
 
 
 def test_dropping_finished_rows_from_the_tick_changes_no_result():
@@ -209,8 +219,7 @@ def test_dropping_finished_rows_from_the_tick_changes_no_result():
     a, b = final_tables(full), final_tables(compacted)
     for name in a:
         assert torch.equal(a[name], b[name]), name
-    assert int(full.n_real) == int(compacted.n_real) and int(full.n_imag) == int(
-        compacted.n_imag)
+    assert int(full.n_real) == int(compacted.n_real) and int(full.n_imag) == int(compacted.n_imag)
 
 
 def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
@@ -223,8 +232,10 @@ def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
     def save_when_compacted(*_):
         if not saved and first.rows.numel() < first.n_rows:
             saved["n_trials"] = int(first.n_trials)
-            saved["state"] = {k: v.clone() if isinstance(v, torch.Tensor) else v
-                              for k, v in checkpoint.batch_state(first).items()}
+            saved["state"] = {
+                k: v.clone() if isinstance(v, torch.Tensor) else v
+                for k, v in checkpoint.batch_state(first).items()
+            }
 
     first.run(progress=save_when_compacted, sync_every=16)
     assert saved, "the batch never compacted"

@@ -20,8 +20,9 @@ UP, DOWN, LEFT, RIGHT = range(4)
 
 
 def step(world, s, a, goal, u=(0.0, 0.0)):
-    s_next, rewards, term = transition(world, torch.tensor(s), torch.tensor(a),
-                                       torch.tensor(goal), torch.tensor(u))
+    s_next, rewards, term = transition(
+        world, torch.tensor(s), torch.tensor(a), torch.tensor(goal), torch.tensor(u)
+    )
     return int(s_next), rewards, bool(term)
 
 
@@ -56,8 +57,9 @@ def test_slip_frequencies_match_the_world_slip_probs_within_4_standard_errors():
     s0 = world.state(3, 3)  # free cell whose four neighbours are free and distinct
     for a in range(4):
         u = torch.rand(n, N_DRAWS, generator=gen)
-        s_next, _, _ = transition(world, torch.full((n,), s0), torch.full((n,), a),
-                                  torch.full((n,), -1), u)
+        s_next, _, _ = transition(
+            world, torch.full((n,), s0), torch.full((n,), a), torch.full((n,), -1), u
+        )
         for direction, p in zip(SLIP_DIRECTIONS[a], world.slip_probs(), strict=True):
             freq = (s_next == world.next_state[s0, direction]).float().mean().item()
             se = np.sqrt(p * (1 - p) / n)
@@ -69,12 +71,16 @@ def test_puddle_reward_frequencies_match_puddle_probs_within_4_standard_errors()
     world = load_map("puddle25", slip=0.0)
     cells = world.cells.numpy()
     # A free cell with a puddle to its right, found from the map rather than hard-coded.
-    s0 = next(s for s in range(world.n_states) if cells[s] != PUDDLE
-              and cells[world.next_state[s, RIGHT]] == PUDDLE)
+    s0 = next(
+        s
+        for s in range(world.n_states)
+        if cells[s] != PUDDLE and cells[world.next_state[s, RIGHT]] == PUDDLE
+    )
     gen = torch.Generator().manual_seed(2)
     u = torch.rand(n, N_DRAWS, generator=gen)
-    _, rewards, _ = transition(world, torch.full((n,), s0), torch.full((n,), RIGHT),
-                               torch.full((n,), -1), u)
+    _, rewards, _ = transition(
+        world, torch.full((n,), s0), torch.full((n,), RIGHT), torch.full((n,), -1), u
+    )
     assert (rewards[:, 0] == 0).all()
     for value, p in zip(PUDDLE_REWARDS, PUDDLE_PROBS, strict=True):
         freq = (rewards[:, 1] == value).float().mean().item()
@@ -87,8 +93,9 @@ def test_free_cells_pay_no_puddle_reward():
     n = 1000
     u = torch.rand(n, N_DRAWS, generator=torch.Generator().manual_seed(3))
     s = torch.full((n,), world.state(2, 2))
-    s_next, rewards, _ = transition(world, s, torch.zeros(n, dtype=torch.long),
-                                    torch.full((n,), -1), u)
+    s_next, rewards, _ = transition(
+        world, s, torch.zeros(n, dtype=torch.long), torch.full((n,), -1), u
+    )
     assert not world.is_puddle[s_next].any()
     assert (rewards == 0).all()
 
@@ -117,10 +124,21 @@ def test_derived_fields_are_not_arguments_and_survive_copy_pickle_and_to():
     derived = {f.name for f in dataclasses.fields(World) if not f.init}
     assert derived == {"is_puddle", "moved_direction", "puddle_values"}
     with pytest.raises(TypeError):
-        World(world.width, world.height, world.cells, world.next_state, world.slip,
-              world.name, world.is_puddle)
-    for other in (pickle.loads(pickle.dumps(world)), copy.deepcopy(world), world.to("cpu"),
-                  dataclasses.replace(world, name="copy")):
+        World(
+            world.width,
+            world.height,
+            world.cells,
+            world.next_state,
+            world.slip,
+            world.name,
+            world.is_puddle,
+        )
+    for other in (
+        pickle.loads(pickle.dumps(world)),
+        copy.deepcopy(world),
+        world.to("cpu"),
+        dataclasses.replace(world, name="copy"),
+    ):
         for name in derived:
             assert torch.equal(getattr(other, name), getattr(world, name)), name
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -35,8 +35,12 @@ FORMAT = 1
 
 
 def _owners(batch: TabularBatch) -> dict[str, object]:
-    found = {"batch": batch, "model": batch.model, "dyna_model": batch.dyna_model,
-             "streams": batch.streams}
+    found = {
+        "batch": batch,
+        "model": batch.model,
+        "dyna_model": batch.dyna_model,
+        "streams": batch.streams,
+    }
     return {k: v for k, v in found.items() if v is not None}
 
 
@@ -67,8 +71,9 @@ def restore(batch: TabularBatch, state: dict) -> None:
         current = getattr(owners.get(name), attr, None)
         if not isinstance(current, torch.Tensor) or current.shape != value.shape:
             found = "missing" if current is None else tuple(getattr(current, "shape", ()))
-            raise ConfigError(f"does not fit this config ({key}: {tuple(value.shape)} "
-                              f"against {found})")
+            raise ConfigError(
+                f"does not fit this config ({key}: {tuple(value.shape)} against {found})"
+            )
         current.copy_(value)  # in place, so views between attributes stay views
     batch.tick = state["tick"]
 
@@ -88,8 +93,10 @@ def load(path: Path) -> dict:
     try:
         return torch.load(path, weights_only=True)
     except Exception as err:  # torch raises several kinds for a torn or foreign file
-        raise ConfigError(f"{path}: unreadable checkpoint ({type(err).__name__}); delete it "
-                          "to start the run again") from None
+        raise ConfigError(
+            f"{path}: unreadable checkpoint ({type(err).__name__}); delete it "
+            "to start the run again"
+        ) from None
 
 
 class Checkpointer:
@@ -100,8 +107,16 @@ class Checkpointer:
     `batch` needs n_rows, n_trials and active; `save_to(batch, path, extra)` writes the file
     (default `save`)."""
 
-    def __init__(self, batch: TabularBatch, path: Path | None, progress,
-                 every_trials: int = 0, minutes: float = 5.0, extra=dict, save_to=None):
+    def __init__(
+        self,
+        batch: TabularBatch,
+        path: Path | None,
+        progress,
+        every_trials: int = 0,
+        minutes: float = 5.0,
+        extra=dict,
+        save_to=None,
+    ):
         self.batch, self.path, self.progress = batch, path, progress
         self.save_to = save_to or save
         self.every = every_trials * batch.n_rows

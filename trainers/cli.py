@@ -43,8 +43,16 @@ class RunCommand(TrainConfig):
         from trainers.run import resume, train
         from trainers.tracking import check_logger, log_run
 
-        own = ("out", "force", "progress", "resume", "checkpoint_minutes", "checkpoint_trials",
-               "logger", "logger_dir")
+        own = (
+            "out",
+            "force",
+            "progress",
+            "resume",
+            "checkpoint_minutes",
+            "checkpoint_trials",
+            "logger",
+            "logger_dir",
+        )
         check_logger(self.logger)  # a missing extra fails now, not after hours of training
         every = (self.checkpoint_trials, self.checkpoint_minutes)
         if self.resume is not None:
@@ -87,11 +95,14 @@ class ReportCommand:
         from kshare_torch.report import render_report
 
         if not self.results.is_dir():
-            raise RunFolderError(f"{self.results}: no such folder; give the folder that "
-                                 "kshare reproduce wrote")
+            raise RunFolderError(
+                f"{self.results}: no such folder; give the folder that kshare reproduce wrote"
+            )
         if not any((p / "config.json").is_file() for p in self.results.iterdir()):
-            raise RunFolderError(f"{self.results}: holds no run folders (case1, case2, ...); "
-                                 "give the folder that kshare reproduce wrote")
+            raise RunFolderError(
+                f"{self.results}: holds no run folders (case1, case2, ...); "
+                "give the folder that kshare reproduce wrote"
+            )
         print(f"report: {render_report(self.results)}")
 
 
@@ -128,23 +139,31 @@ class BenchCommand:
 
         script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
         if not script.is_file():
-            raise ConfigError(f"{script}: not found; kshare bench runs from a source checkout "
-                              "(pip install -e .)")
+            raise ConfigError(
+                f"{script}: not found; kshare bench runs from a source checkout (pip install -e .)"
+            )
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"--device {self.device}: choose cpu or cuda")
         sys.argv = [str(script), "--device", self.device] + (["--quick"] if self.quick else [])
         runpy.run_path(str(script), run_name="__main__")
 
 
-COMMANDS = {"run": RunCommand, "reproduce": ReproduceCommand, "report": ReportCommand,
-            "map": MapCommand, "bench": BenchCommand, "dqn": DQNCommand,
-            "dqn-experiment": DQNExperimentCommand}
+COMMANDS = {
+    "run": RunCommand,
+    "reproduce": ReproduceCommand,
+    "report": ReportCommand,
+    "map": MapCommand,
+    "bench": BenchCommand,
+    "dqn": DQNCommand,
+    "dqn-experiment": DQNExperimentCommand,
+}
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of `kshare`. Bad input ends with a message and exit status 2."""
     command = tyro.extras.subcommand_cli_from_dict(
-        COMMANDS, args=argv, description="Multi-agent RL with knowledge sharing (kshare_torch)")
+        COMMANDS, args=argv, description="Multi-agent RL with knowledge sharing (kshare_torch)"
+    )
     try:
         command.execute()
     except (ConfigError, MapError, RunFolderError) as err:

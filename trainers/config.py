@@ -73,32 +73,54 @@ class DQNSettings:
     sweep in docs/dqn.md)."""
 
     def validate(self) -> None:
-        raise_failed([
-            (self.encoding in ("onehot", "xy"),
-             f"--dqn.encoding {self.encoding!r}: choose onehot or xy"),
-            (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-             f"--dqn.hidden {self.hidden}: give at least one layer, each of at least 1 unit"),
-            (self.lr > 0 and math.isfinite(self.lr), f"--dqn.lr {self.lr}: must be > 0"),
-            (self.batch_size >= 1, f"--dqn.batch-size {self.batch_size}: must be at least 1"),
-            (self.buffer_size >= 1,
-             f"--dqn.buffer-size {self.buffer_size}: must be at least 1"),
-            (self.imag_buffer_size >= 1,
-             f"--dqn.imag-buffer-size {self.imag_buffer_size}: must be at least 1"),
-            (self.train_every >= 1,
-             f"--dqn.train-every {self.train_every}: must be at least 1"),
-            (self.warmup >= 0, f"--dqn.warmup {self.warmup}: must be >= 0"),
-            (self.target in ("soft", "hard"),
-             f"--dqn.target {self.target!r}: choose soft or hard"),
-            (0 < self.tau <= 1, f"--dqn.tau {self.tau}: must be in (0, 1]"),
-            (self.target_interval >= 1,
-             f"--dqn.target-interval {self.target_interval}: must be at least 1"),
-            (self.loss in ("smooth_l1", "l2"),
-             f"--dqn.loss {self.loss!r}: choose smooth_l1 or l2"),
-            (self.reward_scale > 0 and math.isfinite(self.reward_scale),
-             f"--dqn.reward-scale {self.reward_scale}: must be > 0"),
-            (self.explore_trials >= 0,
-             f"--dqn.explore-trials {self.explore_trials}: must be >= 0 (0: off)"),
-        ])
+        raise_failed(
+            [
+                (
+                    self.encoding in ("onehot", "xy"),
+                    f"--dqn.encoding {self.encoding!r}: choose onehot or xy",
+                ),
+                (
+                    len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+                    f"--dqn.hidden {self.hidden}: give at least one layer, each of at least 1 unit",
+                ),
+                (self.lr > 0 and math.isfinite(self.lr), f"--dqn.lr {self.lr}: must be > 0"),
+                (self.batch_size >= 1, f"--dqn.batch-size {self.batch_size}: must be at least 1"),
+                (
+                    self.buffer_size >= 1,
+                    f"--dqn.buffer-size {self.buffer_size}: must be at least 1",
+                ),
+                (
+                    self.imag_buffer_size >= 1,
+                    f"--dqn.imag-buffer-size {self.imag_buffer_size}: must be at least 1",
+                ),
+                (
+                    self.train_every >= 1,
+                    f"--dqn.train-every {self.train_every}: must be at least 1",
+                ),
+                (self.warmup >= 0, f"--dqn.warmup {self.warmup}: must be >= 0"),
+                (
+                    self.target in ("soft", "hard"),
+                    f"--dqn.target {self.target!r}: choose soft or hard",
+                ),
+                (0 < self.tau <= 1, f"--dqn.tau {self.tau}: must be in (0, 1]"),
+                (
+                    self.target_interval >= 1,
+                    f"--dqn.target-interval {self.target_interval}: must be at least 1",
+                ),
+                (
+                    self.loss in ("smooth_l1", "l2"),
+                    f"--dqn.loss {self.loss!r}: choose smooth_l1 or l2",
+                ),
+                (
+                    self.reward_scale > 0 and math.isfinite(self.reward_scale),
+                    f"--dqn.reward-scale {self.reward_scale}: must be > 0",
+                ),
+                (
+                    self.explore_trials >= 0,
+                    f"--dqn.explore-trials {self.explore_trials}: must be >= 0 (0: off)",
+                ),
+            ]
+        )
 
 
 @dataclass(frozen=True)
@@ -175,7 +197,8 @@ class TrainConfig:
                 raise ConfigError(
                     f"--case {self.case} --learner dqn: Dyna-Q has no DQN variant here (the "
                     "network learns from replay, not from planning sweeps); use --case 1 for "
-                    "neural Q-learning without a model, or a case 3-9 for the shared model")
+                    "neural Q-learning without a model, or a case 3-9 for the shared model"
+                )
             if base == "q":
                 p = 1.0  # case 1: Q-learning, real steps only, no model
         cfg = dataclasses.replace(
@@ -192,17 +215,26 @@ class TrainConfig:
 
     def validate(self) -> None:
         check_shared_fields(self, "1 gives plain Q-learning")
-        raise_failed([
-            (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
-            (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
-        ])
+        raise_failed(
+            [
+                (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
+                (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
+            ]
+        )
         if self.learner == "dqn":
-            raise_failed([
-                (self.mode == "step", f"--mode {self.mode}: the DQN learner runs step mode "
-                 "only; use --mode step"),
-                (self.model == "slot", f"--model {self.model}: the DQN learner uses the slot "
-                 "model; use --model slot"),
-            ])
+            raise_failed(
+                [
+                    (
+                        self.mode == "step",
+                        f"--mode {self.mode}: the DQN learner runs step mode only; use --mode step",
+                    ),
+                    (
+                        self.model == "slot",
+                        f"--model {self.model}: the DQN learner uses the slot "
+                        "model; use --model slot",
+                    ),
+                ]
+            )
             self.dqn.validate()
 
     def agent_specs(self) -> tuple[AgentSpec, ...]:
@@ -229,11 +261,15 @@ def resolve_engine(engine: str, learner: str, device: str) -> str:
     if engine == "auto":
         return "fused" if on_cpu and learner in FUSED_LEARNERS else "torch"
     if engine == "fused" and learner not in FUSED_LEARNERS:
-        raise ConfigError(f"--engine fused --learner {learner}: the fused engine runs the "
-                          "tabular learners (q, dyna, kshare); use --engine torch or auto")
+        raise ConfigError(
+            f"--engine fused --learner {learner}: the fused engine runs the "
+            "tabular learners (q, dyna, kshare); use --engine torch or auto"
+        )
     if engine == "fused" and not on_cpu:
-        raise ConfigError(f"--engine fused --device {device}: the fused engine runs on the "
-                          "CPU; use --engine torch (or auto) on CUDA")
+        raise ConfigError(
+            f"--engine fused --device {device}: the fused engine runs on the "
+            "CPU; use --engine torch (or auto) on CUDA"
+        )
     return engine
 
 
@@ -247,29 +283,33 @@ def raise_failed(checks: list[tuple[bool, str]]) -> None:
 def check_shared_fields(cfg, p_note: str) -> None:
     """Validate the fields every trainer config shares (world, budget, schedule, model,
     device, agents, groups); `p_note` says what p = 1 means for that trainer."""
-    raise_failed([
-        (0 < cfg.p <= 1, f"--p {cfg.p}: must be in (0, 1]; {p_note}"),
-        (0 <= cfg.gamma < 1, f"--gamma {cfg.gamma}: must be in [0, 1)"),
-        (0 < cfg.eta < 1, f"--eta {cfg.eta}: must be in (0, 1) (eq. 4)"),
-        (0 <= cfg.epsilon <= 1, f"--epsilon {cfg.epsilon}: must be in [0, 1]"),
-        (0 <= cfg.slip <= 1, f"--slip {cfg.slip}: must be in [0, 1]"),
-        (cfg.runs >= 1, f"--runs {cfg.runs}: need at least 1 run"),
-        (cfg.trials >= 1, f"--trials {cfg.trials}: need at least 1 trial"),
-        (cfg.first_run >= 0, f"--first-run {cfg.first_run}: must be >= 0"),
-        (cfg.horizon >= 1, f"--horizon {cfg.horizon}: H must be at least 1"),
-        (cfg.step_cap >= 1, f"--step-cap {cfg.step_cap}: must be at least 1"),
-        (cfg.model_slots >= 1, f"--model-slots {cfg.model_slots}: must be at least 1"),
-        (all(1 <= t <= cfg.trials for t in cfg.snapshot_trials),
-         f"--snapshot-trials {cfg.snapshot_trials}: each must be in 1..{cfg.trials}"),
-    ])
+    raise_failed(
+        [
+            (0 < cfg.p <= 1, f"--p {cfg.p}: must be in (0, 1]; {p_note}"),
+            (0 <= cfg.gamma < 1, f"--gamma {cfg.gamma}: must be in [0, 1)"),
+            (0 < cfg.eta < 1, f"--eta {cfg.eta}: must be in (0, 1) (eq. 4)"),
+            (0 <= cfg.epsilon <= 1, f"--epsilon {cfg.epsilon}: must be in [0, 1]"),
+            (0 <= cfg.slip <= 1, f"--slip {cfg.slip}: must be in [0, 1]"),
+            (cfg.runs >= 1, f"--runs {cfg.runs}: need at least 1 run"),
+            (cfg.trials >= 1, f"--trials {cfg.trials}: need at least 1 trial"),
+            (cfg.first_run >= 0, f"--first-run {cfg.first_run}: must be >= 0"),
+            (cfg.horizon >= 1, f"--horizon {cfg.horizon}: H must be at least 1"),
+            (cfg.step_cap >= 1, f"--step-cap {cfg.step_cap}: must be at least 1"),
+            (cfg.model_slots >= 1, f"--model-slots {cfg.model_slots}: must be at least 1"),
+            (
+                all(1 <= t <= cfg.trials for t in cfg.snapshot_trials),
+                f"--snapshot-trials {cfg.snapshot_trials}: each must be in 1..{cfg.trials}",
+            ),
+        ]
+    )
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; "
-                          "use --device cpu")
+        raise ConfigError(
+            f"--device {cfg.device}: CUDA is not available on this machine; use --device cpu"
+        )
     try:
         torch.device(cfg.device)
     except RuntimeError:
-        raise ConfigError(f"--device {cfg.device}: not a torch device; use cpu or cuda"
-                          ) from None
+        raise ConfigError(f"--device {cfg.device}: not a torch device; use cpu or cuda") from None
     try:
         agents = parse_agents(cfg.agents)
     except ValueError as err:
@@ -296,19 +336,26 @@ def parse_groups(text: str, n_agents: int) -> list[int]:
             try:
                 agent = int(item)
             except ValueError:
-                raise ConfigError(f"--groups {text!r}: {item!r} is not an agent number; write "
-                                  "groups like '1,2;3,4' (1-based), 'none' or 'all'") from None
+                raise ConfigError(
+                    f"--groups {text!r}: {item!r} is not an agent number; write "
+                    "groups like '1,2;3,4' (1-based), 'none' or 'all'"
+                ) from None
             if not 1 <= agent <= n_agents:
-                raise ConfigError(f"--groups {text!r}: agent {agent} is unknown; agents are "
-                                  f"1..{n_agents}")
+                raise ConfigError(
+                    f"--groups {text!r}: agent {agent} is unknown; agents are 1..{n_agents}"
+                )
             if group[agent - 1] != -1:
-                raise ConfigError(f"--groups {text!r}: agent {agent} is in two groups; each "
-                                  "agent must be in exactly one")
+                raise ConfigError(
+                    f"--groups {text!r}: agent {agent} is in two groups; each "
+                    "agent must be in exactly one"
+                )
             group[agent - 1] = g
     missing = [i + 1 for i, g in enumerate(group) if g == -1]
     if missing:
-        raise ConfigError(f"--groups {text!r}: agents {missing} are in no group; groups must "
-                          "cover every agent (use one group per agent for no sharing)")
+        raise ConfigError(
+            f"--groups {text!r}: agents {missing} are in no group; groups must "
+            "cover every agent (use one group per agent for no sharing)"
+        )
     return group
 
 
@@ -340,11 +387,13 @@ def run_config_dict(cfg: TrainConfig, world) -> dict:
     """config.json: every config field plus what the analysis needs to read the run
     (`world`: the run's envs.World)."""
     out = config_dict(cfg)
-    out.update({
-        "agents": [[*s, *g] for s, g in cfg.agent_specs()],
-        "groups": cfg.group_index(),
-        "width": world.width,
-        "height": world.height,
-        "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},
-    })
+    out.update(
+        {
+            "agents": [[*s, *g] for s, g in cfg.agent_specs()],
+            "groups": cfg.group_index(),
+            "width": world.width,
+            "height": world.height,
+            "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},
+        }
+    )
     return out

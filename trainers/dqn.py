@@ -109,8 +109,9 @@ class DQNBatch:
         run_rows = torch.arange(R, device=dev).repeat_interleave(A)
         self.group = run_rows * self.n_groups + local.repeat(R)  # [N], runs never share
         self.streams = Streams(cfg.seed, self.run_index, self.agent_index, N_TICK_PURPOSES)
-        self.batch_streams = Streams(cfg.seed ^ _BATCH_SEED_SALT, self.run_index,
-                                     self.agent_index, 2 * net_cfg.batch_size)
+        self.batch_streams = Streams(
+            cfg.seed ^ _BATCH_SEED_SALT, self.run_index, self.agent_index, 2 * net_cfg.batch_size
+        )
         self.rows = torch.arange(N, device=dev)
         self.row_base = self.rows * S
         self.valid_pairs = int((~self.world.is_wall).sum()) * 4
@@ -119,17 +120,37 @@ class DQNBatch:
         self.n_bands = len(cfg.snapshot_trials) + 1
         self.tick = 0
 
-        net = BatchedQNet(N, S, self.world.width, net_cfg.hidden, net_cfg.encoding,
-                          seeds=(cfg.seed, self.run_index.tolist(), self.agent_index.tolist()))
-        self.learner = DQNLearner(net.to(dev), cfg.gamma, net_cfg.lr, net_cfg.loss,
-                                  net_cfg.target, net_cfg.tau, net_cfg.target_interval)
+        net = BatchedQNet(
+            N,
+            S,
+            self.world.width,
+            net_cfg.hidden,
+            net_cfg.encoding,
+            seeds=(cfg.seed, self.run_index.tolist(), self.agent_index.tolist()),
+        )
+        self.learner = DQNLearner(
+            net.to(dev),
+            cfg.gamma,
+            net_cfg.lr,
+            net_cfg.loss,
+            net_cfg.target,
+            net_cfg.tau,
+            net_cfg.target_interval,
+        )
         self.real_ring = AgentRing(N, net_cfg.buffer_size, dev)
         self.imag_ring = AgentRing(N, net_cfg.imag_buffer_size, dev)
         self.model = None
         if cfg.p < 1:  # p = 1: real steps only, no model
             n_common = int(self.common_kinds.sum())
-            self.model = SlotModel(self.group, S, self.valid_pairs, cfg.eta, n_common,
-                                   len(COMMON_KINDS) - n_common, slots=cfg.model_slots)
+            self.model = SlotModel(
+                self.group,
+                S,
+                self.valid_pairs,
+                cfg.eta,
+                n_common,
+                len(COMMON_KINDS) - n_common,
+                slots=cfg.model_slots,
+            )
 
         self.s = self.start.clone()
         self.im_s = self.start.clone()
@@ -141,8 +162,7 @@ class DQNBatch:
         self.im_count = torch.zeros(N, dtype=torch.long, device=dev)
         self.trials_done = torch.zeros(N, dtype=torch.long, device=dev)
         self.active = torch.ones(N, dtype=torch.bool, device=dev)
-        self.metrics = torch.zeros(N, cfg.trials + 1, len(METRICS), dtype=torch.float64,
-                                   device=dev)
+        self.metrics = torch.zeros(N, cfg.trials + 1, len(METRICS), dtype=torch.float64, device=dev)
         self.visits = torch.zeros(N * self.n_bands * S + 1, dtype=torch.long, device=dev)
         self.n_real = torch.zeros((), dtype=torch.long, device=dev)
         self.n_imag = torch.zeros((), dtype=torch.long, device=dev)
@@ -177,10 +197,12 @@ class DQNBatch:
         eps = cfg.epsilon
         if cfg.dqn.explore_trials:  # from 1 down to epsilon over the first explore_trials
             eps = (1 - (1 - eps) * self.trials_done / cfg.dqn.explore_trials).clamp(min=eps)
-        a = epsilon_greedy(self.learner.q_values(x), u[:, U_EXPLORE], u[:, U_ACTION],
-                           u[:, U_TIE], eps)
-        s_real, rewards, term = transition(self.world, x, a, self.goal,
-                                           u[:, U_WORLD:U_WORLD + N_DRAWS])
+        a = epsilon_greedy(
+            self.learner.q_values(x), u[:, U_EXPLORE], u[:, U_ACTION], u[:, U_TIE], eps
+        )
+        s_real, rewards, term = transition(
+            self.world, x, a, self.goal, u[:, U_WORLD : U_WORLD + N_DRAWS]
+        )
         r_real = rewards.sum(1)
         self.real_ring.add(x, a, r_real * cfg.dqn.reward_scale, s_real, term, real_act)
         if self.model is not None:
@@ -189,30 +211,48 @@ class DQNBatch:
             stop_im = self.known_goal[self.row_base + s_im]
             imag_ok = imag & observed
             self.imag_ring.add(x, a, r_im * cfg.dqn.reward_scale, s_im, stop_im, imag_ok)
-            self.model.observe(x, a, s_real, rewards[:, self.common_kinds],
-                               rewards[:, ~self.common_kinds], real_act)
+            self.model.observe(
+                x,
+                a,
+                s_real,
+                rewards[:, self.common_kinds],
+                rewards[:, ~self.common_kinds],
+                real_act,
+            )
             length = torch.where(imag_ok, self.im_len + 1, 0)
             rollout_end = imag & (~observed | stop_im | (length >= cfg.horizon))
             self.im_len = torch.where(imag, torch.where(rollout_end, 0, length), self.im_len)
             self.im_s = torch.where(imag_ok, s_im, im_s)
             self.im_count += imag_ok
             self.n_imag += imag_ok.sum()
-        self.known_goal[torch.where(real_act & term, self.row_base + s_real,
-                                    self.known_goal.shape[0] - 1)] = True
+        self.known_goal[
+            torch.where(real_act & term, self.row_base + s_real, self.known_goal.shape[0] - 1)
+        ] = True
         band = (self.trials_done[:, None] >= self.snapshots).sum(1)
         visit = (self.rows * self.n_bands + band) * self.n_states + x
-        self.visits.index_put_((torch.where(real_act, visit, self.visits.shape[0] - 1),),
-                               real_act.long(), accumulate=True)
+        self.visits.index_put_(
+            (torch.where(real_act, visit, self.visits.shape[0] - 1),),
+            real_act.long(),
+            accumulate=True,
+        )
         self.n_real += real_act.sum()
 
         self.steps += real_act
         self.ret += torch.where(real_act, r_real, 0.0)
         self.puddles += real_act & (rewards[:, 1] != 0)
         ended = real_act & (term | (self.steps >= cfg.step_cap))
-        coverage = (self.model.coverage() if self.model is not None
-                    else torch.zeros_like(self.p))
-        record = torch.stack([self.steps.double(), self.ret, self.puddles.double(),
-                              term.double(), self.im_count.double(), coverage.double()], 1)
+        coverage = self.model.coverage() if self.model is not None else torch.zeros_like(self.p)
+        record = torch.stack(
+            [
+                self.steps.double(),
+                self.ret,
+                self.puddles.double(),
+                term.double(),
+                self.im_count.double(),
+                coverage.double(),
+            ],
+            1,
+        )
         self.metrics[self.rows, torch.where(ended, self.trials_done, cfg.trials)] = record
         self.trials_done += ended
         finished = ended & (self.trials_done == cfg.trials)
@@ -241,8 +281,9 @@ class DQNBatch:
         idx_imag = self.imag_ring.index(u[:, :B])
         real_t = self.real_ring.gather(idx_real)
         imag_t = self.imag_ring.gather(idx_imag)
-        s, a, r, s_next, stop = (torch.where(use_imag, i, r_) for i, r_ in
-                                 zip(imag_t, real_t, strict=True))
+        s, a, r, s_next, stop = (
+            torch.where(use_imag, i, r_) for i, r_ in zip(imag_t, real_t, strict=True)
+        )
         held = self.real_ring.size + self.imag_ring.size
         enough = (held >= max(self.cfg.dqn.warmup, 1))[:, None]
         weight = enough & (use_imag | (self.real_ring.size[:, None] > 0))
@@ -285,25 +326,31 @@ class DQNBatch:
     def greedy_q(self) -> torch.Tensor:
         """[R, A, S, 4] Q-values on every state, in reward units: each finished agent's
         network as it was at the end of its last trial, the others' as they are now."""
-        q = torch.where(self.active[:, None, None], self.learner.net.all_states(),
-                        self.final_q) / self.cfg.dqn.reward_scale
+        q = (
+            torch.where(self.active[:, None, None], self.learner.net.all_states(), self.final_q)
+            / self.cfg.dqn.reward_scale
+        )
         return q.view(self.R, self.A, self.n_states, 4).cpu()
 
     def results(self) -> tuple[dict[str, torch.Tensor], dict]:
         """The trial table (as columns) and final.pt contents."""
         cfg, R, A, S, N = self.cfg, self.R, self.A, self.n_states, self.n_rows
-        rec = self.metrics[:, :cfg.trials].cpu()
-        cols = {"run": self.run_index.cpu()[:, None].expand(-1, cfg.trials),
-                "agent": self.agent_index.cpu()[:, None].expand(-1, cfg.trials),
-                "trial": torch.arange(cfg.trials)[None, :].expand(N, -1)}
+        rec = self.metrics[:, : cfg.trials].cpu()
+        cols = {
+            "run": self.run_index.cpu()[:, None].expand(-1, cfg.trials),
+            "agent": self.agent_index.cpu()[:, None].expand(-1, cfg.trials),
+            "trial": torch.arange(cfg.trials)[None, :].expand(N, -1),
+        }
         for i, name in enumerate(METRICS):
             cols[name] = rec[..., i]
         visits = self.visits[:-1].view(N, self.n_bands, S).cpu()
         n_snap = len(cfg.snapshot_trials)
         live = dict(self.learner.net.named_parameters())
         shape = (-1,) + (1,) * (live["w0"].dim() - 1)
-        weights = {k: torch.where(self.active.view(shape), live[k].detach(), v).cpu()
-                   for k, v in self.final_weights.items()}
+        weights = {
+            k: torch.where(self.active.view(shape), live[k].detach(), v).cpu()
+            for k, v in self.final_weights.items()
+        }
         final = {
             "q": self.greedy_q(),
             "weights": weights,
@@ -319,12 +366,17 @@ class DQNBatch:
             return {}
         md, R, A, G, S = self.model, self.R, self.A, self.n_groups, self.n_states
         w = md.n_successors
-        return {"common_reward": md.common[:-1].view(R, G, S, 4, w, -1).cpu(),
-                "task_reward": md.task[:-1].view(R, A, S, 4, w, -1).cpu(),
-                "group": (self.group - torch.arange(R, device=self.group.device
-                                                    ).repeat_interleave(A) * G).view(R, A).cpu(),
-                "successor": md.successor[:-1].view(R, G, S, 4, w).to(torch.int32).cpu(),
-                "count": md.count[:-1].view(R, G, S, 4, w).to(torch.int32).cpu()}
+        return {
+            "common_reward": md.common[:-1].view(R, G, S, 4, w, -1).cpu(),
+            "task_reward": md.task[:-1].view(R, A, S, 4, w, -1).cpu(),
+            "group": (
+                self.group - torch.arange(R, device=self.group.device).repeat_interleave(A) * G
+            )
+            .view(R, A)
+            .cpu(),
+            "successor": md.successor[:-1].view(R, G, S, 4, w).to(torch.int32).cpu(),
+            "count": md.count[:-1].view(R, G, S, 4, w).to(torch.int32).cpu(),
+        }
 
 
 # --- checkpoints ------------------------------------------------------------------------------
@@ -334,8 +386,12 @@ CHECKPOINT_NAME = "checkpoint-0.pt"
 
 
 def _tensor_owners(batch: DQNBatch) -> dict[str, object]:
-    found = {"batch": batch, "model": batch.model, "real_ring": batch.real_ring,
-             "imag_ring": batch.imag_ring}
+    found = {
+        "batch": batch,
+        "model": batch.model,
+        "real_ring": batch.real_ring,
+        "imag_ring": batch.imag_ring,
+    }
     return {k: v for k, v in found.items() if v is not None}
 
 
@@ -343,12 +399,15 @@ def batch_state(batch: DQNBatch) -> dict:
     """Everything a DQN batch changes: its tensors, the model's and the rings', the online and
     target networks, Adam's moments, the tick and the gradient-step count. The random streams
     are counter based (keyed by the tick and the gradient step), so nothing else is needed."""
-    state: dict = {"format": CHECKPOINT_FORMAT, "learner": "dqn", "tick": batch.tick,
-                   "gradient_steps": batch.learner.steps,
-                   "loss": {k: v.detach().cpu() for k, v in
-                            batch.learner.loss.state_dict().items()},
-                   "optim": batch.learner.optim.state_dict(),
-                   "final_weights": {k: v.cpu() for k, v in batch.final_weights.items()}}
+    state: dict = {
+        "format": CHECKPOINT_FORMAT,
+        "learner": "dqn",
+        "tick": batch.tick,
+        "gradient_steps": batch.learner.steps,
+        "loss": {k: v.detach().cpu() for k, v in batch.learner.loss.state_dict().items()},
+        "optim": batch.learner.optim.state_dict(),
+        "final_weights": {k: v.cpu() for k, v in batch.final_weights.items()},
+    }
     for name, owner in _tensor_owners(batch).items():
         for key, value in vars(owner).items():
             if isinstance(value, torch.Tensor):
@@ -359,8 +418,10 @@ def batch_state(batch: DQNBatch) -> dict:
 def restore(batch: DQNBatch, state: dict) -> None:
     """Load `batch_state` output into a batch built from the same config."""
     if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != "dqn":
-        raise ConfigError("the checkpoint was not written by this version's DQN learner; "
-                          "delete it to start the run again")
+        raise ConfigError(
+            "the checkpoint was not written by this version's DQN learner; "
+            "delete it to start the run again"
+        )
     owners = _tensor_owners(batch)
     for key, value in state.items():
         if not key.startswith("tensor."):
@@ -368,8 +429,10 @@ def restore(batch: DQNBatch, state: dict) -> None:
         _, name, attr = key.split(".", 2)
         current = getattr(owners[name], attr)
         if current.shape != value.shape:
-            raise ConfigError(f"the checkpoint does not fit this config ({name}.{attr}: "
-                              f"{tuple(value.shape)} against {tuple(current.shape)})")
+            raise ConfigError(
+                f"the checkpoint does not fit this config ({name}.{attr}: "
+                f"{tuple(value.shape)} against {tuple(current.shape)})"
+            )
         current.copy_(value)
     batch.learner.loss.load_state_dict(state["loss"])
     batch.learner.optim.load_state_dict(state["optim"])
@@ -392,8 +455,12 @@ def _config_text(config: dict) -> str:
     return json.dumps(config, sort_keys=True)
 
 
-def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
-              checkpoints: Checkpointing | None = None) -> Path:
+def train_dqn(
+    cfg: TrainConfig,
+    out: str | Path,
+    progress: bool = False,
+    checkpoints: Checkpointing | None = None,
+) -> Path:
     """Train one DQN config and write its run folder (docs/run_folder.md); returns the folder.
 
     With `checkpoints.folder` set, a checkpoint is written there while training and a
@@ -418,8 +485,10 @@ def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
         if path.is_file():
             state = torch.load(path, weights_only=True, map_location="cpu")
             if state.get("extra", {}).get("config") != _config_text(config):
-                raise ConfigError(f"{path}: written for another config; delete it or resume "
-                                  "with the folder's own config.json")
+                raise ConfigError(
+                    f"{path}: written for another config; delete it or resume "
+                    "with the folder's own config.json"
+                )
             restore(batch, state)
             elapsed = state["extra"].get("elapsed", 0.0)
             bar.write(f"resumed {out} at tick {batch.tick}")
@@ -429,19 +498,29 @@ def train_dqn(cfg: TrainConfig, out: str | Path, progress: bool = False,
         return {"config": _config_text(config), "elapsed": elapsed + time.perf_counter() - t0}
 
     # save_to looks save_checkpoint up at each call (a test wraps it).
-    saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
-                                    checkpoints.minutes, extra,
-                                    save_to=lambda *args: save_checkpoint(*args))
+    saver = checkpoint.Checkpointer(
+        batch,
+        path,
+        bar,
+        checkpoints.every_trials,
+        checkpoints.minutes,
+        extra,
+        save_to=lambda *args: save_checkpoint(*args),
+    )
     try:
         batch.run(saver)
     finally:
         bar.close()
     wall = elapsed + time.perf_counter() - t0
     cols, final = batch.results()
-    summary = {"wall_seconds": wall, "batch_rows": batch.n_rows, "ticks": batch.tick,
-               "real_steps": int(cols["steps"].sum()),
-               "imaginary_steps": int(cols["imaginary_steps"].sum()),
-               "gradient_steps": batch.learner.steps}
+    summary = {
+        "wall_seconds": wall,
+        "batch_rows": batch.n_rows,
+        "ticks": batch.tick,
+        "real_steps": int(cols["steps"].sum()),
+        "imaginary_steps": int(cols["imaginary_steps"].sum()),
+        "gradient_steps": batch.learner.steps,
+    }
     folder = write_run(out, config, trials_frame(cols), final, summary)
     if path is not None:
         path.unlink(missing_ok=True)
@@ -466,12 +545,14 @@ SMALL_MAP = """\
 """An 11 x 11 puddle world: Fig. 2 scaled down (a central puddle block cuts every straight
 start-goal line of the eight agents below; each agent has a puddle-free detour)."""
 
-SMALL_AGENTS = ("1,1:9,9;9,9:1,1;1,9:9,1;9,1:1,9;9,5:1,5;1,5:9,5;5,1:5,9;5,9:5,1")
+SMALL_AGENTS = "1,1:9,9;9,9:1,1;1,9:9,1;9,1:1,9;9,5:1,5;1,5:9,5;5,1:5,9;5,9:5,1"
 """Table 1 scaled to 11 x 11: corners (1,1), (9,9), (1,9), (9,1) and edge midpoints."""
 
-EXPERIMENT_CASES = {"dqn_q": dict(p=1.0, groups="none"),
-                    "dqn_model": dict(groups="none"),
-                    "dqn_shared": dict(groups="all")}
+EXPERIMENT_CASES = {
+    "dqn_q": dict(p=1.0, groups="none"),
+    "dqn_model": dict(groups="none"),
+    "dqn_shared": dict(groups="all"),
+}
 """Neural Q-learning without a model (p = 1), with the model alone, with the model shared."""
 
 
@@ -502,9 +583,10 @@ def _speedup(a: np.ndarray, b: np.ndarray, higher_is_faster: bool) -> tuple[str,
     return f"{est:+.3f} [{lo:+.3f}, {hi:+.3f}]", pct, verdict
 
 
-def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
-        ("dqn_shared", "dqn_model"), ("dqn_shared", "dqn_q"), ("dqn_model", "dqn_q"))
-        ) -> list[str]:
+def sharing_section(
+    measures: dict[str, dict[str, np.ndarray]],
+    pairs=(("dqn_shared", "dqn_model"), ("dqn_shared", "dqn_q"), ("dqn_model", "dqn_q")),
+) -> list[str]:
     """Markdown: does sharing (and the model) speed up the DQN learner, by how much?
 
     measures[case] holds per-run arrays [R]: early (mean gain of the early trials, higher is
@@ -512,19 +594,26 @@ def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
     all trials, summed over agents, lower is faster). Every verdict comes from the paired 95%
     bootstrap interval over runs; nothing is typed in.
     """
-    kinds = (("early", "early gain", True), ("plateau", "summed trials to plateau", False),
-             ("steps", "real steps for all trials", False))
+    kinds = (
+        ("early", "early gain", True),
+        ("plateau", "summed trials to plateau", False),
+        ("steps", "real steps for all trials", False),
+    )
     words = {1: "faster", -1: "slower", 0: "no significant difference"}
-    lines = ["| A vs B | measure | A | B | A - B [95% CI] | change | verdict |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| A vs B | measure | A | B | A - B [95% CI] | change | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
     headline = {}
     for a, b in pairs:
         verdicts = []
         for key, name, higher in kinds:
             diff, pct, v = _speedup(measures[a][key], measures[b][key], higher)
             verdicts.append(v)
-            lines.append(f"| {a} vs {b} | {name} | {np.mean(measures[a][key]):.3f} | "
-                         f"{np.mean(measures[b][key]):.3f} | {diff} | {pct} | {words[v]} |")
+            lines.append(
+                f"| {a} vs {b} | {name} | {np.mean(measures[a][key]):.3f} | "
+                f"{np.mean(measures[b][key]):.3f} | {diff} | {pct} | {words[v]} |"
+            )
         headline[(a, b)] = verdicts
     out = []
     for (a, b), v in headline.items():
@@ -538,9 +627,16 @@ def sharing_section(measures: dict[str, dict[str, np.ndarray]], pairs=(
         else:
             verdict = f"**no significant difference** between {a} and {b} on any measure"
         out.append(f"- {verdict}.")
-    return ["Verdicts (95% paired bootstrap intervals over runs; 'change' is A - B in % of "
-            "|B|; early gain: higher is faster, trials to plateau and real steps: lower is "
-            "faster):", "", *out, "", *lines, ""]
+    return [
+        "Verdicts (95% paired bootstrap intervals over runs; 'change' is A - B in % of "
+        "|B|; early gain: higher is faster, trials to plateau and real steps: lower is "
+        "faster):",
+        "",
+        *out,
+        "",
+        *lines,
+        "",
+    ]
 
 
 WORLDS = ("small11", "puddle25")
@@ -548,9 +644,15 @@ WORLDS = ("small11", "puddle25")
 (the paper's world, Table 1's agents, step cap 5000)."""
 
 
-def experiment_configs(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
-                       quick: bool = False, device: str = "cpu", world: str = "small11",
-                       **overrides) -> dict[str, TrainConfig]:
+def experiment_configs(
+    runs: int = 4,
+    trials: int = 60,
+    out: str | Path = "results-dqn",
+    quick: bool = False,
+    device: str = "cpu",
+    world: str = "small11",
+    **overrides,
+) -> dict[str, TrainConfig]:
     """The experiment's three configs by case name (EXPERIMENT_CASES); writes small11.txt
     into `out` for the small world. `quick`: 2 runs x 15 trials, step cap 200."""
     if world not in WORLDS:
@@ -570,9 +672,15 @@ def experiment_configs(runs: int = 4, trials: int = 60, out: str | Path = "resul
     return {name: dqn_config(**{**base, **extra}) for name, extra in EXPERIMENT_CASES.items()}
 
 
-def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-dqn",
-                   quick: bool = False, device: str = "cpu", world: str = "small11",
-                   **overrides) -> Path:
+def dqn_experiment(
+    runs: int = 4,
+    trials: int = 60,
+    out: str | Path = "results-dqn",
+    quick: bool = False,
+    device: str = "cpu",
+    world: str = "small11",
+    **overrides,
+) -> Path:
     """Claims 1 and 3 of SPEC 6 for the DQN learner; writes run folders, DQN.md, a figure.
 
     World (`world`): small11, the 11 x 11 SMALL_MAP with the eight SMALL_AGENTS and a step
@@ -581,8 +689,9 @@ def dqn_experiment(runs: int = 4, trials: int = 60, out: str | Path = "results-d
     TrainConfig or DQNSettings field for all three cases (e.g. step_cap=100, train_every=1).
     """
     out = Path(out)
-    for name, cfg in experiment_configs(runs, trials, out, quick, device, world,
-                                        **overrides).items():
+    for name, cfg in experiment_configs(
+        runs, trials, out, quick, device, world, **overrides
+    ).items():
         train_dqn(cfg, out / name)
     return dqn_report(out)
 
@@ -610,8 +719,10 @@ def dqn_report(out: str | Path) -> Path:
     plateau = {k: stats.trials_to_plateau(v, levels, window) for k, v in g.items()}
     summed = {k: n.sum(1).astype(float) for k, (n, _) in plateau.items()}
     censored = {k: int(c.sum()) for k, (_, c) in plateau.items()}
-    steps = {k: stats.metric_matrix(r.trials, "steps").sum((1, 2)).astype(float)
-             for k, r in loaded.items()}
+    steps = {
+        k: stats.metric_matrix(r.trials, "steps").sum((1, 2)).astype(float)
+        for k, r in loaded.items()
+    }
     measures = {k: {"early": early[k], "plateau": summed[k], "steps": steps[k]} for k in g}
     n_agents = g["dqn_q"].shape[1]
     if cfg["map"].endswith("small11.txt"):
@@ -619,7 +730,8 @@ def dqn_report(out: str | Path) -> Path:
     else:
         world = f"{cfg['map']} ({cfg['width']} x {cfg['height']}), {n_agents} agents"
     lines = [
-        "## DQN learner: does sharing the model speed it up? (claims 1 and 3 of SPEC 6)", "",
+        "## DQN learner: does sharing the model speed it up? (claims 1 and 3 of SPEC 6)",
+        "",
         f"World: {world}, step cap {step_cap}; {runs} runs x {trials} trials per case; a "
         f"gradient step every {train_every} ticks; epsilon from 1 down to {cfg['epsilon']} "
         f"over each agent's first {cfg['dqn']['explore_trials']} trials. dqn_q: no model "
@@ -627,41 +739,77 @@ def dqn_report(out: str | Path) -> Path:
         "shared by all agents. Early gain: mean gain "
         f"of the first {n_early} trials; final gain: last 20%; plateau: first trial at which "
         f"the trailing {window}-trial mean gain reaches 90% of dqn_q's final gain (per agent; "
-        "agents that never do count as all trials: censored).", "",
-        "### Sharing", "", *sharing_section(measures),
-        "![learning curves](dqn_gain.png)", "",
-        "### All cases", "",
+        "agents that never do count as all trials: censored).",
+        "",
+        "### Sharing",
+        "",
+        *sharing_section(measures),
+        "![learning curves](dqn_gain.png)",
+        "",
+        "### All cases",
+        "",
         "| case | early gain | final gain | summed trials to plateau (censored) | "
         "real steps, all trials | wall s |",
-        "|---|---|---|---|---|---|"]
+        "|---|---|---|---|---|---|",
+    ]
     for k in EXPERIMENT_CASES:
-        lines.append(f"| {k} | {early[k].mean():.3f} | {final[k].mean():.3f} | "
-                     f"{summed[k].mean():.1f} ({censored[k]}) | {steps[k].mean():.0f} | "
-                     f"{walls[k]:.0f} |")
-    lines += ["", "### The claims", "",
-              "| claim | estimate (difference of means over runs) | 95% bootstrap CI | holds |",
-              "|---|---|---|---|",
-              _claim_row("1a: model fewer trials to plateau than no model (sum over agents)",
-                         summed["dqn_model"], summed["dqn_q"], "below"),
-              _claim_row("1b: model early gain above no model", early["dqn_model"],
-                         early["dqn_q"]),
-              _claim_row("1c: model final gain at least no model's (CI above -5% of it)",
-                         final["dqn_model"], final["dqn_q"], "noninf"),
-              _claim_row("3a: shared fewer trials to plateau than alone", summed["dqn_shared"],
-                         summed["dqn_model"], "below"),
-              _claim_row("3b: shared early gain above alone", early["dqn_shared"],
-                         early["dqn_model"]), ""]
+        lines.append(
+            f"| {k} | {early[k].mean():.3f} | {final[k].mean():.3f} | "
+            f"{summed[k].mean():.1f} ({censored[k]}) | {steps[k].mean():.0f} | "
+            f"{walls[k]:.0f} |"
+        )
+    lines += [
+        "",
+        "### The claims",
+        "",
+        "| claim | estimate (difference of means over runs) | 95% bootstrap CI | holds |",
+        "|---|---|---|---|",
+        _claim_row(
+            "1a: model fewer trials to plateau than no model (sum over agents)",
+            summed["dqn_model"],
+            summed["dqn_q"],
+            "below",
+        ),
+        _claim_row("1b: model early gain above no model", early["dqn_model"], early["dqn_q"]),
+        _claim_row(
+            "1c: model final gain at least no model's (CI above -5% of it)",
+            final["dqn_model"],
+            final["dqn_q"],
+            "noninf",
+        ),
+        _claim_row(
+            "3a: shared fewer trials to plateau than alone",
+            summed["dqn_shared"],
+            summed["dqn_model"],
+            "below",
+        ),
+        _claim_row("3b: shared early gain above alone", early["dqn_shared"], early["dqn_model"]),
+        "",
+    ]
     (out / "DQN.md").write_text("\n".join(lines) + "\n")
     fig = figures.gain_figure(
-        loaded, list(EXPERIMENT_CASES),
+        loaded,
+        list(EXPERIMENT_CASES),
         "DQN: no model, model alone, model shared by all (95% bands over runs)",
-        smooth=5, n_boot=500)
+        smooth=5,
+        n_boot=500,
+    )
     fig.savefig(out / "dqn_gain.png", dpi=120)
     plt.close(fig)
-    (out / "dqn_experiment.json").write_text(json.dumps(
-        {"map": Path(cfg["map"]).name, "runs": runs, "trials": trials, "step_cap": step_cap,
-         "train_every": train_every, "explore_trials": cfg["dqn"]["explore_trials"],
-         "wall_seconds": walls}, indent=2))
+    (out / "dqn_experiment.json").write_text(
+        json.dumps(
+            {
+                "map": Path(cfg["map"]).name,
+                "runs": runs,
+                "trials": trials,
+                "step_cap": step_cap,
+                "train_every": train_every,
+                "explore_trials": cfg["dqn"]["explore_trials"],
+                "wall_seconds": walls,
+            },
+            indent=2,
+        )
+    )
     return out / "DQN.md"
 
 
@@ -687,6 +835,7 @@ class DQNExperimentCommand:
     Table 1's agents, step cap 5000 (2-3 hours for 4 runs x 40 trials here)."""
 
     def execute(self) -> None:
-        report = dqn_experiment(self.runs, self.trials, self.out, self.quick, self.device,
-                                self.world)
+        report = dqn_experiment(
+            self.runs, self.trials, self.out, self.quick, self.device, self.world
+        )
         print(f"report: {report}")

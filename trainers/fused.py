@@ -134,8 +134,19 @@ def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
 
 
 @njit(cache=True, _nrt=False)
-def _world_step(x, a, goal, u_slip, u_puddle, next_state, moved, is_puddle, puddle_values,
-                thresholds, goal_reward):
+def _world_step(
+    x,
+    a,
+    goal,
+    u_slip,
+    u_puddle,
+    next_state,
+    moved,
+    is_puddle,
+    puddle_values,
+    thresholds,
+    goal_reward,
+):
     """`envs.world.transition` for one agent: (s_next, goal reward, puddle reward, term)."""
     branch = (1 if u_slip >= thresholds[0] else 0) + (1 if u_slip >= thresholds[1] else 0)
     s_next = next_state[x, moved[a, branch]]
@@ -194,8 +205,28 @@ def _sample(kind, pair, agent_pair, u, successor, count, pair_count, common, tas
 
 
 @njit(cache=True, _nrt=False)
-def _plan(n, x, a, s_next, reward, term, base, d_next, d_reward, d_term, d_seen, visited,
-          n_visited, q, purpose_key, S, n_plan, one_minus_alpha, alpha, gamma):
+def _plan(
+    n,
+    x,
+    a,
+    s_next,
+    reward,
+    term,
+    base,
+    d_next,
+    d_reward,
+    d_term,
+    d_seen,
+    visited,
+    n_visited,
+    q,
+    purpose_key,
+    S,
+    n_plan,
+    one_minus_alpha,
+    alpha,
+    gamma,
+):
     """Dyna-Q (`TabularBatch._plan`): record the real step, then n planning updates."""
     pair = x * 4 + a
     idx = n * S * 4 + pair
@@ -209,20 +240,55 @@ def _plan(n, x, a, s_next, reward, term, base, d_next, d_reward, d_term, d_seen,
         u = _uniform(base, purpose_key[U_PLAN + i])
         k = min(int(u * np.float32(nv)), max(nv - 1, 0))
         j = n * S * 4 + visited[n, k]
-        _q_update(q, j, d_reward[j], n * S + d_next[j], d_term[j], one_minus_alpha, alpha,
-                  gamma)
+        _q_update(q, j, d_reward[j], n * S + d_next[j], d_term[j], one_minus_alpha, alpha, gamma)
 
 
 @njit(cache=True)
 def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
     """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
     returns 1 + the last tick in which a row of the block acted (tick0 if none did)."""
-    (key, start, goal, group, p, trial_mode, horizon, budget, uses_model, visit_base,
-     purpose_key) = R
-    (s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps, q,
-     known_goal, metrics, visits, overflow) = X
-    (S, T1, step_cap, n_plan, valid_pairs, epsilon, one_minus_alpha, alpha, gamma, eta,
-     one_minus_eta) = C
+    (
+        key,
+        start,
+        goal,
+        group,
+        p,
+        trial_mode,
+        horizon,
+        budget,
+        uses_model,
+        visit_base,
+        purpose_key,
+    ) = R
+    (
+        s,
+        im_s,
+        im_len,
+        trial_real,
+        acc,
+        trials_done,
+        active,
+        real_steps,
+        imag_steps,
+        q,
+        known_goal,
+        metrics,
+        visits,
+        overflow,
+    ) = X
+    (
+        S,
+        T1,
+        step_cap,
+        n_plan,
+        valid_pairs,
+        epsilon,
+        one_minus_alpha,
+        alpha,
+        gamma,
+        eta,
+        one_minus_eta,
+    ) = C
     # Unpacked once: a tuple unpacked in the hot loop costs reference counts per array.
     next_state, moved, is_puddle, puddle_values, thresholds, goal_reward = W
     successor, count, used, pair_count, pairs_seen, common, task, eta_powers = M
@@ -270,9 +336,18 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
             qi = qrow + a
             if real:
                 s_next, r_goal, r_puddle, term = _world_step(
-                    x, a, goal[n], _uniform(base, purpose_key[U_WORLD]),
-                    _uniform(base, purpose_key[U_WORLD + 1]), next_state, moved, is_puddle,
-                    puddle_values, thresholds, goal_reward)
+                    x,
+                    a,
+                    goal[n],
+                    _uniform(base, purpose_key[U_WORLD]),
+                    _uniform(base, purpose_key[U_WORLD + 1]),
+                    next_state,
+                    moved,
+                    is_puddle,
+                    puddle_values,
+                    thresholds,
+                    goal_reward,
+                )
                 r_real = r_goal + r_puddle
                 _q_update(q, qi, r_real, n * S + s_next, term, one_minus_alpha, alpha, gamma)
                 if has_model:
@@ -286,9 +361,28 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                         ob_task[n_obs] = r_goal if _TASK_KIND == _GOAL else r_puddle
                         n_obs += 1
                 elif kind == DYNA:
-                    _plan(n, x, a, s_next, r_real, term, base, d_next, d_reward, d_term, d_seen,
-                          visited, n_visited, q, purpose_key, S, n_plan, one_minus_alpha,
-                          alpha, gamma)
+                    _plan(
+                        n,
+                        x,
+                        a,
+                        s_next,
+                        r_real,
+                        term,
+                        base,
+                        d_next,
+                        d_reward,
+                        d_term,
+                        d_seen,
+                        visited,
+                        n_visited,
+                        q,
+                        purpose_key,
+                        S,
+                        n_plan,
+                        one_minus_alpha,
+                        alpha,
+                        gamma,
+                    )
                     acc[n, 4] += n_plan
                     imag_steps[n] += n_plan
                 if term:
@@ -312,13 +406,21 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                 observed, s_im, r_im = pair_count[pair] > 0, 0, np.float32(0.0)
                 if observed:
                     observed, s_im, _, r_im = _sample(
-                        kind, pair, qi, _uniform(base, purpose_key[U_MODEL]), successor, count,
-                        pair_count, common, task, S)
+                        kind,
+                        pair,
+                        qi,
+                        _uniform(base, purpose_key[U_MODEL]),
+                        successor,
+                        count,
+                        pair_count,
+                        common,
+                        task,
+                        S,
+                    )
                 stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
-                    _q_update(q, qi, r_im, n * S + s_im, stop_im, one_minus_alpha, alpha,
-                              gamma)
+                    _q_update(q, qi, r_im, n * S + s_im, stop_im, one_minus_alpha, alpha, gamma)
                     acc[n, 4] += 1.0
                     imag_steps[n] += 1
                     length = im_len[n] + 1
@@ -455,8 +557,9 @@ def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
     for t in range(n_ticks):
         salts[t] = _tick_salt(tick0 + t)
     for b in prange(blocks.shape[0] - 1):
-        last[b] = _run_block(order[blocks[b]:blocks[b + 1]], tick0, salts, R, X, C, W,
-                             kind, M, Dm)
+        last[b] = _run_block(
+            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm
+        )
     return last.max()
 
 
@@ -501,41 +604,112 @@ class FusedEngine:
         starts = np.flatnonzero(np.diff(group[self.order])) + 1
         self.blocks = np.concatenate([[0], starts, [batch.n_rows]]).astype(np.int64)
         b = batch
-        self.R = (_np(b.streams.key), _np(b.start), _np(b.goal), _np(b.group), _np(b.p),
-                  _np(b.trial_mode), _np(b.horizon), _np(b.budget), _np(b.uses_model),
-                  _np(b._c.visit_base), _np(b.streams.purpose_key))
-        overflow = (b.model.overflowed.view(1) if isinstance(b.model, SlotModel)
-                    else torch.zeros(1, dtype=torch.bool))
-        self.X = (_np(b.s), _np(b.im_s), _np(b.im_len), _np(b.trial_real), _np(b.trial_acc),
-                  _np(b.trials_done), _np(b.active), _np(b.real_steps), _np(b.imag_steps),
-                  _np(b.q.view(-1)), _np(b.known_goal), _np(b.metrics), _np(b.visits),
-                  _np(overflow))
+        self.R = (
+            _np(b.streams.key),
+            _np(b.start),
+            _np(b.goal),
+            _np(b.group),
+            _np(b.p),
+            _np(b.trial_mode),
+            _np(b.horizon),
+            _np(b.budget),
+            _np(b.uses_model),
+            _np(b._c.visit_base),
+            _np(b.streams.purpose_key),
+        )
+        overflow = (
+            b.model.overflowed.view(1)
+            if isinstance(b.model, SlotModel)
+            else torch.zeros(1, dtype=torch.bool)
+        )
+        self.X = (
+            _np(b.s),
+            _np(b.im_s),
+            _np(b.im_len),
+            _np(b.trial_real),
+            _np(b.trial_acc),
+            _np(b.trials_done),
+            _np(b.active),
+            _np(b.real_steps),
+            _np(b.imag_steps),
+            _np(b.q.view(-1)),
+            _np(b.known_goal),
+            _np(b.metrics),
+            _np(b.visits),
+            _np(overflow),
+        )
         f32 = np.float32
-        self.C = (S, b.max_trials + 1, cfg.step_cap, cfg.planning_steps if b.dyna else 0,
-                  f32(b.valid_pairs), f32(cfg.epsilon), f32(1 - cfg.alpha), f32(cfg.alpha),
-                  f32(cfg.gamma), f32(cfg.eta), f32(1 - cfg.eta))
+        self.C = (
+            S,
+            b.max_trials + 1,
+            cfg.step_cap,
+            cfg.planning_steps if b.dyna else 0,
+            f32(b.valid_pairs),
+            f32(cfg.epsilon),
+            f32(1 - cfg.alpha),
+            f32(cfg.alpha),
+            f32(cfg.gamma),
+            f32(cfg.eta),
+            f32(1 - cfg.eta),
+        )
         self.W = kernel_tables(b.world)
         empty_i, empty_f = np.zeros(1, np.int64), np.zeros((1, 1), np.float32)
         md = b.model
         if isinstance(md, SlotModel):
             self.kind = SLOT
-            self.M = (_np(md.successor), _np(md.count), _np(md.used), _np(md.pair_count),
-                      _np(md.pairs_seen), _np(md.common), _np(md.task), _np(md.eta_powers))
+            self.M = (
+                _np(md.successor),
+                _np(md.count),
+                _np(md.used),
+                _np(md.pair_count),
+                _np(md.pairs_seen),
+                _np(md.common),
+                _np(md.task),
+                _np(md.eta_powers),
+            )
         elif isinstance(md, DenseModel):
             self.kind = DENSE
-            self.M = (np.zeros((1, 1), np.int64), _np(md.count), empty_i, _np(md.pair_count),
-                      _np(md.pairs_seen), _np(md.common), _np(md.task), _np(md.eta_powers))
+            self.M = (
+                np.zeros((1, 1), np.int64),
+                _np(md.count),
+                empty_i,
+                _np(md.pair_count),
+                _np(md.pairs_seen),
+                _np(md.common),
+                _np(md.task),
+                _np(md.eta_powers),
+            )
         else:
             self.kind = DYNA if b.dyna else NO_MODEL
-            self.M = (np.zeros((1, 1), np.int64), empty_i, empty_i, empty_i, empty_i, empty_f,
-                      empty_f, np.zeros(1, np.float32))
+            self.M = (
+                np.zeros((1, 1), np.int64),
+                empty_i,
+                empty_i,
+                empty_i,
+                empty_i,
+                empty_f,
+                empty_f,
+                np.zeros(1, np.float32),
+            )
         d = b.dyna_model
         if d is not None:
-            self.Dm = (_np(d.next_state), _np(d.reward), _np(d.terminal), _np(d.seen),
-                       _np(d.visited), _np(d.n_visited))
+            self.Dm = (
+                _np(d.next_state),
+                _np(d.reward),
+                _np(d.terminal),
+                _np(d.seen),
+                _np(d.visited),
+                _np(d.n_visited),
+            )
         else:
-            self.Dm = (empty_i, np.zeros(1, np.float32), np.zeros(1, np.bool_),
-                       np.zeros(1, np.bool_), np.zeros((1, 1), np.int64), empty_i)
+            self.Dm = (
+                empty_i,
+                np.zeros(1, np.float32),
+                np.zeros(1, np.bool_),
+                np.zeros(1, np.bool_),
+                np.zeros((1, 1), np.int64),
+                empty_i,
+            )
 
     def ticks(self, n_ticks: int) -> int:
         """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted
@@ -546,8 +720,19 @@ class FusedEngine:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         try:
             with numba.parallel_chunksize(1):  # blocks finish at different ticks: deal one
-                last = _run_ticks(self.order, self.blocks, b.tick, n_ticks, self.R, self.X,
-                                  self.C, self.W, self.kind, self.M, self.Dm)
+                last = _run_ticks(
+                    self.order,
+                    self.blocks,
+                    b.tick,
+                    n_ticks,
+                    self.R,
+                    self.X,
+                    self.C,
+                    self.W,
+                    self.kind,
+                    self.M,
+                    self.Dm,
+                )
         finally:
             numba.set_num_threads(previous)
         b.tick += n_ticks
@@ -586,8 +771,9 @@ def warm_up() -> float:
     from trainers.config import TrainConfig
 
     t0 = time.perf_counter()
-    cfg = TrainConfig(case=6, runs=1, trials=1, step_cap=5, map="maze9",
-                      agents="0,0:8,8;8,8:0,0", groups="all").resolved()
+    cfg = TrainConfig(
+        case=6, runs=1, trials=1, step_cap=5, map="maze9", agents="0,0:8,8;8,8:0,0", groups="all"
+    ).resolved()
     FusedEngine(TabularBatch([cfg]), threads=1).ticks(SYNC)
     return time.perf_counter() - t0
 

@@ -8,8 +8,9 @@ from kshare_torch.mdp import optimal_routes
 from kshare_torch.plots import map_text, plot_map
 
 
-def run_map(map: str = "puddle25", agents: str = "table1", out: str | None = None,
-            slip: float = 0.2) -> None:
+def run_map(
+    map: str = "puddle25", agents: str = "table1", out: str | None = None, slip: float = 0.2
+) -> None:
     """Print the map and, per agent, its optimal greedy route (value iteration, gamma 0.95).
 
     Args:
@@ -29,9 +30,11 @@ def run_map(map: str = "puddle25", agents: str = "table1", out: str | None = Non
         g, s = world.state(*goal), world.state(*start)
         routes.append(route)
         reached = "reaches goal" if route[-1] == g else "does NOT reach goal"
-        print(f"agent {i} {start}->{goal}: route {len(route) - 1} steps, {reached}, "
-              f"{'puddle free' if not puddle[route].any() else 'crosses puddles'}, "
-              f"optimal value {q[s].max():.3f}")
+        print(
+            f"agent {i} {start}->{goal}: route {len(route) - 1} steps, {reached}, "
+            f"{'puddle free' if not puddle[route].any() else 'crosses puddles'}, "
+            f"optimal value {q[s].max():.3f}"
+        )
     if out is not None:
         ax = plot_map(world, specs, routes)
         ax.figure.savefig(out, dpi=120, bbox_inches="tight")

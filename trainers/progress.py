@@ -11,8 +11,15 @@ class Progress:
     """A tqdm bar over trials, with real and imaginary steps per second."""
 
     def __init__(self, total: int, desc: str, enabled: bool = True):
-        self.bar = tqdm(total=total, desc=desc, unit="trial", disable=not enabled,
-                        dynamic_ncols=True, smoothing=0.1, mininterval=1.0)
+        self.bar = tqdm(
+            total=total,
+            desc=desc,
+            unit="trial",
+            disable=not enabled,
+            dynamic_ncols=True,
+            smoothing=0.1,
+            mininterval=1.0,
+        )
         self.t0 = time.perf_counter()
         self.base = 0
 

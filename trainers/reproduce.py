@@ -64,8 +64,14 @@ class ReproduceConfig:
 
 def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
     """Folder name -> resolved config, for every case the report reads."""
-    base = dict(runs=cfg.runs, trials=cfg.trials, seed=cfg.seed, device=cfg.device,
-                step_cap=cfg.step_cap, engine=cfg.engine)
+    base = dict(
+        runs=cfg.runs,
+        trials=cfg.trials,
+        seed=cfg.seed,
+        device=cfg.device,
+        step_cap=cfg.step_cap,
+        engine=cfg.engine,
+    )
     cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
     if cfg.trial_mode:
         for c in (3, 6):
@@ -96,15 +102,22 @@ def reproduce(cfg: ReproduceConfig) -> Path:
         t_train = time.perf_counter()
         try:
             workers = cfg.workers or min(os.cpu_count() or 1, 4)
-            train_many([todo[n] for n in names], [out / n for n in names],
-                                 cfg.progress, desc="reproduce",
-                                 checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES),
-                                 workers=workers)
+            train_many(
+                [todo[n] for n in names],
+                [out / n for n in names],
+                cfg.progress,
+                desc="reproduce",
+                checkpoints=Checkpointing(out, 0, CHECKPOINT_MINUTES),
+                workers=workers,
+            )
         except KeyboardInterrupt:
-            raise Interrupted("interrupted; finished cases and the last checkpoint are kept: "
-                              "run the same kshare reproduce command to continue") from None
+            raise Interrupted(
+                "interrupted; finished cases and the last checkpoint are kept: "
+                "run the same kshare reproduce command to continue"
+            ) from None
         timings[f"training {len(names)} cases, wall clock ({workers} workers)"] = round(
-            time.perf_counter() - t_train, 1)
+            time.perf_counter() - t_train, 1
+        )
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")

@@ -30,8 +30,9 @@ def check_out(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
     if out.is_dir() and any(out.iterdir()) and not force:
-        raise ConfigError(f"--out {out}: folder is not empty; choose a new folder or pass "
-                          "--force to overwrite it")
+        raise ConfigError(
+            f"--out {out}: folder is not empty; choose a new folder or pass --force to overwrite it"
+        )
     probe = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
     if not _writable(probe):
         raise ConfigError(f"--out {out}: {probe} is not writable; choose another folder")
@@ -42,8 +43,9 @@ def make_folder(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ConfigError(f"--out {out}: cannot create it ({err.strerror}); choose another "
-                          "folder") from None
+        raise ConfigError(
+            f"--out {out}: cannot create it ({err.strerror}); choose another folder"
+        ) from None
 
 
 def _writable(folder: Path) -> bool:
@@ -55,9 +57,14 @@ def check_world(cfg: TrainConfig) -> None:
     validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.agent_specs())
 
 
-def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
-               desc: str = "training", checkpoints: Checkpointing | None = None,
-               workers: int = 1) -> dict[Path, float]:
+def train_many(
+    cfgs: list[TrainConfig],
+    outs: list[Path],
+    progress: bool = True,
+    desc: str = "training",
+    checkpoints: Checkpointing | None = None,
+    workers: int = 1,
+) -> dict[Path, float]:
     """Train resolved configs, batching those that can share one tensor program.
 
     workers > 1 splits the configs into that many lanes of about equal estimated cost and
@@ -67,8 +74,10 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
     is there. Returns the wall seconds of the batch each folder was trained in.
     """
     if any(c.learner == "dqn" for c in cfgs):
-        raise ConfigError("--learner dqn: train DQN configs one at a time with "
-                          "trainers.run.train (or trainers.dqn.train_dqn)")
+        raise ConfigError(
+            "--learner dqn: train DQN configs one at a time with "
+            "trainers.run.train (or trainers.dqn.train_dqn)"
+        )
     checkpoints = checkpoints or Checkpointing()
     total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
     bar = Progress(total, desc, progress)
@@ -84,8 +93,14 @@ def train_many(cfgs: list[TrainConfig], outs: list[Path], progress: bool = True,
         bar.close()
 
 
-def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Checkpointing,
-                tag: str, threads: int = 1) -> dict[Path, float]:
+def _train_lane(
+    cfgs: list[TrainConfig],
+    outs: list[Path],
+    bar,
+    checkpoints: Checkpointing,
+    tag: str,
+    threads: int = 1,
+) -> dict[Path, float]:
     """Train configs one batch after another in this process (`threads`: the fused
     engine's)."""
     if all(torch.device(c.device).type == "cpu" for c in cfgs):
@@ -109,8 +124,9 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
                     try:
                         checkpoint.restore(batch, state)
                     except ConfigError as err:
-                        raise ConfigError(f"{path}: the checkpoint {err}; delete it to start "
-                                          "the run again") from None
+                        raise ConfigError(
+                            f"{path}: the checkpoint {err}; delete it to start the run again"
+                        ) from None
                     elapsed = state["extra"].get("elapsed", 0.0)
                     bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
         bar.start_batch()
@@ -119,8 +135,9 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
         def extra(names=names, elapsed=elapsed, t0=t0):
             return {"outs": names, "elapsed": elapsed + time.perf_counter() - t0}
 
-        saver = checkpoint.Checkpointer(batch, path, bar, checkpoints.every_trials,
-                                        checkpoints.minutes, extra)
+        saver = checkpoint.Checkpointer(
+            batch, path, bar, checkpoints.every_trials, checkpoints.minutes, extra
+        )
         if batch.cfg.engine == "fused":
             from trainers.fused import FusedEngine  # numba loads only when it is used
 
@@ -130,11 +147,16 @@ def _train_lane(cfgs: list[TrainConfig], outs: list[Path], bar, checkpoints: Che
         wall = elapsed + time.perf_counter() - t0
         for i, m in zip(members, batch.members, strict=True):
             cols, final = batch.member_results(m)
-            summary = {"wall_seconds": wall, "batch_rows": batch.n_rows, "ticks": batch.tick,
-                       "real_steps": int(cols["steps"].sum()),
-                       "imaginary_steps": int(cols["imaginary_steps"].sum())}
-            write_run(outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final,
-                      summary)
+            summary = {
+                "wall_seconds": wall,
+                "batch_rows": batch.n_rows,
+                "ticks": batch.tick,
+                "real_steps": int(cols["steps"].sum()),
+                "imaginary_steps": int(cols["imaginary_steps"].sum()),
+            }
+            write_run(
+                outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final, summary
+            )
             seconds[outs[i]] = wall
         if path is not None:
             path.unlink(missing_ok=True)
@@ -183,16 +205,22 @@ def _lane_worker(cfgs, outs, checkpoints, lane, queue) -> None:
         queue.put(("error", lane, f"{type(err).__name__}: {err}"))
 
 
-def _train_lanes(cfgs, outs, bar: Progress, checkpoints: Checkpointing, workers: int
-                 ) -> dict[Path, float]:
+def _train_lanes(
+    cfgs, outs, bar: Progress, checkpoints: Checkpointing, workers: int
+) -> dict[Path, float]:
     import multiprocessing as mp
 
     lanes = split_lanes(cfgs, workers)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    procs = [ctx.Process(target=_lane_worker, daemon=True,
-                         args=([cfgs[i] for i in lane], [outs[i] for i in lane], checkpoints,
-                               n, queue)) for n, lane in enumerate(lanes)]
+    procs = [
+        ctx.Process(
+            target=_lane_worker,
+            daemon=True,
+            args=([cfgs[i] for i in lane], [outs[i] for i in lane], checkpoints, n, queue),
+        )
+        for n, lane in enumerate(lanes)
+    ]
     for p in procs:
         p.start()
     done = [0] * len(lanes)
@@ -225,8 +253,14 @@ def default_out(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.label()}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True,
-          force: bool = False, every_trials: int = 0, minutes: float = 5.0) -> Path:
+def train(
+    cfg: TrainConfig,
+    out: str | Path | None = None,
+    progress: bool = True,
+    force: bool = False,
+    every_trials: int = 0,
+    minutes: float = 5.0,
+) -> Path:
     """Train one config and write its run folder; returns the folder.
 
     The folder gets config.json at once and `checkpoint.pt` while training, so an
@@ -249,8 +283,9 @@ def train(cfg: TrainConfig, out: str | Path | None = None, progress: bool = True
     return _train_folder(cfg, out, progress, every_trials, minutes)
 
 
-def resume(out: str | Path, progress: bool = True, every_trials: int = 0,
-           minutes: float = 5.0) -> Path:
+def resume(
+    out: str | Path, progress: bool = True, every_trials: int = 0, minutes: float = 5.0
+) -> Path:
     """Continue an interrupted `train` in its folder; the result equals an uninterrupted run."""
     out = Path(out)
     if is_complete(out):
@@ -258,15 +293,18 @@ def resume(out: str | Path, progress: bool = True, every_trials: int = 0,
     try:
         cfg = config_from_dict(json.loads((out / "config.json").read_text())).resolved()
     except (OSError, ValueError, TypeError) as err:
-        raise ConfigError(f"--resume {out}: no readable config.json there ({err}); give the "
-                          "folder of an interrupted kshare run") from None
+        raise ConfigError(
+            f"--resume {out}: no readable config.json there ({err}); give the "
+            "folder of an interrupted kshare run"
+        ) from None
     if not (out / "checkpoint-0.pt").is_file():
         print(f"{out}: no checkpoint yet; starting the run from the beginning")
     return _train_folder(cfg, out, progress, every_trials, minutes)
 
 
-def _train_folder(cfg: TrainConfig, out: Path, progress: bool, every_trials: int,
-                  minutes: float) -> Path:
+def _train_folder(
+    cfg: TrainConfig, out: Path, progress: bool, every_trials: int, minutes: float
+) -> Path:
     checkpoints = Checkpointing(out, every_trials, minutes)
     try:
         if cfg.learner == "dqn":
@@ -276,13 +314,20 @@ def _train_folder(cfg: TrainConfig, out: Path, progress: bool, every_trials: int
         else:
             # One config: the fused engine spreads its groups over every core (no result
             # depends on it); the torch engine runs one batch in this process either way.
-            train_many([cfg], [out], progress, desc=cfg.label(), checkpoints=checkpoints,
-                       workers=min(os.cpu_count() or 1, 4))
+            train_many(
+                [cfg],
+                [out],
+                progress,
+                desc=cfg.label(),
+                checkpoints=checkpoints,
+                workers=min(os.cpu_count() or 1, 4),
+            )
     except KeyboardInterrupt:
         kept = (out / "checkpoint-0.pt").is_file()
         state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"
-        raise Interrupted(f"interrupted; {state}: continue with kshare run --resume {out}"
-                          ) from None
+        raise Interrupted(
+            f"interrupted; {state}: continue with kshare run --resume {out}"
+        ) from None
     return out
 
 

@@ -36,8 +36,22 @@ METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", 
 U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
 U_PLAN = U_MODEL + 1
 
-BATCH_FIELDS = ("learner", "map", "slip", "alpha", "gamma", "eta", "epsilon", "step_cap",
-                "planning_steps", "model", "model_slots", "seed", "device", "engine")
+BATCH_FIELDS = (
+    "learner",
+    "map",
+    "slip",
+    "alpha",
+    "gamma",
+    "eta",
+    "epsilon",
+    "step_cap",
+    "planning_steps",
+    "model",
+    "model_slots",
+    "seed",
+    "device",
+    "engine",
+)
 """Fields that must agree for configs to share one batch; the others may differ per row."""
 
 
@@ -59,10 +73,30 @@ class _Constants:
     one: torch.Tensor
 
 
-ROW_STATE = ("start", "goal", "group", "p", "trial_mode", "horizon", "budget", "uses_model",
-             "run_index", "agent_index", "rows", "row_base", "visit_base", "s", "im_s",
-             "im_len", "trial_real", "trial_acc", "trials_done", "active", "real_steps",
-             "imag_steps")
+ROW_STATE = (
+    "start",
+    "goal",
+    "group",
+    "p",
+    "trial_mode",
+    "horizon",
+    "budget",
+    "uses_model",
+    "run_index",
+    "agent_index",
+    "rows",
+    "row_base",
+    "visit_base",
+    "s",
+    "im_s",
+    "im_len",
+    "trial_real",
+    "trial_acc",
+    "trials_done",
+    "active",
+    "real_steps",
+    "imag_steps",
+)
 """The tick's per-row vectors: `compact` keeps the acting rows' entries of each."""
 
 COMPACT_BELOW = 0.75
@@ -101,9 +135,21 @@ class TabularBatch:
         self.world = world or load_map(base.map, slip=base.slip, device=dev)
         self.dyna = base.learner == "dyna"
         S = self.world.n_states
-        rows: dict[str, list] = {k: [] for k in ("start", "goal", "group", "run", "agent", "p",
-                                                 "trial_mode", "horizon", "budget",
-                                                 "uses_model")}
+        rows: dict[str, list] = {
+            k: []
+            for k in (
+                "start",
+                "goal",
+                "group",
+                "run",
+                "agent",
+                "p",
+                "trial_mode",
+                "horizon",
+                "budget",
+                "uses_model",
+            )
+        }
         snaps = []
         self.members: list[Member] = []
         n_rows, n_groups = 0, 0
@@ -127,8 +173,7 @@ class TabularBatch:
                     rows["uses_model"].append(cfg.learner == "kshare")
                     snaps.append(list(cfg.snapshot_trials))
             size = cfg.runs * len(agents)
-            self.members.append(Member(cfg, n_rows, n_rows + size, len(agents), g_count,
-                                       n_groups))
+            self.members.append(Member(cfg, n_rows, n_rows + size, len(agents), g_count, n_groups))
             n_rows += size
             n_groups += cfg.runs * g_count
         t = {k: torch.tensor(v, device=dev) for k, v in rows.items()}
@@ -190,8 +235,7 @@ class TabularBatch:
             visit_base=((self.rows[:, None] * self.n_bands + band) * S).reshape(-1),
             row4=self.row_base * 4,
             common_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if c], device=dev),
-            task_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if not c],
-                                  device=dev),
+            task_idx=torch.tensor([i for i, c in enumerate(COMMON_KINDS) if not c], device=dev),
             one=torch.ones((), dtype=torch.long, device=dev),
         )
         self._u_block: tuple[int, torch.Tensor] | None = None
@@ -202,10 +246,19 @@ class TabularBatch:
             self.dyna_model = LastObservationModel(n_rows, S, dev)
         elif bool(self.uses_model.any()):
             n_common = int(self.common_kinds.sum())
-            args = (self.group, S, self.valid_pairs, base.eta, n_common,
-                    len(COMMON_KINDS) - n_common)
-            self.model = (SlotModel(*args, slots=base.model_slots) if base.model == "slot"
-                          else DenseModel(*args))
+            args = (
+                self.group,
+                S,
+                self.valid_pairs,
+                base.eta,
+                n_common,
+                len(COMMON_KINDS) - n_common,
+            )
+            self.model = (
+                SlotModel(*args, slots=base.model_slots)
+                if base.model == "slot"
+                else DenseModel(*args)
+            )
 
     # --- one tick -------------------------------------------------------------------------
 
@@ -229,11 +282,18 @@ class TabularBatch:
     def _row_views(self) -> list[tuple[object, str]]:
         """(owner, attribute) of every per-row vector outside ROW_STATE: constants of the
         tick and of the model, which a subset of rows selects from but never changes."""
-        views = [(self._c, "rowT"), (self._c, "row_dummy"), (self._c, "row4"),
-                 (self.streams, "key")]
+        views = [
+            (self._c, "rowT"),
+            (self._c, "row_dummy"),
+            (self._c, "row4"),
+            (self.streams, "key"),
+        ]
         if self.model is not None:
-            views += [(self.model, "group"), (self.model, "group_base4"),
-                      (self.model, "agent_index")]
+            views += [
+                (self.model, "group"),
+                (self.model, "group_base4"),
+                (self.model, "agent_index"),
+            ]
         return views
 
     def compact(self) -> None:
@@ -258,9 +318,9 @@ class TabularBatch:
         for owner, k, every_row in self._full_views:
             setattr(owner, k, every_row[rows])
         full = self._full
-        self.retired = torch.stack([full["trials_done"].sum(), full["real_steps"].sum(),
-                                    full["imag_steps"].sum()]) - torch.stack(
-            [self.trials_done.sum(), self.real_steps.sum(), self.imag_steps.sum()])
+        self.retired = torch.stack(
+            [full["trials_done"].sum(), full["real_steps"].sum(), full["imag_steps"].sum()]
+        ) - torch.stack([self.trials_done.sum(), self.real_steps.sum(), self.imag_steps.sum()])
         self._u_block = None  # its rows were the old working set
 
     def expand(self) -> None:
@@ -308,18 +368,24 @@ class TabularBatch:
             choice = u[:, U_CHOICE] < self.p
             real = torch.where(self.trial_mode, self.trial_real, choice)
             # A fresh rollout starts from the real state (step mode) or the start (trial).
-            im_s = torch.where(self.im_len == 0, torch.where(self.trial_mode, self.start,
-                                                             self.s), self.im_s)
+            im_s = torch.where(
+                self.im_len == 0, torch.where(self.trial_mode, self.start, self.s), self.im_s
+            )
             x = torch.where(real, self.s, im_s)
             real_act = active & real
         else:
             x = self.s
             real_act = active
         rx = self.row_base + x  # the row-state index into q.view(-1, 4)
-        a = epsilon_greedy(self.q.view(-1, 4).index_select(0, rx), u[:, U_EXPLORE],
-                           u[:, U_ACTION], u[:, U_TIE], cfg.epsilon)
+        a = epsilon_greedy(
+            self.q.view(-1, 4).index_select(0, rx),
+            u[:, U_EXPLORE],
+            u[:, U_ACTION],
+            u[:, U_TIE],
+            cfg.epsilon,
+        )
         qi = rx * 4 + a  # the flat index of Q(x, a) in each row's table
-        s_real, rewards, term = self.world_step(x, a, u[:, U_WORLD:U_WORLD + N_DRAWS])
+        s_real, rewards, term = self.world_step(x, a, u[:, U_WORLD : U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
         if model is not None:
             imag = active & ~real
@@ -327,13 +393,25 @@ class TabularBatch:
             s_im, r_im, observed, succ = model.sample_pairs(pair, qi, u[:, U_MODEL])
             stop_im = self.known_goal[self.row_base + s_im]
             imag_ok = imag & observed
-            q_update_flat(self.q, qi, torch.where(real, r_real, r_im),
-                          self.row_base + torch.where(real, s_real, s_im),
-                          torch.where(real, term, stop_im), real_act | imag_ok, cfg.alpha,
-                          cfg.gamma)
-            model.observe_pairs(pair, qi, s_real, rewards.index_select(1, c.common_idx),
-                                rewards.index_select(1, c.task_idx),
-                                real_act & self.uses_model, succ=succ)
+            q_update_flat(
+                self.q,
+                qi,
+                torch.where(real, r_real, r_im),
+                self.row_base + torch.where(real, s_real, s_im),
+                torch.where(real, term, stop_im),
+                real_act | imag_ok,
+                cfg.alpha,
+                cfg.gamma,
+            )
+            model.observe_pairs(
+                pair,
+                qi,
+                s_real,
+                rewards.index_select(1, c.common_idx),
+                rewards.index_select(1, c.task_idx),
+                real_act & self.uses_model,
+                succ=succ,
+            )
             # Rollouts end at a known own goal, an unobserved pair, or after the horizon.
             length = torch.where(imag_ok, self.im_len + 1, 0)
             rollout_end = imag & (~observed | stop_im | (length >= self.horizon))
@@ -342,15 +420,20 @@ class TabularBatch:
             self.trial_acc[:, 4] += imag_ok
             self.imag_steps += imag_ok
         else:
-            q_update_flat(self.q, qi, r_real, self.row_base + s_real, term, real_act,
-                          cfg.alpha, cfg.gamma)
+            q_update_flat(
+                self.q, qi, r_real, self.row_base + s_real, term, real_act, cfg.alpha, cfg.gamma
+            )
             if self.dyna:
                 self._plan(x, a, s_real, r_real, term, real_act, u)
-        self.known_goal[torch.where(real_act & term, self.row_base + s_real,
-                                    self.known_goal.shape[0] - 1)] = True
+        self.known_goal[
+            torch.where(real_act & term, self.row_base + s_real, self.known_goal.shape[0] - 1)
+        ] = True
         # Rows that did not act count in the dummy entry (never read).
-        self.visits.index_put_((torch.where(real_act, self.visit_base + x,
-                                            self.visits.shape[0] - 1),), c.one, accumulate=True)
+        self.visits.index_put_(
+            (torch.where(real_act, self.visit_base + x, self.visits.shape[0] - 1),),
+            c.one,
+            accumulate=True,
+        )
         self.real_steps += real_act
 
         acc = self.trial_acc
@@ -358,12 +441,18 @@ class TabularBatch:
         acc[:, 1] += torch.where(real_act, r_real, 0.0)
         acc[:, 2] += real_act & (rewards[:, 1] != 0)
         acc[:, 3] = term
-        acc[:, 5] = (model.coverage() if model is not None
-                     else self.dyna_model.coverage(self.valid_pairs) if self.dyna else 0.0)
+        acc[:, 5] = (
+            model.coverage()
+            if model is not None
+            else self.dyna_model.coverage(self.valid_pairs)
+            if self.dyna
+            else 0.0
+        )
         ended = real_act & (term | (acc[:, 0] >= cfg.step_cap))
         # Every row writes its record; rows whose trial goes on write to the dummy column.
         self.metrics.view(-1, len(METRICS)).index_copy_(
-            0, torch.where(ended, c.rowT + self.trials_done, c.row_dummy), acc)
+            0, torch.where(ended, c.rowT + self.trials_done, c.row_dummy), acc
+        )
         self.trials_done += ended
         self.visit_base = c.visit_base.index_select(0, c.rowT + self.trials_done)
         self.s = torch.where(ended, self.start, torch.where(real_act, s_real, self.s))
@@ -387,11 +476,19 @@ class TabularBatch:
         model.observe(s, a, s_next, reward, term, real_act)
         if n == 0:
             return
-        idx, ps_next, pr, pterm = model.draw_flat(u[:, U_PLAN:U_PLAN + n])  # [N, n] each
+        idx, ps_next, pr, pterm = model.draw_flat(u[:, U_PLAN : U_PLAN + n])  # [N, n] each
         rs_next = self.row_base[:, None] + ps_next
         for i in range(n):
-            q_update_flat(self.q, idx[:, i], pr[:, i], rs_next[:, i], pterm[:, i], real_act,
-                          self.cfg.alpha, self.cfg.gamma)
+            q_update_flat(
+                self.q,
+                idx[:, i],
+                pr[:, i],
+                rs_next[:, i],
+                pterm[:, i],
+                real_act,
+                self.cfg.alpha,
+                self.cfg.gamma,
+            )
         self.trial_acc[:, 4] += real_act * n
         self.imag_steps += real_act * n
 
@@ -425,10 +522,12 @@ class TabularBatch:
         """The trial table (as columns) and final.pt contents of one config."""
         cfg, R, A, S = m.cfg, m.cfg.runs, m.n_agents, self.n_states
         rows = slice(m.start, m.stop)
-        rec = self.metrics[rows, :cfg.trials].cpu()  # [R*A, T, F]
-        cols = {"run": self.run_index[rows].cpu()[:, None].expand(-1, cfg.trials),
-                "agent": self.agent_index[rows].cpu()[:, None].expand(-1, cfg.trials),
-                "trial": torch.arange(cfg.trials)[None, :].expand(R * A, -1)}
+        rec = self.metrics[rows, : cfg.trials].cpu()  # [R*A, T, F]
+        cols = {
+            "run": self.run_index[rows].cpu()[:, None].expand(-1, cfg.trials),
+            "agent": self.agent_index[rows].cpu()[:, None].expand(-1, cfg.trials),
+            "trial": torch.arange(cfg.trials)[None, :].expand(R * A, -1),
+        }
         for i, name in enumerate(METRICS):
             cols[name] = rec[..., i]
         visits = self.visits[:-1].view(self.n_rows, self.n_bands, S)[rows].cpu()
@@ -447,9 +546,11 @@ class TabularBatch:
         if self.dyna_model is not None:
             d = self.dyna_model
             span = slice(m.start * S * 4, m.stop * S * 4)
-            return {"next_state": d.next_state[span].view(R, A, S, 4).cpu().clone(),
-                    "reward": d.reward[span].view(R, A, S, 4).cpu().clone(),
-                    "n_visited": d.n_visited[m.start:m.stop].view(R, A).cpu().clone()}
+            return {
+                "next_state": d.next_state[span].view(R, A, S, 4).cpu().clone(),
+                "reward": d.reward[span].view(R, A, S, 4).cpu().clone(),
+                "n_visited": d.n_visited[m.start : m.stop].view(R, A).cpu().clone(),
+            }
         if self.model is None or m.cfg.learner != "kshare":
             return {}
         md = self.model
@@ -459,12 +560,14 @@ class TabularBatch:
         w = md.n_successors
         # clone: a view would save the whole batch's table (every member and the dummy row
         # the torch engine writes to) into this member's final.pt.
-        out = {"common_reward": md.common[g0 * w:g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
-               "task_reward": md.task[a0 * w:a1 * w].view(R, A, S, 4, w, -1).cpu().clone(),
-               "group": self.group[m.start:m.stop].view(R, A).cpu() - m.group_offset
-               - torch.arange(R)[:, None] * G}
+        out = {
+            "common_reward": md.common[g0 * w : g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
+            "task_reward": md.task[a0 * w : a1 * w].view(R, A, S, 4, w, -1).cpu().clone(),
+            "group": self.group[m.start : m.stop].view(R, A).cpu()
+            - m.group_offset
+            - torch.arange(R)[:, None] * G,
+        }
         if isinstance(md, SlotModel):
             out["successor"] = md.successor[g0:g1].view(R, G, S, 4, w).to(torch.int32).cpu()
-        out["count"] = md.count[g0 * w:g1 * w].view(R, G, S, 4, w).to(torch.int32).cpu()
+        out["count"] = md.count[g0 * w : g1 * w].view(R, G, S, 4, w).to(torch.int32).cpu()
         return out
-

@@ -38,8 +38,7 @@ def check_logger(kind: str) -> None:
         raise ConfigError(f"--logger {kind}: choose one of {', '.join(LOGGERS)}")
     module = EXTRA.get(kind)
     if module is not None and importlib.util.find_spec(module) is None:
-        raise ConfigError(f"--logger {kind}: needs the {kind} extra; "
-                          f"pip install -e .[{kind}]")
+        raise ConfigError(f"--logger {kind}: needs the {kind} extra; pip install -e .[{kind}]")
 
 
 def make_logger(kind: str, logger_dir: str | Path, name: str):
@@ -112,8 +111,9 @@ def _close(logger, kind: str) -> None:
         mlflow.end_run()
 
 
-def log_run(folder: str | Path, kind: str, logger_dir: str | Path | None = None,
-            name: str | None = None) -> Path | None:
+def log_run(
+    folder: str | Path, kind: str, logger_dir: str | Path | None = None, name: str | None = None
+) -> Path | None:
     """Log a complete run folder: per-trial scalars and config.json as hyperparameters.
 
     logger_dir defaults to the folder's logs/, name to the folder's name. Returns the
@@ -138,8 +138,9 @@ def claim_scalars(claims) -> dict[str, float]:
     from kshare_torch.claims import claim_verdicts
 
     out = {f"claims/{c.label}": float(c.holds) for c in claims if c.holds is not None}
-    out.update({f"claims/{n}": float(v) for n, v in claim_verdicts(claims).items()
-                if v is not None})
+    out.update(
+        {f"claims/{n}": float(v) for n, v in claim_verdicts(claims).items() if v is not None}
+    )
     return out
 
 
@@ -148,13 +149,18 @@ def verdict_table(claims) -> str:
     rows = ["| claim | verdict | estimate [95% CI] | statement |", "|---|---|---|---|"]
     for c in claims:
         verdict = {True: "holds", False: "fails", None: "not evaluated"}[c.holds]
-        rows.append(f"| {c.label} | {verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] "
-                    f"| {c.text} |")
+        rows.append(
+            f"| {c.label} | {verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] | {c.text} |"
+        )
     return "\n".join(rows)
 
 
-def log_reproduction(results_dir: str | Path, kind: str, logger_dir: str | Path | None = None,
-                     settings: dict | None = None) -> Path | None:
+def log_reproduction(
+    results_dir: str | Path,
+    kind: str,
+    logger_dir: str | Path | None = None,
+    settings: dict | None = None,
+) -> Path | None:
     """Log a `kshare reproduce` results folder: one experiment per case folder (named after
     it, so a tracker overlays the cases' curves) and one named "claims" with the verdicts.
 
