@@ -69,7 +69,9 @@ class Claim:
     all its parts hold. estimate, low, high: the statistic and its 95% bootstrap interval
     over runs (NaN when not evaluated). holds: True / False, or None for "not evaluated"
     (a case it needs is missing). rule: the decision rule in words. detail: what was
-    compared, or why it was not evaluated.
+    compared, or why it was not evaluated. supporting: a part reported as supporting
+    evidence only, which does not enter the claim's verdict (`claim_verdicts`): claim 3's
+    parts in real steps (3g-3i, issue 15), beside the trial-based parts the verdict rests on.
     """
 
     number: int
@@ -81,6 +83,7 @@ class Claim:
     detail: str
     part: str = ""
     rule: str = ""
+    supporting: bool = False
 
     @property
     def label(self) -> str:
@@ -244,6 +247,18 @@ def evaluate_claims(
             b,
             "above",
         )
+    for i, (a, b) in enumerate(steps):
+        cmp(
+            3,
+            "ghi"[i],
+            f"sharing lowers the cost of learning: summed real steps to plateau, {a} below "
+            f"{b} (supporting evidence, not part of claim 3's verdict)",
+            "steps_plateau_sum",
+            a,
+            b,
+            "below",
+        )
+        c[-1].supporting = True
     for i, (a, b) in enumerate([("case8", "case7"), ("case9", "case8")]):
         cmp(
             4,
@@ -314,9 +329,10 @@ def _optimality_claims(
 
 def claim_verdicts(claims: list[Claim]) -> dict[int, bool | None]:
     """Verdict per SPEC claim: True when all parts hold, False when any part fails, None when
-    no part fails but some are not evaluated."""
+    no part fails but some are not evaluated. Supporting parts (`Claim.supporting`) are left
+    out."""
     out: dict[int, bool | None] = {}
     for n in sorted({c.number for c in claims}):
-        hs = [c.holds for c in claims if c.number == n]
+        hs = [c.holds for c in claims if c.number == n and not c.supporting]
         out[n] = False if False in hs else (None if None in hs else True)
     return out

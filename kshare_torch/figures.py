@@ -130,8 +130,48 @@ def fig5_gain_cases_3_6(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure
     return gain_figure(runs, ["case3", "case4", "case5", "case6"], "Fig. 5: cases 3-6", smooth)
 
 
-def fig6_imaginary_steps(runs: Mapping[str, Any]) -> Figure | None:
-    """Fig. 6: accumulated imaginary steps per agent against real trials, cases 3-6."""
+FIG6_TRIAL_CASES = ("case3_trial", "case6_trial")
+"""Fig. 6 is drawn from these trial-mode runs, where the imaginary steps are the learner's
+choice; in step mode their ratio to real steps is fixed near (1 - p) / p by construction."""
+
+
+def fig6_imaginary_steps(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
+    """Fig. 6: imaginary steps in the trial-mode runs (case3_trial, case6_trial).
+
+    Left: accumulated imaginary steps per agent against real trials; right: imaginary steps
+    per real step of each trial (trailing mean of `smooth`), with step mode's fixed
+    (1 - p) / p as a dotted line. Without trial-mode runs, the step-mode figure of cases 3-6
+    (accumulated imaginary steps) is drawn instead.
+    """
+    trial = [c for c in FIG6_TRIAL_CASES if c in runs]
+    if not trial:
+        return _fig6_step_mode(runs)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for case in trial:
+        im = stats.metric_matrix(runs[case].trials, "imaginary_steps")  # [R, A, T]
+        real = stats.metric_matrix(runs[case].trials, "steps")
+        x = np.arange(1, im.shape[-1] + 1)
+        _band(ax1, x, np.cumsum(im, axis=-1).mean(axis=1), _label(case))
+        ratio = stats.moving_average(im.sum(axis=1), smooth) / np.maximum(
+            stats.moving_average(real.sum(axis=1), smooth), 1
+        )
+        _band(ax2, x, ratio, _label(case))
+    p = runs[trial[0]].config.get("p")
+    if p:
+        ax2.axhline((1 - p) / p, color="k", ls=":", lw=1, label="step mode, (1 - p) / p")
+    ax1.set_ylabel("accumulated imaginary steps (mean per agent)")
+    ax2.set_ylabel(f"imaginary per real step (trailing mean of {smooth} trials)")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("real trial")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("Fig. 6: imaginary steps chosen by the learner (trial mode)")
+    fig.tight_layout()
+    return fig
+
+
+def _fig6_step_mode(runs: Mapping[str, Any]) -> Figure | None:
+    """Accumulated imaginary steps per agent against real trials, cases 3-6 (step mode)."""
     present = _need(runs, ["case3", "case4", "case5", "case6"], "Fig. 6")
     if present is None:
         return None
@@ -180,7 +220,9 @@ PLATEAU_CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
 def plateau_table(
     runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
 ) -> list[dict] | None:
-    """Per case: summed trials to plateau (mean over runs, 95% interval), censored agent-runs.
+    """Per case: summed trials to plateau (mean over runs, 95% interval), censored agent-runs,
+    and summed real steps until plateau (`stats.steps_to_plateau`; steps_mean, steps_low,
+    steps_high).
 
     None when case 1 (which sets the levels) is missing.
     """
@@ -196,6 +238,9 @@ def plateau_table(
             continue
         n, cens = stats.trials_to_plateau(g, levels)
         est, low, high = stats.bootstrap_ci(n.sum(axis=1))
+        steps = stats.metric_matrix(runs[case].trials, "steps")
+        st = stats.steps_to_plateau(g, steps, levels)[0].sum(axis=1)
+        s_est, s_low, s_high = stats.bootstrap_ci(st)
         rows.append(
             {
                 "case": case,
@@ -205,13 +250,17 @@ def plateau_table(
                 "censored": int(cens.sum()),
                 "agent_runs": int(cens.size),
                 "trials": g.shape[-1],
+                "steps_mean": s_est,
+                "steps_low": s_low,
+                "steps_high": s_high,
             }
         )
     return rows
 
 
 def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
-    """Fig. 8: summed (over agents) real trials to plateau, mean and 95% interval over runs.
+    """Fig. 8: summed (over agents) real trials (left) and real steps (right) to plateau,
+    mean and 95% interval over runs.
 
     Hatched bars have censored agents (counted at T, so the bar is a lower bound); the label
     above says how many agent-runs.
@@ -220,25 +269,36 @@ def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
     if not rows:
         log.info("skipping Fig. 8: case 1 (the plateau levels) missing")
         return None
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     x = np.arange(len(rows))
-    mean = np.array([r["mean"] for r in rows])
-    err = np.array([[r["mean"] - r["low"] for r in rows], [r["high"] - r["mean"] for r in rows]])
-    bars = ax.bar(x, mean, yerr=err, capsize=4, color="tab:blue", alpha=0.8)
-    for bar, r in zip(bars, rows, strict=True):
-        if r["censored"]:
-            bar.set_hatch("//")
-            ax.annotate(
-                f"{r['censored']}/{r['agent_runs']} censored",
-                (bar.get_x() + bar.get_width() / 2, r["high"]),
-                ha="center",
-                va="bottom",
-                fontsize=8,
-            )
-    ax.set_xticks(x, [_label(r["case"]) for r in rows], rotation=20, ha="right")
-    ax.set_ylabel("real trials to plateau, summed over agents")
-    ax.set_title("Fig. 8: trials to plateau (90% of case 1's final gain)")
-    ax.grid(alpha=0.3, axis="y")
+    for ax, key, colour, ylabel in (
+        (axes[0], "", "tab:blue", "real trials to plateau, summed over agents"),
+        (axes[1], "steps_", "tab:orange", "real steps to plateau, summed over agents"),
+    ):
+        mean = np.array([r[key + "mean"] for r in rows])
+        err = np.array(
+            [
+                [r[key + "mean"] - r[key + "low"] for r in rows],
+                [r[key + "high"] - r[key + "mean"] for r in rows],
+            ]
+        )
+        bars = ax.bar(x, mean, yerr=err, capsize=4, color=colour, alpha=0.8)
+        for bar, r in zip(bars, rows, strict=True):
+            if r["censored"]:
+                bar.set_hatch("//")
+                ax.annotate(
+                    f"{r['censored']}/{r['agent_runs']} censored",
+                    (bar.get_x() + bar.get_width() / 2, r[key + "high"]),
+                    ha="center",
+                    va="bottom",
+                    fontsize=8,
+                )
+        ax.set_xticks(x, [_label(r["case"]) for r in rows], rotation=20, ha="right")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_title("in real trials")
+    axes[1].set_title("in real steps (the trials counted on the left)")
+    fig.suptitle("Fig. 8: trials and real steps to plateau (90% of case 1's final gain)")
     fig.tight_layout()
     return fig
 
@@ -267,9 +327,23 @@ def fig12_cases_7_9(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | N
     return fig
 
 
-def snapshot_indices(snapshots: Sequence[int], k: int = 3) -> list[int]:
-    """Indices of k snapshot trials spread over the list (all of them when there are <= k)."""
-    n = len(snapshots)
+EARLY_SNAPSHOTS = (1, 3, 10)
+"""Fig. 13 shows these snapshot trials when the run recorded all of them (issue 15): the
+model built from one side, two or four, before the visits saturate."""
+
+
+def snapshot_indices(
+    snapshots: Sequence[int], k: int = 3, prefer: Sequence[int] | None = EARLY_SNAPSHOTS
+) -> list[int]:
+    """Indices of the snapshot trials Fig. 13 shows.
+
+    The trials of `prefer` (the early ones) when every one of them was recorded; otherwise
+    k snapshot trials spread over the list (all of them when there are <= k).
+    """
+    snaps = [int(t) for t in snapshots]
+    if prefer and all(t in snaps for t in prefer):
+        return [snaps.index(t) for t in prefer]
+    n = len(snaps)
     if n <= k:
         return list(range(n))
     return sorted({int(round(i)) for i in np.linspace(0, n - 1, k)})
@@ -277,6 +351,10 @@ def snapshot_indices(snapshots: Sequence[int], k: int = 3) -> list[int]:
 
 def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
     """Fig. 13: cells visited by any agent before three snapshot trials, cases 7-9.
+
+    The snapshots are the early trials EARLY_SNAPSHOTS (1, 3, 10) when the runs recorded
+    them (config snapshot_trials), else three spread over the recorded ones
+    (`snapshot_indices`).
 
     Rows are cases, columns snapshot trials; counts are summed over agents and runs, on a
     log colour scale shared by a row; unvisited cells are white.
@@ -378,6 +456,40 @@ def fig2_map(
     return fig
 
 
+STARTS_GOALS_CASES = ("case7", "case8", "case9")
+
+
+def fig9_11_starts_goals(
+    runs: Mapping[str, Any], world_loader: Callable[[dict], Any] | None = None
+) -> Figure | None:
+    """Figs. 9-11: the starts (circles) and goals (stars) of cases 7, 8 and 9 on the map,
+    one panel per case, from each run folder's config.json `agents`.
+
+    None when no case 7-9 is loaded, or plot_map or the run's map is not available.
+    """
+    present = _need(runs, list(STARTS_GOALS_CASES), "Figs. 9-11")
+    if present is None:
+        return None
+    try:
+        from kshare_torch.plots import plot_map
+
+        if world_loader is None:
+            world_loader = default_world_loader
+        worlds = [world_loader(runs[c].config) for c in present]
+    except (ImportError, ValueError, OSError) as e:
+        log.info("skipping Figs. 9-11: %s", e)
+        return None
+    fig, axes = plt.subplots(1, len(present), figsize=(5 * len(present), 5), squeeze=False)
+    number = {"case7": 9, "case8": 10, "case9": 11}
+    for ax, case, world in zip(axes[0], present, worlds, strict=True):
+        agents = [((sx, sy), (gx, gy)) for sx, sy, gx, gy in runs[case].config["agents"]]
+        plot_map(world, agents, ax=ax)
+        ax.set_title(f"Fig. {number[case]}: {_label(case)}, {len(agents)} agents", fontsize=10)
+    fig.suptitle("Figs. 9-11: starts (circles) and goals (stars) of cases 7-9")
+    fig.tight_layout()
+    return fig
+
+
 FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {
     "fig2_map": fig2_map,
     "fig4_gain_cases_1_3": fig4_gain_cases_1_3,
@@ -385,6 +497,7 @@ FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {
     "fig6_imaginary_steps": fig6_imaginary_steps,
     "fig7_visits_agent1_case3": fig7_visits_agent1_case3,
     "fig8_trials_to_plateau": fig8_trials_to_plateau,
+    "fig9_11_starts_goals": fig9_11_starts_goals,
     "fig12_cases_7_9": fig12_cases_7_9,
     "fig13_visits_cases_7_9": fig13_visits_cases_7_9,
     "fig_step_vs_trial": fig_step_vs_trial,

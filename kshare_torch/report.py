@@ -174,6 +174,115 @@ def upper_left_share(run: Any, agent: int = 0) -> np.ndarray:
     return (v * above).sum(axis=1) / np.maximum(v.sum(axis=1), 1)
 
 
+FIG6_TRIAL_CASES = ("case3_trial", "case6_trial")
+CLAIM3_MEASURES = (
+    "Which measure supports which part of claim 3: summed trials to plateau (Fig. 8, left) "
+    "decides 3a-3c, early gain (Fig. 5) decides 3d-3f, and summed real steps to plateau "
+    "(Fig. 8, right) gives 3g-3i, supporting evidence in real experience that does not enter "
+    "claim 3's verdict."
+)
+
+
+def _imaginary_rows(
+    runs: Mapping[str, Any], measures: Mapping[str, dict], cases: Sequence[str]
+) -> list[list]:
+    rows = []
+    for c in cases:
+        if c not in runs:
+            continue
+        steps = stats.metric_matrix(runs[c].trials, "steps").sum(axis=-1).mean(axis=1)
+        im = measures[c]["imaginary_total"]
+        row = [c, _boot(im, 0), _boot(im / np.maximum(steps, 1), 2)]
+        if c in FIG6_TRIAL_CASES:
+            early = stats.metric_matrix(runs[c].trials, "imaginary_steps")
+            row.append(_boot(stats.early_gain(early).mean(axis=1), 0))
+        rows.append(row)
+    return rows
+
+
+def _fig6_note(runs: Mapping[str, Any]) -> str:
+    trial = [c for c in FIG6_TRIAL_CASES if c in runs]
+    p = next((runs[c].config.get("p") for c in trial + ["case3"] if c in runs), None)
+    ratio = f" ~{(1 - p) / p:.0f}" if p else ""
+    fixed = (
+        "In step mode each step is imaginary with probability 1 - p, so the ratio of "
+        f"imaginary to real steps is fixed by construction ({ratio.strip() or 'about 10'} "
+        "imaginary per real step, the first table) and carries no information."
+    )
+    if not trial:
+        return (
+            "The figure is drawn from the step-mode runs (cases 3-6), as no trial-mode run "
+            "(case3_trial, case6_trial) is loaded. " + fixed
+        )
+    return (
+        f"The figure is drawn from the trial-mode runs ({', '.join(trial)}): there each trial "
+        "is real with probability p, else an imaginary trial in the model that runs until the "
+        "learner reaches its goal there or the step cap, so the number of imaginary trials and "
+        "steps is what the learner chose (the second table). " + fixed
+    )
+
+
+def _starts_goals_table(runs: Mapping[str, Any]) -> str:
+    rows = [
+        [c, i + 1, f"({sx}, {sy})", f"({gx}, {gy})"]
+        for c in ("case7", "case8", "case9")
+        if c in runs
+        for i, (sx, sy, gx, gy) in enumerate(runs[c].config["agents"])
+    ]
+    return _table(["case", "agent", "start (x, y)", "goal (x, y)"], rows)
+
+
+def _early_coverage(runs: Mapping[str, Any], measures: Mapping[str, dict]) -> str:
+    """Claim 4's early measures: agent 1's coverage at trials 1, 2, 3, 5, 10, and its trials
+    and real steps until 90% and 99% coverage."""
+    cases = [c for c in ("case7", "case8", "case9") if c in runs]
+    if not cases:
+        return ""
+    at = [
+        t
+        for t in stats.COVERAGE_TRIALS
+        if any(f"agent1_coverage_at{t}" in measures[c] for c in cases)
+    ]
+    out = [
+        "Early coverage (how soon agent 1's model is complete, claim 4): agent 1's coverage "
+        "at the end of real trials " + ", ".join(str(t) for t in at) + ":",
+        "",
+        _table(
+            ["case"] + [f"trial {t}" for t in at],
+            [
+                [c] + [_boot(measures[c].get(f"agent1_coverage_at{t}", np.array([]))) for t in at]
+                for c in cases
+            ],
+        ),
+        "",
+        "Agent 1's real trials and real steps until its coverage first reaches each share "
+        "(the trial that reaches it included); an agent that never reaches it counts all its "
+        "trials and steps (censored, a lower bound):",
+        "",
+    ]
+    header, rows = ["case"], [[c] for c in cases]
+    for share in stats.COVERAGE_LEVELS:
+        key = stats._level_key(share)
+        header += [
+            f"trials to {share:.0%}",
+            f"real steps to {share:.0%}",
+            f"censored runs ({share:.0%})",
+        ]
+        for row, c in zip(rows, cases, strict=True):
+            m = measures[c]
+            if f"agent1_trials_to_cov{key}" not in m:
+                row += ["n/a", "n/a", "n/a"]
+                continue
+            cens = m[f"agent1_cov{key}_censored"]
+            row += [
+                _boot(m[f"agent1_trials_to_cov{key}"], 1),
+                _boot(m[f"agent1_steps_to_cov{key}"], 0),
+                f"{int(cens.sum())} of {cens.size}",
+            ]
+    out.append(_table(header, rows))
+    return "\n".join(out)
+
+
 def _figure_sections(
     runs: Mapping[str, Any], figs: Mapping[str, Path], fig_rel: str, measures: Mapping[str, dict]
 ) -> str:
@@ -203,6 +312,7 @@ def _figure_sections(
         out.append(_table(GAIN_HEADER, _gain_rows(runs, cases, measures)))
 
     link("fig6_imaginary_steps", "Fig. 6: accumulated imaginary steps")
+    out += [_fig6_note(runs), ""]
     rows = []
     for c in ["case3", "case4", "case5", "case6"]:
         if c not in runs:
@@ -213,6 +323,22 @@ def _figure_sections(
     out.append(
         _table(["case", "imaginary steps per agent, whole run", "imaginary per real step"], rows)
     )
+    trial_rows = _imaginary_rows(runs, measures, FIG6_TRIAL_CASES)
+    if trial_rows:
+        out += [
+            "",
+            "Trial mode (what Fig. 6 draws):",
+            "",
+            _table(
+                [
+                    "case",
+                    "imaginary steps per agent, whole run",
+                    "imaginary per real step",
+                    f"imaginary steps per real trial, first {stats.EARLY_TRIALS} trials",
+                ],
+                trial_rows,
+            ),
+        ]
 
     link("fig7_visits_agent1_case3", "Fig. 7: agent 1's visits, case 3")
     if "case3" in runs:
@@ -227,7 +353,7 @@ def _figure_sections(
             )
         )
 
-    from kshare_torch.figures import plateau_table, snapshot_indices
+    from kshare_torch.figures import EARLY_SNAPSHOTS, plateau_table, snapshot_indices
 
     link("fig8_trials_to_plateau", "Fig. 8: summed trials to plateau")
     levels = paper.case1_levels(runs)
@@ -240,6 +366,7 @@ def _figure_sections(
                     "summed trials to plateau",
                     "censored agent-runs",
                     "trials per agent (censoring value)",
+                    "summed real steps to plateau",
                 ],
                 [
                     [
@@ -247,6 +374,7 @@ def _figure_sections(
                         _ci(r["mean"], r["low"], r["high"], 1),
                         f"{r['censored']} of {r['agent_runs']}",
                         r["trials"],
+                        _ci(r["steps_mean"], r["steps_low"], r["steps_high"], 0),
                     ]
                     for r in rows
                 ],
@@ -259,9 +387,17 @@ def _figure_sections(
             + ". "
             "A censored agent counts T trials, so a case with censored agents has a "
             "summed value that is a lower bound.",
+            "",
+            "Real steps to plateau are the cost of learning in real experience: each agent's "
+            "real steps summed over the trials its trials to plateau counts (the trial that "
+            "reaches the level included; all its trials when censored, again a lower bound), "
+            "then summed over agents; claim 3's supporting parts 3g-3i compare it.",
         ]
     else:
         out.append("(not computed: case 1, which sets the plateau levels, is missing)")
+
+    link("fig9_11_starts_goals", "Figs. 9-11: starts and goals of cases 7-9")
+    out.append(_starts_goals_table(runs))
 
     link("fig12_cases_7_9", "Fig. 12: cases 7-9")
     rows = [
@@ -287,18 +423,36 @@ def _figure_sections(
             rows,
         )
     )
+    out += ["", _early_coverage(runs, measures)]
 
     link("fig13_visits_cases_7_9", "Fig. 13: visits, cases 7-9")
     rows = []
+    shown: set[int] = set()
     for c in ["case7", "case8", "case9"]:
         if c not in runs:
             continue
         fin = runs[c].final
         va = fin["visits_at"]
         va = (va.numpy() if hasattr(va, "numpy") else np.asarray(va)).sum(axis=1)  # [R, K, S]
-        snaps = list(fin["snapshot_trials"])
-        for k in snapshot_indices(snaps):
+        snaps = [int(t) for t in fin["snapshot_trials"]]
+        shown.update(snaps[k] for k in snapshot_indices(snaps))
+        for k in range(len(snaps)):
             rows.append([c, snaps[k], _boot((va[:, k] > 0).mean(axis=-1))])
+    if shown:
+        early = all(t in shown for t in EARLY_SNAPSHOTS)
+        out += [
+            "The figure shows the snapshots before trials "
+            + ", ".join(str(t) for t in sorted(shown))
+            + (
+                " (the early ones, while the model is being built)"
+                if early
+                else " (the runs recorded no snapshots at trials "
+                + ", ".join(str(t) for t in EARLY_SNAPSHOTS)
+                + ", so three spread over the recorded ones)"
+            )
+            + "; the table lists every recorded snapshot.",
+            "",
+        ]
     out.append(_table(["case", "before trial", "share of cells visited by any agent"], rows))
 
     link("fig_step_vs_trial", "Step mode vs trial mode")
@@ -350,7 +504,7 @@ def _claims(claims: list[paper.Claim]) -> str:
                     c.label,
                     c.text,
                     _ci(c.estimate, c.low, c.high),
-                    _verdict(c.holds),
+                    _verdict(c.holds) + (" (supporting)" if c.supporting else ""),
                     c.rule,
                     c.detail,
                 ]
@@ -360,6 +514,12 @@ def _claims(claims: list[paper.Claim]) -> str:
         "",
         _table(["claim", "verdict"], [[n, _verdict(v)] for n, v in verdicts.items()]),
     ]
+    if any(c.supporting for c in claims):
+        out += [
+            "",
+            "Parts marked (supporting) are reported as evidence but do not enter their "
+            "claim's verdict. " + CLAIM3_MEASURES,
+        ]
     return "\n".join(out)
 
 

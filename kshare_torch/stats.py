@@ -33,6 +33,10 @@ PLATEAU_WINDOW = 20
 """Trials to plateau: the trailing moving-average window (SPEC 5)."""
 PLATEAU_FRACTION = 0.9
 """Trials to plateau: the level is 90% of case 1's final gain (SPEC 5)."""
+COVERAGE_TRIALS = (1, 2, 3, 5, 10)
+"""Early coverage: agent 1's model coverage at the end of these (1-based) real trials."""
+COVERAGE_LEVELS = (0.9, 0.99)
+"""Trials (and real steps) until the model's coverage first reaches these shares."""
 
 
 # ----------------------------------------------------------------------------- matrices
@@ -129,6 +133,67 @@ def trials_to_plateau(
     censored = ~reached.any(axis=-1)
     n = np.where(censored, g.shape[-1], reached.argmax(axis=-1) + 1)
     return n.astype(np.int64), censored
+
+
+def steps_to_plateau(
+    g: np.ndarray, steps: np.ndarray, level: np.ndarray, window: int = PLATEAU_WINDOW
+) -> tuple[np.ndarray, np.ndarray]:
+    """Real steps until plateau: the real steps of the trials that `trials_to_plateau` counts.
+
+    Args:
+        g, steps: [R, A, T] gains and real steps per trial.
+        level: [A] the level of each agent (`plateau_levels`).
+    Returns:
+        (n [R, A] float, censored [R, A] bool): n sums `steps` over trials 1 .. N, N the
+        agent's trials to plateau (the trial at which the trailing average first reaches the
+        level included); a censored agent gets all its real steps (a lower bound).
+    """
+    n_trials, censored = trials_to_plateau(g, level, window)
+    return _sum_first(steps, n_trials), censored
+
+
+def _sum_first(x: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """x [R, A, T], n [R, A] 1-based counts -> [R, A] sum of x over the first n trials."""
+    c = np.cumsum(np.asarray(x, dtype=np.float64), axis=-1)
+    return np.take_along_axis(c, (np.asarray(n, dtype=np.int64) - 1)[..., None], axis=-1)[..., 0]
+
+
+def coverage_at(
+    cov: np.ndarray, trials: tuple[int, ...] = COVERAGE_TRIALS
+) -> dict[int, np.ndarray]:
+    """Coverage at the end of given 1-based real trials: cov [R, A, T] -> {t: [R, A]}.
+
+    Trials beyond T are left out.
+    """
+    return {t: cov[..., t - 1] for t in trials if 1 <= t <= cov.shape[-1]}
+
+
+def trials_to_coverage(cov: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """First 1-based real trial at whose end the coverage reaches `share`.
+
+    cov [R, A, T] -> (n [R, A] int, censored [R, A] bool); never reached: censored, n = T.
+    """
+    reached = np.asarray(cov) >= share
+    censored = ~reached.any(axis=-1)
+    n = np.where(censored, cov.shape[-1], reached.argmax(axis=-1) + 1)
+    return n.astype(np.int64), censored
+
+
+def steps_to_coverage(
+    cov: np.ndarray, steps: np.ndarray, share: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Real steps until the coverage reaches `share`: steps summed over trials 1 .. N,
+    N = `trials_to_coverage` (included). Censored agents get all their steps (a lower bound).
+
+    cov, steps [R, A, T] -> (n [R, A] float, censored [R, A] bool).
+    """
+    n, censored = trials_to_coverage(cov, share)
+    return _sum_first(steps, n), censored
+
+
+def _level_key(share: float) -> str:
+    """0.9 -> "90", 0.99 -> "99" (the keys of `run_measures`)."""
+    return f"{share * 100:.10g}".replace(".", "_")
 
 
 # ----------------------------------------------------------------------------- bootstrap
@@ -238,8 +303,15 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
     final_gain, early_gain, agent1_early_gain, agent1_final_gain, early_coverage (agent 1's
     mean coverage over the first EARLY_TRIALS trials), final_coverage (agent 1's at the last
     trial), imaginary_total (accumulated imaginary steps per agent at the end); and, when
-    `levels` [A] is given, plateau_sum (trials to plateau summed over agents) and
-    plateau_censored (censored agents per run).
+    `levels` [A] is given, plateau_sum (trials to plateau summed over agents),
+    plateau_censored (censored agents per run) and steps_plateau_sum (real steps until
+    plateau, `steps_to_plateau`, summed over agents).
+
+    Early coverage (issue 15): agent1_coverage_at{t} (agent 1's coverage at the end of real
+    trial t, t in COVERAGE_TRIALS, t <= T), and for each share in COVERAGE_LEVELS (key
+    "90", "99"): agent1_trials_to_cov{key}, agent1_steps_to_cov{key} (agent 1's real trials
+    and real steps until that coverage) and agent1_cov{key}_censored (1 when never reached:
+    the trials and steps are then lower bounds).
     """
     g = gain_matrix(run.trials)
     out = {
@@ -252,6 +324,16 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
         cov = metric_matrix(run.trials, "coverage")
         out["early_coverage"] = cov[:, 0, :EARLY_TRIALS].mean(axis=-1)
         out["final_coverage"] = cov[:, 0, -1]
+        for t, c in coverage_at(cov).items():
+            out[f"agent1_coverage_at{t}"] = c[:, 0]
+        if "steps" in run.trials:
+            steps = metric_matrix(run.trials, "steps")
+            for share in COVERAGE_LEVELS:
+                key = _level_key(share)
+                n, cens = trials_to_coverage(cov, share)
+                out[f"agent1_trials_to_cov{key}"] = n[:, 0].astype(np.float64)
+                out[f"agent1_steps_to_cov{key}"] = steps_to_coverage(cov, steps, share)[0][:, 0]
+                out[f"agent1_cov{key}_censored"] = cens[:, 0].astype(np.int64)
     if "imaginary_steps" in run.trials:
         im = metric_matrix(run.trials, "imaginary_steps")
         out["imaginary_total"] = im.sum(axis=-1).mean(axis=1)
@@ -259,4 +341,7 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
         n, cens = trials_to_plateau(g, levels)
         out["plateau_sum"] = n.sum(axis=1).astype(np.float64)
         out["plateau_censored"] = cens.sum(axis=1)
+        if "steps" in run.trials:
+            st = steps_to_plateau(g, metric_matrix(run.trials, "steps"), levels)[0]
+            out["steps_plateau_sum"] = st.sum(axis=1)
     return out

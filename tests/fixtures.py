@@ -41,12 +41,13 @@ def make_synthetic_run(
     groups: list[int] | None = None,
     seed: int = 0,
     name: str = "synthetic",
+    snapshot_trials: list[int] | None = None,
 ) -> SyntheticRun:
     """A run whose gain curve is start + (final - start)(1 - exp(-t / tau)) plus noise.
 
     `final`, `start`, `tau` may also be per-agent sequences. The final state holds random
     small Q-tables and visit counts of the documented shapes; `snapshot_trials` are three
-    trials spread over the run.
+    trials spread over the run unless given.
     """
     import torch
 
@@ -80,7 +81,11 @@ def make_synthetic_run(
         }
     )
     n_states = width * height
-    snaps = sorted({max(1, n_trials // 10), max(1, n_trials // 2), n_trials})
+    snaps = (
+        sorted({max(1, n_trials // 10), max(1, n_trials // 2), n_trials})
+        if snapshot_trials is None
+        else [int(t) for t in snapshot_trials]
+    )
     gen = torch.Generator().manual_seed(seed)
     final_state = {
         "q": torch.rand(n_runs, n_agents, n_states, 4, generator=gen),

@@ -54,7 +54,11 @@ def _open_world(config) -> World:
     )
 
 
-@pytest.mark.parametrize("name", [n for n in figures.FIGURES if n != "fig2_map"])
+MAP_FIGURES = {"fig2_map", "fig9_11_starts_goals"}
+"""Figures that draw the run's map (the synthetic runs name no shipped map)."""
+
+
+@pytest.mark.parametrize("name", [n for n in figures.FIGURES if n not in MAP_FIGURES])
 def test_every_figure_function_draws_a_figure_from_tiny_synthetic_runs(tiny_runs, name):
     fig = figures.FIGURES[name](tiny_runs)
     assert isinstance(fig, Figure)
@@ -95,7 +99,7 @@ def test_visits_heatmap_puts_row_y_up_from_the_flat_state_index(tiny_runs):
 
 def test_save_all_writes_one_png_per_drawn_figure(tiny_runs, tmp_path):
     paths = figures.save_all(tiny_runs, tmp_path)
-    assert set(paths) >= set(figures.FIGURES) - {"fig2_map"}
+    assert set(paths) >= set(figures.FIGURES) - MAP_FIGURES
     for p in paths.values():
         assert p.is_file() and p.read_bytes()[:4] == b"\x89PNG"
 
