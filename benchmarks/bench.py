@@ -65,7 +65,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from envs import PuddleWorldEnv, World, load_map, validate_agents  # noqa: E402
 from envs.world import FREE, PUDDLE  # noqa: E402
-from trainers.config import TrainConfig  # noqa: E402
+from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
 from trainers.tabular import TabularBatch  # noqa: E402
 
 CASE_NAMES = {
@@ -97,7 +97,7 @@ class EnvBatch(TabularBatch):
         self.shape = (m.cfg.runs, m.n_agents)
         self.env = PuddleWorldEnv(
             world=self.world,
-            agents=m.cfg.agent_specs(),
+            agents=m.cfg.specs,
             runs=m.cfg.runs,
             step_cap=m.cfg.step_cap,
             device=self.world.device,
@@ -197,7 +197,7 @@ def _tensor_bytes(obj) -> int:
     return sum(v.nbytes for v in vars(obj).values() if isinstance(v, torch.Tensor))
 
 
-def _world_and_cfg(spec: dict) -> tuple[World, TrainConfig]:
+def _world_and_cfg(spec: dict) -> tuple[World, ResolvedConfig]:
     device = spec.get("device", "cpu") if spec["impl"] != "plain" else "cpu"
     kw = dict(
         runs=spec["runs"],
@@ -241,8 +241,8 @@ def measure(spec: dict) -> dict:
     if spec["impl"] == "plain":
         loop = PlainLoop(
             world,
-            cfg.agent_specs(),
-            cfg.group_index(),
+            cfg.specs,
+            list(cfg.group_ids),
             cfg.learner,
             runs=cfg.runs,
             trials=cfg.trials,
@@ -303,7 +303,9 @@ def _torch_window(batch: TabularBatch, warmup: int, ticks: int) -> tuple:
     return n1 - n0, time.perf_counter() - t0
 
 
-def _fused_window(cfg: TrainConfig, world: World, warmup: int, ticks: int, threads: int) -> tuple:
+def _fused_window(
+    cfg: ResolvedConfig, world: World, warmup: int, ticks: int, threads: int
+) -> tuple:
     """The fused engine on a fresh batch, `warmup` ticks in one call and then `ticks` timed
     in one call: (updates, seconds, rows, all rows still active)."""
     from trainers.fused import FusedEngine

@@ -26,13 +26,13 @@ sys.path.insert(0, _ROOT)
 
 import torch  # noqa: E402
 
-from trainers.config import TrainConfig  # noqa: E402
+from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
 from trainers.tabular import TabularBatch  # noqa: E402
 
 MAZE_AGENTS = "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8"
 
 
-def ref_configs() -> dict[str, tuple[list[TrainConfig], int | None]]:
+def ref_configs() -> dict[str, tuple[list[ResolvedConfig], int | None]]:
     """Small batches for the bitwise check: (configs of one batch, ticks or None = to the end).
 
     Short step caps keep every batch to a few thousand ticks; the maze9 ones reach goals.
@@ -121,7 +121,7 @@ def check(ref_path: str, names=None) -> bool:
     return ok
 
 
-def bench_configs() -> dict[str, list[TrainConfig]]:
+def bench_configs() -> dict[str, list[ResolvedConfig]]:
     big = [
         TrainConfig(case=c, runs=32, trials=500).resolved() for c in (1, 3, 4, 5, 6, 7, 8, 9)
     ] + [TrainConfig(case=c, mode="trial", runs=32, trials=500).resolved() for c in (3, 6)]

@@ -221,9 +221,9 @@ class ModelEnv(EnvBase):
         if not 0 <= run < m.cfg.runs:
             raise ValueError(f"run {run}: out of range (member {member} has {m.cfg.runs})")
         # The config, not the batch's per-row vectors: those may be compacted mid-run.
-        group, agent = _member_of(m.cfg.group_index(), group, agent)
+        group, agent = _member_of(list(m.cfg.group_ids), group, agent)
         S = batch.n_states
-        s0, goal = agent_tensors(batch.world, m.cfg.agent_specs(), "cpu")
+        s0, goal = agent_tensors(batch.world, m.cfg.specs, "cpu")
         pair_base = (m.group_offset + run * m.n_groups + group) * S * N_ACTIONS
         agent_base = (m.start + run * m.n_agents + agent) * S * N_ACTIONS
         return cls(

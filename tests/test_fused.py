@@ -3,6 +3,7 @@ checkpoints taken by either engine and resumed by the other."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -52,9 +53,7 @@ def _configs() -> dict[str, TrainConfig]:
 def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
     cfgs = _configs()
     for engine in ("torch", "fused"):
-        resolved = [
-            TrainConfig(**{**c.__dict__, "engine": engine}).resolved() for c in cfgs.values()
-        ]
+        resolved = [dataclasses.replace(c, engine=engine).resolved() for c in cfgs.values()]
         train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False, workers=2)
     for name in cfgs:
         torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name

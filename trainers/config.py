@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -182,8 +182,9 @@ class TrainConfig:
     dqn: DQNSettings = DQNSettings()
     """The Q-network learner's own settings; used with --learner dqn only."""
 
-    def resolved(self) -> TrainConfig:
-        """Fill the case preset and defaults, and validate every field."""
+    def resolved(self) -> ResolvedConfig:
+        """Fill the case preset and defaults, validate every field and parse the agents and
+        groups: the config every trainer takes. Resolving a ResolvedConfig returns it."""
         preset = {}
         if self.case is not None:
             if self.case not in CASES:
@@ -201,20 +202,49 @@ class TrainConfig:
                 )
             if base == "q":
                 p = 1.0  # case 1: Q-learning, real steps only, no model
-        cfg = dataclasses.replace(
-            self,
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
+        fields.update(
             learner=learner,
             p=p,
-            engine=resolve_engine(self.engine, learner, self.device),
             agents=self.agents or preset.get("agents", "table1"),
             groups=self.groups or preset.get("groups", "none"),
-            snapshot_trials=self.snapshot_trials or default_snapshots(self.trials),
         )
-        cfg.validate()
-        return cfg
+        return ResolvedConfig(**fields)
 
-    def validate(self) -> None:
-        check_shared_fields(self, "1 gives plain Q-learning")
+    def label(self) -> str:
+        if self.case is None:
+            return f"{self.learner}"
+        return f"case{self.case}" + ("-dqn" if self.learner == "dqn" else "")
+
+
+@dataclass(frozen=True)
+class ResolvedConfig(TrainConfig):
+    """A TrainConfig with its preset and defaults filled in, every field validated, and the
+    agents and groups parsed once (made by `TrainConfig.resolved()`; the trainers take one).
+
+    Its init fields are TrainConfig's, so `config_dict` and config.json are unchanged. On
+    construction it picks the engine that `auto` means, fills the default snapshot trials,
+    validates every field and parses the agents and groups, so `dataclasses.replace(cfg, ...)`
+    gives a checked ResolvedConfig too; it fills no case preset (give the fields to a
+    TrainConfig and resolve that for one).
+    """
+
+    learner: Literal["q", "dyna", "kshare", "dqn"] = "kshare"
+    """As TrainConfig's, never None here."""
+    agents: str = "table1"
+    """As TrainConfig's, never None here (`specs` holds them parsed)."""
+    groups: str = "none"
+    """As TrainConfig's, never None here (`group_ids` holds them parsed)."""
+    specs: tuple[AgentSpec, ...] = field(init=False, repr=False, compare=False)
+    """The agents' (start, goal) cells, parsed from `agents`."""
+    group_ids: tuple[int, ...] = field(init=False, repr=False, compare=False)
+    """Each agent's 0-based sharing group, parsed from `groups`."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "engine", resolve_engine(self.engine, self.learner, self.device))
+        if not self.snapshot_trials:
+            object.__setattr__(self, "snapshot_trials", default_snapshots(self.trials))
+        specs, group_ids = check_shared_fields(self, "1 gives plain Q-learning")
         raise_failed(
             [
                 (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
@@ -236,17 +266,23 @@ class TrainConfig:
                 ]
             )
             self.dqn.validate()
+        object.__setattr__(self, "specs", specs)
+        object.__setattr__(self, "group_ids", group_ids)
+
+    def resolved(self) -> ResolvedConfig:
+        return self
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.specs)
 
     def agent_specs(self) -> tuple[AgentSpec, ...]:
-        return parse_agents(self.agents)
+        """The parsed agents (the same tuple as `specs`)."""
+        return self.specs
 
     def group_index(self) -> list[int]:
-        return parse_groups(self.groups, len(self.agent_specs()))
-
-    def label(self) -> str:
-        if self.case is None:
-            return f"{self.learner}"
-        return f"case{self.case}" + ("-dqn" if self.learner == "dqn" else "")
+        """The parsed groups as a new list (`group_ids` is the tuple)."""
+        return list(self.group_ids)
 
 
 FUSED_LEARNERS = ("q", "dyna", "kshare")
@@ -280,9 +316,10 @@ def raise_failed(checks: list[tuple[bool, str]]) -> None:
             raise ConfigError(message)
 
 
-def check_shared_fields(cfg, p_note: str) -> None:
+def check_shared_fields(cfg, p_note: str) -> tuple[tuple[AgentSpec, ...], tuple[int, ...]]:
     """Validate the fields every trainer config shares (world, budget, schedule, model,
-    device, agents, groups); `p_note` says what p = 1 means for that trainer."""
+    device, agents, groups); `p_note` says what p = 1 means for that trainer. Returns the
+    parsed agents and the group index of each agent."""
     raise_failed(
         [
             (0 < cfg.p <= 1, f"--p {cfg.p}: must be in (0, 1]; {p_note}"),
@@ -314,7 +351,7 @@ def check_shared_fields(cfg, p_note: str) -> None:
         agents = parse_agents(cfg.agents)
     except ValueError as err:
         raise ConfigError(f"--agents: {err}") from None
-    parse_groups(cfg.groups, len(agents))
+    return agents, tuple(parse_groups(cfg.groups, len(agents)))
 
 
 def default_snapshots(trials: int) -> tuple[int, ...]:
@@ -360,8 +397,10 @@ def parse_groups(text: str, n_agents: int) -> list[int]:
 
 
 def config_dict(cfg: TrainConfig) -> dict:
-    """Every field; the `dqn` settings only for the DQN learner (the others ignore them)."""
-    out = dataclasses.asdict(cfg)
+    """Every TrainConfig field (a ResolvedConfig's parsed `specs` and `group_ids` are left
+    out); the `dqn` settings only for the DQN learner (the others ignore them)."""
+    out = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)}
+    out["dqn"] = dataclasses.asdict(cfg.dqn)
     out["snapshot_trials"] = list(cfg.snapshot_trials)
     if cfg.learner == "dqn":
         out["dqn"]["hidden"] = list(cfg.dqn.hidden)
@@ -383,14 +422,14 @@ def config_from_dict(data: dict) -> TrainConfig:
     return TrainConfig(**kwargs)
 
 
-def run_config_dict(cfg: TrainConfig, world) -> dict:
+def run_config_dict(cfg: ResolvedConfig, world) -> dict:
     """config.json: every config field plus what the analysis needs to read the run
     (`world`: the run's envs.World)."""
     out = config_dict(cfg)
     out.update(
         {
-            "agents": [[*s, *g] for s, g in cfg.agent_specs()],
-            "groups": cfg.group_index(),
+            "agents": [[*s, *g] for s, g in cfg.specs],
+            "groups": list(cfg.group_ids),
             "width": world.width,
             "height": world.height,
             "versions": {"kshare_torch": kshare_torch.__version__, "torch": torch.__version__},

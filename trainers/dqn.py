@@ -50,7 +50,7 @@ from kshare_torch.rng import Streams
 from kshare_torch.runs import trials_frame, write_run
 from trainers import checkpoint
 from trainers.checkpoint import Checkpointing
-from trainers.config import ConfigError, DQNSettings, TrainConfig, run_config_dict
+from trainers.config import ConfigError, DQNSettings, ResolvedConfig, TrainConfig, run_config_dict
 from trainers.progress import Progress
 from trainers.tabular import METRICS
 
@@ -63,8 +63,8 @@ _BATCH_SEED_SALT = 0x5DEECE66
 DQN_FIELDS = frozenset(f.name for f in dataclasses.fields(DQNSettings))
 
 
-def dqn_config(**fields) -> TrainConfig:
-    """A resolved TrainConfig for the DQN learner; DQNSettings fields may be given flat.
+def dqn_config(**fields) -> ResolvedConfig:
+    """A resolved config for the DQN learner; DQNSettings fields may be given flat.
 
     The DQN learner has no config class of its own: it reads the TrainConfig fields every
     learner shares (world, budget, p, gamma, eta, epsilon, H, step cap, model slots) and its
@@ -83,15 +83,18 @@ def dqn_config(**fields) -> TrainConfig:
 class DQNBatch:
     """The state of one DQN config's R x A agents: networks, rings, model, trial records."""
 
-    def __init__(self, cfg: TrainConfig):
-        cfg = cfg.resolved()
+    def __init__(self, cfg: ResolvedConfig):
+        if not isinstance(cfg, ResolvedConfig):
+            raise TypeError(
+                "DQNBatch takes a resolved config: pass cfg.resolved() or dqn_config(...)"
+            )
         if cfg.learner != "dqn":
             raise ConfigError(f"--learner {cfg.learner}: DQNBatch trains --learner dqn only")
         self.cfg = cfg
         net_cfg = cfg.dqn
         dev = torch.device(cfg.device)
         self.world = load_map(cfg.map, slip=cfg.slip, device=dev)
-        agents = cfg.agent_specs()
+        agents = cfg.specs
         try:
             validate_agents(self.world, agents)
         except ValueError as err:
@@ -102,7 +105,7 @@ class DQNBatch:
         self.n_rows = N
         start, goal = agent_tensors(self.world, agents, dev)
         self.start, self.goal = start.repeat(R), goal.repeat(R)
-        local = torch.tensor(cfg.group_index(), device=dev)
+        local = torch.tensor(cfg.group_ids, device=dev)
         self.n_groups = int(local.max()) + 1
         self.run_index = (cfg.first_run + torch.arange(R, device=dev)).repeat_interleave(A)
         self.agent_index = torch.arange(A, device=dev).repeat(R)
@@ -456,7 +459,7 @@ def _config_text(config: dict) -> str:
 
 
 def train_dqn(
-    cfg: TrainConfig,
+    cfg: ResolvedConfig,
     out: str | Path,
     progress: bool = False,
     checkpoints: Checkpointing | None = None,
@@ -471,7 +474,6 @@ def train_dqn(
         >>> train_dqn(dqn_config(map="maze9", agents="0,0:8,8", runs=1, trials=2),
         ...           "/tmp/dqn")  # doctest: +SKIP
     """
-    cfg = cfg.resolved()
     checkpoints = checkpoints or Checkpointing()
     if torch.device(cfg.device).type == "cpu":
         torch.set_num_threads(1)
@@ -479,7 +481,7 @@ def train_dqn(
     config = run_config_dict(cfg, batch.world)
     path = None
     elapsed = 0.0
-    bar = Progress(cfg.runs * len(cfg.agent_specs()) * cfg.trials, cfg.label(), progress)
+    bar = Progress(cfg.runs * cfg.n_agents * cfg.trials, cfg.label(), progress)
     if checkpoints.folder is not None:
         path = Path(checkpoints.folder) / CHECKPOINT_NAME
         if path.is_file():
@@ -652,7 +654,7 @@ def experiment_configs(
     device: str = "cpu",
     world: str = "small11",
     **overrides,
-) -> dict[str, TrainConfig]:
+) -> dict[str, ResolvedConfig]:
     """The experiment's three configs by case name (EXPERIMENT_CASES); writes small11.txt
     into `out` for the small world. `quick`: 2 runs x 15 trials, step cap 200."""
     if world not in WORLDS:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
-from trainers.config import ConfigError, TrainConfig
+from trainers.config import ConfigError, ResolvedConfig, TrainConfig
 from trainers.run import Interrupted, make_folder, train_many
 from trainers.tracking import Logger
 
@@ -62,7 +62,7 @@ class ReproduceConfig:
         return ReproduceConfig(**{**self.__dict__, **QUICK})
 
 
-def case_configs(cfg: ReproduceConfig) -> dict[str, TrainConfig]:
+def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     """Folder name -> resolved config, for every case the report reads."""
     base = dict(
         runs=cfg.runs,

@@ -16,6 +16,7 @@ from trainers import checkpoint
 from trainers.checkpoint import Checkpointing
 from trainers.config import (
     ConfigError,
+    ResolvedConfig,
     TrainConfig,
     config_dict,
     config_from_dict,
@@ -52,13 +53,13 @@ def _writable(folder: Path) -> bool:
     return os.access(folder, os.W_OK | os.X_OK)
 
 
-def check_world(cfg: TrainConfig) -> None:
+def check_world(cfg: ResolvedConfig) -> None:
     """Load the config's map and check its agents on it (raises MapError with the reason)."""
-    validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.agent_specs())
+    validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.specs)
 
 
 def train_many(
-    cfgs: list[TrainConfig],
+    cfgs: list[ResolvedConfig],
     outs: list[Path],
     progress: bool = True,
     desc: str = "training",
@@ -79,7 +80,7 @@ def train_many(
             "trainers.run.train (or trainers.dqn.train_dqn)"
         )
     checkpoints = checkpoints or Checkpointing()
-    total = sum(c.trials * c.runs * len(c.agent_specs()) for c in cfgs)
+    total = sum(c.trials * c.runs * c.n_agents for c in cfgs)
     bar = Progress(total, desc, progress)
     try:
         if all(c.engine == "fused" for c in cfgs):
@@ -94,7 +95,7 @@ def train_many(
 
 
 def _train_lane(
-    cfgs: list[TrainConfig],
+    cfgs: list[ResolvedConfig],
     outs: list[Path],
     bar,
     checkpoints: Checkpointing,
@@ -163,13 +164,13 @@ def _train_lane(
     return seconds
 
 
-def estimated_cost(cfg: TrainConfig) -> float:
+def estimated_cost(cfg: ResolvedConfig) -> float:
     """Relative cost of a config: rows x trials x ticks per real step (a planning guess)."""
     per_step = {"kshare": 1 / cfg.p, "q": 1.0, "dyna": 1.0 + cfg.planning_steps / 4}
-    return cfg.runs * len(cfg.agent_specs()) * cfg.trials * per_step[cfg.learner]
+    return cfg.runs * cfg.n_agents * cfg.trials * per_step[cfg.learner]
 
 
-def split_lanes(cfgs: list[TrainConfig], lanes: int) -> list[list[int]]:
+def split_lanes(cfgs: list[ResolvedConfig], lanes: int) -> list[list[int]]:
     """Config indices per lane, greedily balancing `estimated_cost` (largest first)."""
     load = [0.0] * lanes
     out: list[list[int]] = [[] for _ in range(lanes)]
@@ -248,7 +249,7 @@ def _train_lanes(
     return seconds
 
 
-def default_out(cfg: TrainConfig) -> Path:
+def default_out(cfg: ResolvedConfig) -> Path:
     """runs/{label}__seed{seed}__{time}, CleanRL style."""
     return Path("runs") / f"{cfg.label()}__seed{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
@@ -303,7 +304,7 @@ def resume(
 
 
 def _train_folder(
-    cfg: TrainConfig, out: Path, progress: bool, every_trials: int, minutes: float
+    cfg: ResolvedConfig, out: Path, progress: bool, every_trials: int, minutes: float
 ) -> Path:
     checkpoints = Checkpointing(out, every_trials, minutes)
     try:

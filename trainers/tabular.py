@@ -27,7 +27,7 @@ from envs.world import COMMON_KINDS, N_DRAWS
 from kshare_torch.learners import LastObservationModel, epsilon_greedy, q_update_flat
 from kshare_torch.models import DenseModel, SlotModel
 from kshare_torch.rng import Streams
-from trainers.config import ConfigError, TrainConfig
+from trainers.config import ConfigError, ResolvedConfig
 
 METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", "coverage")
 """Columns of the per-trial record, in trials.csv order after run, agent, trial."""
@@ -55,7 +55,7 @@ BATCH_FIELDS = (
 """Fields that must agree for configs to share one batch; the others may differ per row."""
 
 
-def batch_key(cfg: TrainConfig) -> tuple:
+def batch_key(cfg: ResolvedConfig) -> tuple:
     learner = "dyna" if cfg.learner == "dyna" else "tabular"
     return (learner,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
 
@@ -110,7 +110,7 @@ U_BLOCK = 64
 class Member:
     """One config's rows in the batch: rows[start:stop] are its runs x agents."""
 
-    cfg: TrainConfig
+    cfg: ResolvedConfig
     start: int
     stop: int
     n_agents: int
@@ -126,7 +126,9 @@ class TabularBatch:
         world: the world (defaults to the configs' map), already on the configs' device.
     """
 
-    def __init__(self, cfgs: list[TrainConfig], world: World | None = None):
+    def __init__(self, cfgs: list[ResolvedConfig], world: World | None = None):
+        if not all(isinstance(c, ResolvedConfig) for c in cfgs):
+            raise TypeError("TabularBatch takes resolved configs: pass cfg.resolved()")
         if len({batch_key(c) for c in cfgs}) != 1:
             raise ConfigError("configs in one batch must agree on " + ", ".join(BATCH_FIELDS))
         base = cfgs[0]
@@ -154,10 +156,10 @@ class TabularBatch:
         self.members: list[Member] = []
         n_rows, n_groups = 0, 0
         for cfg in cfgs:
-            agents = cfg.agent_specs()
+            agents = cfg.specs
             validate_agents(self.world, agents)
             start, goal = agent_tensors(self.world, agents, "cpu")
-            local = cfg.group_index()
+            local = cfg.group_ids
             g_count = max(local) + 1
             for r in range(cfg.runs):
                 for a in range(len(agents)):
