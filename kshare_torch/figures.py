@@ -382,7 +382,7 @@ def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
             ax = axes[i, j]
             grid = np.ma.masked_less(_grid(run, va[k]).astype(float), 1)
             im = ax.imshow(grid, origin="lower", cmap=cmap, norm=norm)
-            ax.set_title(f"{_label(case)}, before trial {snaps[k]}", fontsize=9)
+            ax.set_title(f"{_label(case)}, after {snaps[k]} trials", fontsize=9)
             ax.set_xticks([])
             ax.set_yticks([])
         fig.colorbar(im, ax=list(axes[i]), shrink=0.8, label="visits (log; white: none)")

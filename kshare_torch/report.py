@@ -441,8 +441,9 @@ def _figure_sections(
     if shown:
         early = all(t in shown for t in EARLY_SNAPSHOTS)
         out += [
-            "The figure shows the snapshots before trials "
+            "The figure shows the visits after the first "
             + ", ".join(str(t) for t in sorted(shown))
+            + " trials"
             + (
                 " (the early ones, while the model is being built)"
                 if early
@@ -453,7 +454,7 @@ def _figure_sections(
             + "; the table lists every recorded snapshot.",
             "",
         ]
-    out.append(_table(["case", "before trial", "share of cells visited by any agent"], rows))
+    out.append(_table(["case", "after trials", "share of cells visited by any agent"], rows))
 
     link("fig_step_vs_trial", "Step mode vs trial mode")
     rows = []

@@ -137,7 +137,7 @@ def test_fig13_prefers_the_early_snapshots_and_falls_back_to_spread_ones():
     }
     fig = figures.fig13_visits_cases_7_9(runs)
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
-    assert [t.split("before trial ")[1] for t in titles[:3]] == ["1", "3", "10"]
+    assert [t.split("after ")[1].split(" trials")[0] for t in titles[:3]] == ["1", "3", "10"]
     matplotlib.pyplot.close(fig)
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
-from trainers.config import ConfigError, ResolvedConfig, TrainConfig
+from trainers.config import ConfigError, ResolvedConfig, TrainConfig, default_snapshots
 from trainers.run import Interrupted, make_folder, train_many
 from trainers.tracking import Logger
 
@@ -24,7 +24,7 @@ class ReproduceConfig:
     """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
 
     runs: int = 64
-    """Independent runs per case (64: 2 min 18 s here with the fused engine; twice the 32 the
+    """Independent runs per case (64: about 2.5 min here with the fused engine; twice the 32 the
     torch engine could afford, for tighter intervals on claims 3 and 4)."""
     trials: int = 500
     """Real trials per agent."""
@@ -62,6 +62,18 @@ class ReproduceConfig:
         return ReproduceConfig(**{**self.__dict__, **QUICK})
 
 
+EARLY_SNAPSHOTS = (1, 3, 10)
+"""Visit snapshots early enough that Fig. 13 shows the model being built from one, two or
+four sides (issue 15); the usual 5%, 20% and 100% of the trials come on top."""
+
+
+def reproduce_snapshots(trials: int) -> tuple[int, ...]:
+    """The trials at which `kshare reproduce` snapshots visit counts."""
+    return tuple(
+        sorted({t for t in EARLY_SNAPSHOTS if t <= trials} | set(default_snapshots(trials)))
+    )
+
+
 def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     """Folder name -> resolved config, for every case the report reads."""
     base = dict(
@@ -71,6 +83,7 @@ def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
         device=cfg.device,
         step_cap=cfg.step_cap,
         engine=cfg.engine,
+        snapshot_trials=reproduce_snapshots(cfg.trials),
     )
     cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
     if cfg.trial_mode:
