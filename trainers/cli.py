@@ -1,4 +1,4 @@
-"""The `kshare` command: run, reproduce, report, map. Flags come from the config dataclasses."""
+"""The `kshare` command: run, reproduce, sweep, report, map. Flags come from the dataclasses."""
 
 from __future__ import annotations
 
@@ -72,6 +72,44 @@ class DQNCommand(RunCommand):
 
     learner: Literal["q", "dyna", "kshare", "dqn"] | None = "dqn"
     """dqn (default here): a Q-network per agent; with --case 1 no model, with 3-9 the model."""
+
+
+@dataclass(frozen=True)
+class SweepCommand(TrainConfig):
+    """Train a grid of config values (one run folder per point), then sweep.csv and a figure
+    per swept field (trainers/sweep.py)."""
+
+    set: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """FIELD=v1,v2,... (repeatable): the values of one config field; the grid is the product.
+    `none` leaves case or learner to its default; split on '|' instead when a value holds
+    commas (agents, groups): --set 'groups=none|all|1,2;3,4'."""
+    out: Path = Path("sweep")
+    """Sweep folder: one run folder per point, sweep.csv, sweep_{field}.png."""
+    force: bool = False
+    """Retrain every point, even those whose folders are complete."""
+    progress: bool = True
+    """Show a progress bar."""
+    workers: int = 0
+    """Cores that train the points (0: one per CPU core, at most 4)."""
+    logger: Logger = "none"
+    """Send every point's run folder to a TorchRL logger."""
+    logger_dir: Path | None = None
+    """Where the logger writes (default: each point folder's logs/)."""
+
+    def execute(self) -> None:
+        from trainers.sweep import CSV, sweep
+
+        out = sweep(
+            self,
+            self.set,
+            self.out,
+            self.force,
+            self.progress,
+            self.workers,
+            self.logger,
+            self.logger_dir,
+        )
+        print(f"sweep: {out / CSV}  (one row per point and run; figures {out}/sweep_*.png)")
 
 
 @dataclass(frozen=True)
@@ -151,6 +189,7 @@ class BenchCommand:
 COMMANDS = {
     "run": RunCommand,
     "reproduce": ReproduceCommand,
+    "sweep": SweepCommand,
     "report": ReportCommand,
     "map": MapCommand,
     "bench": BenchCommand,
