@@ -35,6 +35,7 @@ from envs.world import COMMON_KINDS, REWARD_KINDS, kernel_tables
 from kshare_torch.models import DenseModel, SlotModel
 from kshare_torch.rng import _MASK, _MULT, _TICK_SALT
 from trainers.tabular import (
+    SYNC_EVERY,
     U_ACTION,
     U_CHOICE,
     U_EXPLORE,
@@ -45,9 +46,6 @@ from trainers.tabular import (
     TabularBatch,
 )
 
-SYNC = 256
-"""Ticks per sync of the torch engine: chunks are multiples of it, so both engines end (and
-checkpoint) on the same tick grid."""
 CHUNK_SECONDS = 1.0
 """Wall time a kernel call aims at: progress, checkpoints and Ctrl-C happen between calls."""
 
@@ -745,7 +743,7 @@ class FusedEngine:
         """Tick until every agent has its trials, as `TabularBatch.run` does (same final
         tick); `progress(done, real, imag)` runs between chunks."""
         b = self.batch
-        chunk = SYNC
+        chunk = SYNC_EVERY
         while bool(b.active.any()):
             t0 = time.perf_counter()
             start = b.tick
@@ -754,13 +752,15 @@ class FusedEngine:
                 b.model.check()
             if not bool(b.active.any()):
                 # The torch engine stops at the first sync after the last row finished.
-                b.tick = start + SYNC * math.ceil((last - start) / SYNC)
+                b.tick = start + SYNC_EVERY * math.ceil((last - start) / SYNC_EVERY)
             if progress is not None:
                 progress(int(b.n_trials), int(b.n_real), int(b.n_imag))
             seconds = time.perf_counter() - t0
             # Aim at CHUNK_SECONDS per call, in whole syncs, growing at most 4x at a time.
             scale = CHUNK_SECONDS / max(seconds, 1e-3)
-            chunk = SYNC * max(1, min(4 * chunk // SYNC, int(chunk * scale) // SYNC))
+            chunk = SYNC_EVERY * max(
+                1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
+            )
 
 
 def warm_up() -> float:
@@ -774,7 +774,7 @@ def warm_up() -> float:
     cfg = TrainConfig(
         case=6, runs=1, trials=1, step_cap=5, map="maze9", agents="0,0:8,8;8,8:0,0", groups="all"
     ).resolved()
-    FusedEngine(TabularBatch([cfg]), threads=1).ticks(SYNC)
+    FusedEngine(TabularBatch([cfg]), threads=1).ticks(SYNC_EVERY)
     return time.perf_counter() - t0
 
 

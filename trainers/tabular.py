@@ -99,6 +99,10 @@ ROW_STATE = (
 )
 """The tick's per-row vectors: `compact` keeps the acting rows' entries of each."""
 
+SYNC_EVERY = 256
+"""Ticks between syncs of `run` (progress, checkpoints, compaction); the fused engine calls
+its kernel in whole multiples of it, so both engines end (and checkpoint) on this grid."""
+
 COMPACT_BELOW = 0.75
 """`run` compacts at a sync once at most this share of the working rows still acts."""
 
@@ -496,7 +500,7 @@ class TabularBatch:
 
     # --- the loop ----------------------------------------------------------------------------
 
-    def run(self, progress=None, sync_every: int = 256, compact: bool = True) -> None:
+    def run(self, progress=None, sync_every: int = SYNC_EVERY, compact: bool = True) -> None:
         """Tick until every agent has its trials; `progress(done, real, imag)` runs at syncs.
 
         compact: at syncs, drop finished rows from the tick (see `compact`); every row is
