@@ -27,25 +27,25 @@ FIGURES = (
 )
 
 
+SMALL_REPRODUCE = [
+    "reproduce",
+    "--runs",
+    "2",
+    "--trials",
+    "6",
+    "--step-cap",
+    "40",
+    "--optimality-episodes",
+    "4",
+    "--no-progress",
+]
+"""A reproduction small enough for a test: every case, short trials."""
+
+
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("results")
-    main(
-        [
-            "reproduce",
-            "--runs",
-            "2",
-            "--trials",
-            "6",
-            "--step-cap",
-            "40",
-            "--optimality-episodes",
-            "4",
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
+    main([*SMALL_REPRODUCE, "--out", str(out)])
     return out
 
 
@@ -68,22 +68,7 @@ def test_report_on_an_existing_folder_reproduces_the_same_report(results):
 
 def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys):
     stamp = (results / "case1" / "trials.csv").stat().st_mtime_ns
-    main(
-        [
-            "reproduce",
-            "--runs",
-            "2",
-            "--trials",
-            "6",
-            "--step-cap",
-            "40",
-            "--optimality-episodes",
-            "4",
-            "--out",
-            str(results),
-            "--no-progress",
-        ]
-    )
+    main([*SMALL_REPRODUCE, "--out", str(results)])
     assert "already complete" in capsys.readouterr().out
     assert (results / "case1" / "trials.csv").stat().st_mtime_ns == stamp
 
