@@ -462,14 +462,14 @@ def test_the_same_code_runs_on_cuda(tiny_map):
 
 
 def test_the_sharing_verdicts_follow_the_intervals():
-    from trainers.dqn import sharing_section
+    from kshare_torch.dqn_report import sharing_section
 
     runs = np.arange(8.0)
-    base = {"early": runs, "plateau": 100 + runs, "steps": 1000 + runs}
+    base = {"early_gain": runs, "plateau_sum": 100 + runs, "steps": 1000 + runs}
     measures = {
         "dqn_q": base,
         "dqn_model": {k: v + (0.1 * (-1) ** runs) for k, v in base.items()},  # no difference
-        "dqn_shared": {"early": runs + 2, "plateau": 90 + runs, "steps": 1000 + runs},
+        "dqn_shared": {"early_gain": runs + 2, "plateau_sum": 90 + runs, "steps": 1000 + runs},
     }
     text = "\n".join(sharing_section(measures))
     assert "**dqn_shared learns faster than dqn_model** (2 of 3 measures significant)" in text
@@ -511,7 +511,8 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
 
 
 def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp_path):
-    from trainers.dqn import dqn_experiment, dqn_report
+    from kshare_torch.dqn_report import dqn_report
+    from trainers.dqn_experiment import dqn_experiment
 
     report = dqn_experiment(runs=2, trials=3, out=tmp_path, step_cap=20, hidden=(8,))
     text = report.read_text()
@@ -553,10 +554,11 @@ def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, mon
 
 
 def test_the_experiment_runs_on_puddle25_with_table1_or_refuses_an_unknown_world(tmp_path):
-    from trainers.dqn import EXPERIMENT_CASES, experiment_configs
+    from kshare_torch.dqn_report import CASES
+    from trainers.dqn_experiment import EXPERIMENT_CASES, experiment_configs
 
     cfgs = experiment_configs(runs=2, trials=40, out=tmp_path, world="puddle25")
-    assert set(cfgs) == set(EXPERIMENT_CASES)
+    assert tuple(cfgs) == tuple(EXPERIMENT_CASES) == CASES  # the cases the report reads
     for cfg in cfgs.values():
         assert (cfg.map, cfg.step_cap, cfg.runs, cfg.trials) == ("puddle25", 5000, 2, 40)
         assert len(cfg.agent_specs()) == 8 and cfg.learner == "dqn"
