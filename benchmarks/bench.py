@@ -66,7 +66,7 @@ from tensordict import TensorDict  # noqa: E402
 from envs import PuddleWorldEnv, World, load_map, validate_agents  # noqa: E402
 from envs.world import FREE, PUDDLE  # noqa: E402
 from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
-from trainers.tabular import TabularBatch  # noqa: E402
+from trainers.engine import Batch  # noqa: E402
 
 CASE_NAMES = {
     1: "Q-learning (case 1)",
@@ -82,11 +82,11 @@ TRIALS = 400
 # --- baseline B: the trainer through TorchRL's EnvBase ---------------------------------------
 
 
-class EnvBatch(TabularBatch):
-    """TabularBatch whose real step goes through `PuddleWorldEnv.step` (batch [R, A]).
+class EnvBatch(Batch):
+    """Batch whose real step goes through `PuddleWorldEnv.step` (batch [R, A]).
 
     One config only (rows are its runs x agents). The kernel's uniforms go in as "noise",
-    so the results are bitwise those of TabularBatch.
+    so the results are bitwise those of Batch.
     """
 
     def __init__(self, cfgs, world=None):
@@ -262,19 +262,19 @@ def measure(spec: dict) -> dict:
         out["q_bytes_per_agent"] = loop.q_bytes() / rows
         out["all_active"] = not any(len(ag.trials) >= ag.budget for ag in loop.agents)
     else:
-        cls = EnvBatch if spec["impl"] == "env" else TabularBatch
+        cls = EnvBatch if spec["impl"] == "env" else Batch
         batch = cls([cfg], world=world)
         updates, seconds = _torch_window(batch, warmup, ticks)
         rows = batch.n_rows
-        model = batch.model if batch.model is not None else batch.dyna_model
+        model = batch.learner.model if batch.learner.model is not None else batch.learner.model
         out.update(
             updates=updates,
             seconds=seconds,
             ups=updates / seconds,
             model_bytes_per_agent=(_tensor_bytes(model) / rows if model else 0.0),
-            q_bytes_per_agent=batch.q.nbytes / rows,
+            q_bytes_per_agent=batch.learner.q.nbytes / rows,
             batch_bytes_per_agent=_tensor_bytes(batch) / rows,
-            all_active=bool(batch.active.all()),
+            all_active=bool(batch.state["active"].all()),
         )
     out.update(
         rows=rows,
@@ -290,7 +290,7 @@ def measure(spec: dict) -> dict:
     return out
 
 
-def _torch_window(batch: TabularBatch, warmup: int, ticks: int) -> tuple:
+def _torch_window(batch: Batch, warmup: int, ticks: int) -> tuple:
     """The torch engine (`batch.step()` per tick): `warmup` ticks, then `ticks` timed ones:
     (updates, seconds)."""
     for _ in range(warmup):
@@ -310,7 +310,7 @@ def _fused_window(
     in one call: (updates, seconds, rows, all rows still active)."""
     from trainers.fused import FusedEngine
 
-    batch = TabularBatch([cfg], world=world)
+    batch = Batch([cfg], world=world)
     engine = FusedEngine(batch, threads=threads)
     engine.ticks(warmup)
     n0 = int(batch.n_real + batch.n_imag)
@@ -318,7 +318,7 @@ def _fused_window(
     engine.ticks(ticks)
     seconds = time.perf_counter() - t0
     n1 = int(batch.n_real + batch.n_imag)
-    return n1 - n0, seconds, batch.n_rows, bool(batch.active.all())
+    return n1 - n0, seconds, batch.n_rows, bool(batch.state["active"].all())
 
 
 def measure_fused(spec: dict) -> dict:
@@ -338,7 +338,7 @@ def measure_fused(spec: dict) -> dict:
     out = dict(spec, compile_s=compile_s)
     torch_updates = None
     if spec.get("torch", True):
-        torch_updates, seconds = _torch_window(TabularBatch([cfg], world=world), warmup, ticks)
+        torch_updates, seconds = _torch_window(Batch([cfg], world=world), warmup, ticks)
         out.update(
             torch_updates=torch_updates,
             torch_seconds=seconds,

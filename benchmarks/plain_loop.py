@@ -2,7 +2,7 @@
 
 NumPy arrays per agent, a Python loop over ticks and agents, numpy's `default_rng` for every
 draw, and a dense model: counts[S, 4, S] and one R_hat[S, 4, S] per reward kind. It runs the
-same algorithms with the same hyperparameters as `trainers.tabular.TabularBatch` (SPEC 3-4):
+same algorithms with the same hyperparameters as `trainers.engine.Batch` (SPEC 3-4):
 
 - epsilon-greedy with ties among the maxima broken at random;
 - Q-learning (eq. 1/15), no bootstrap from a terminal s';

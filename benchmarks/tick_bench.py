@@ -27,7 +27,10 @@ sys.path.insert(0, _ROOT)
 import torch  # noqa: E402
 
 from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
-from trainers.tabular import TabularBatch  # noqa: E402
+try:
+    from trainers.engine import Batch  # noqa: E402
+except ImportError:  # an older checkout (--root)
+    from trainers.tabular import TabularBatch as Batch  # noqa: E402
 
 MAZE_AGENTS = "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8"
 
@@ -65,26 +68,42 @@ def ref_configs() -> dict[str, tuple[list[ResolvedConfig], int | None]]:
     return out
 
 
-def outputs(batch: TabularBatch) -> dict[str, torch.Tensor]:
+def _parts(batch):
+    """(q, shared model or None, Dyna-Q model or None, trials done) of a batch: the engine's
+    learner plug-in, or the attributes of the older TabularBatch (`--root` baselines)."""
+    learner = getattr(batch, "learner", None)
+    if learner is None:
+        return batch.q, batch.model, batch.dyna_model, batch.trials_done
+    model = getattr(learner, "model", None)
+    dyna = model if hasattr(model, "draw_flat") else None
+    return learner.q, None if dyna is not None else model, dyna, batch.state["trials_done"]
+
+
+def _export(model) -> dict:
+    return model.export() if hasattr(model, "export") else model.state_dict()
+
+
+def outputs(batch: Batch) -> dict[str, torch.Tensor]:
     # Dummy entries (the metrics column max_trials, the models' last rows) take the writes
     # of rows that did not act; they are never read, so they are not compared.
+    q, model, dyna, trials_done = _parts(batch)
     out = {
         "metrics": batch.metrics[:, :-1].clone(),
-        "q": batch.q.clone(),
-        "trials_done": batch.trials_done.clone(),
+        "q": q.clone(),
+        "trials_done": trials_done.clone(),
         "n_real": batch.n_real.clone(),
         "n_imag": batch.n_imag.clone(),
         "visits": batch.visits[:-1].clone(),
     }  # not the dummy
-    if batch.model is not None:
-        if batch.model.n_pairs * batch.model.n_states < 10**8:  # the dense view fits
-            out["counts"] = batch.model.counts().clone()
-        for k, v in batch.model.state_dict().items():
+    if model is not None:
+        if model.n_pairs * model.n_states < 10**8:  # the dense view fits
+            out["counts"] = model.counts().clone()
+        for k, v in _export(model).items():
             out["model_" + k] = v.clone()
-        out["common"] = batch.model.common[:-1].clone()
-        out["task"] = batch.model.task[:-1].clone()
-    if batch.dyna_model is not None:
-        for k, v in batch.dyna_model.state_dict().items():
+        out["common"] = model.common[:-1].clone()
+        out["task"] = model.task[:-1].clone()
+    if dyna is not None:
+        for k, v in _export(dyna).items():
             out["dyna_" + k] = v.clone()
     return out
 
@@ -95,7 +114,7 @@ def run_refs(names=None) -> dict[str, dict[str, torch.Tensor]]:
         if names and name not in names:
             continue
         t0 = time.perf_counter()
-        batch = TabularBatch(cfgs)
+        batch = Batch(cfgs)
         if ticks is None:
             batch.run()
         else:
@@ -135,7 +154,7 @@ def bench_configs() -> dict[str, list[ResolvedConfig]]:
 
 def time_config(cfgs, ticks: int, warmup: int, repeat: int, **kw) -> tuple[float, int, float]:
     t0 = time.perf_counter()
-    batch = TabularBatch(cfgs, **kw)
+    batch = Batch(cfgs, **kw)
     for _ in range(warmup):
         batch.step()
     setup = time.perf_counter() - t0
@@ -162,11 +181,11 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    import trainers.tabular
+    import trainers.engine
 
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-        f"code {os.path.dirname(trainers.tabular.__file__)}"
+        f"code {os.path.dirname(trainers.engine.__file__)}"
     )
     if args.what == "record":
         torch.save(run_refs(args.only), args.ref)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from kshare_torch.models import load_tables
+
 N_ACTIONS = 4
 
 
@@ -87,10 +89,14 @@ class LastObservationModel:
     """Dyna-Q's model: for each visited (s, a) of each agent, the last s', reward and ending.
 
     Planning draws uniformly from the pairs the agent has visited, kept in order of first
-    visit: visited[n, :n_visited[n]].
+    visit: visited[n, :n_visited[n]]. The methods take the rows they act on (batch row
+    indices, distinct), so the trainer may pass any subset of rows.
 
     Args: n_rows N, n_states S, device.
     """
+
+    TABLES = ("next_state", "reward", "terminal", "seen", "visited", "n_visited")
+    """The tensors the model changes: what `state_dict` saves."""
 
     def __init__(self, n_rows: int, n_states: int, device):
         self.n_states = n_states
@@ -103,15 +109,11 @@ class LastObservationModel:
             n_rows, n_states * N_ACTIONS + 1, dtype=torch.long, device=device
         )
         self.n_visited = torch.zeros(n_rows, dtype=torch.long, device=device)
-        self.rows = torch.arange(n_rows, device=device)
-        self.row_base4 = self.rows * n_states * N_ACTIONS
 
-    def observe(self, s, a, s_next, reward, terminal, valid) -> None:
-        """Record one real step per row. All [N]; rows with valid False are ignored."""
+    def observe(self, rows, s, a, s_next, reward, terminal, valid) -> None:
+        """Record one real step per row. All [n]; rows with valid False are ignored."""
         pair = s * N_ACTIONS + a
-        idx = torch.where(
-            valid, self.rows * self.n_states * N_ACTIONS + pair, self.seen.shape[0] - 1
-        )
+        idx = torch.where(valid, rows * self.n_states * N_ACTIONS + pair, self.seen.shape[0] - 1)
         new = valid & ~self.seen[idx]
         keep = idx.clamp(max=self.next_state.shape[0] - 1)
         self.next_state[keep] = torch.where(valid, s_next, self.next_state[keep])
@@ -119,42 +121,38 @@ class LastObservationModel:
         self.terminal[keep] = torch.where(valid, terminal, self.terminal[keep])
         self.seen[idx] = True
         # A new pair goes to the end of the row's list; others write to the spare column.
-        column = torch.where(new, self.n_visited, self.visited.shape[1] - 1)
-        self.visited[self.rows, column] = pair
-        self.n_visited += new.long()
+        n_visited = self.n_visited.index_select(0, rows)
+        column = torch.where(new, n_visited, self.visited.shape[1] - 1)
+        self.visited[rows, column] = pair
+        self.n_visited.index_copy_(0, rows, n_visited + new.long())
 
-    def draw(self, u: torch.Tensor):
-        """A uniformly drawn visited pair per row: s, a, s_next, reward, terminal, valid."""
-        k = (u * self.n_visited).long().clamp(max=(self.n_visited - 1).clamp(min=0))
-        pair = self.visited[self.rows, k]
-        idx = self.rows * self.n_states * N_ACTIONS + pair
-        return (
-            pair // N_ACTIONS,
-            pair % N_ACTIONS,
-            self.next_state[idx],
-            self.reward[idx],
-            self.terminal[idx],
-            self.n_visited > 0,
-        )
-
-    def draw_flat(self, u: torch.Tensor):
-        """`draw` for K draws per row at once, as flat indices: u [N, K] ->
-        idx [N, K] (row * S * 4 + pair, the flat Q index too), s_next, reward, terminal.
+    def draw_flat(self, rows: torch.Tensor, u: torch.Tensor):
+        """K uniformly drawn visited pairs per row, as flat indices: u [n, K] ->
+        idx [n, K] (row * S * 4 + pair, the flat Q index too), s_next, reward, terminal.
 
         Rows with no visited pair get garbage (the trainer masks them).
         """
-        n = self.n_visited[:, None]
+        n = self.n_visited.index_select(0, rows)[:, None]
         k = (u * n).long().clamp_(max=(n - 1).clamp(min=0))
-        pair = self.visited.gather(1, k)
-        idx = self.row_base4[:, None] + pair
+        pair = self.visited.index_select(0, rows).gather(1, k)
+        idx = (rows * (self.n_states * N_ACTIONS))[:, None] + pair
         return idx, self.next_state[idx], self.reward[idx], self.terminal[idx]
 
-    def coverage(self, valid_pairs: int) -> torch.Tensor:
-        return self.n_visited.float() / valid_pairs
+    def coverage(self, rows: torch.Tensor, valid_pairs: int) -> torch.Tensor:
+        """[n] share of the valid (s, a) pairs each row has visited."""
+        return self.n_visited.index_select(0, rows).float() / valid_pairs
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    def export(self) -> dict[str, torch.Tensor]:
+        """The learnt tables (for benchmarks' checks)."""
         return {
             "next_state": self.next_state.cpu(),
             "reward": self.reward.cpu(),
             "n_visited": self.n_visited.cpu(),
         }
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every table the model changes, for checkpoints."""
+        return {k: getattr(self, k) for k in self.TABLES}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        load_tables(self.state_dict(), state)

@@ -9,7 +9,7 @@ can then roll out in the learned shared model.
 Two sources:
 - `ModelEnv.from_run(folder, run, group, agent)`: a run folder (its final.pt `model` tables,
   docs/run_folder.md), rebuilt into a one-group model.
-- `ModelEnv.from_batch(batch, member, run, group, agent)`: a live `trainers.tabular.TabularBatch`,
+- `ModelEnv.from_batch(batch, member, run, group, agent)`: a live `trainers.engine.Batch`,
   reading its model in place (the env sees the model as training goes on).
 
 Examples:
@@ -207,12 +207,12 @@ class ModelEnv(EnvBase):
         batch_size: int = 1,
         seed: int | None = None,
     ) -> ModelEnv:
-        """The env of a group of a live `trainers.tabular.TabularBatch`, on its device.
+        """The env of a group of a live `trainers.engine.Batch`, on its device.
 
         member: the config (batch.members index); run: 0-based within that config. The other
         arguments as `from_run`. The env reads the batch's model in place, not a copy.
         """
-        model = batch.model
+        model = batch.learner.model
         if model is None:
             raise ValueError("the batch keeps no shared model; a model env needs kshare")
         m = batch.members[member]

@@ -5,8 +5,9 @@ COMMON reward kind, shared by every member. Per agent: the averages of the TASK-
 learnt from the agent's own transitions only.
 
 Two storages behind one interface (`observe`, `sample`, their `observe_pairs` / `sample_pairs`
-forms on precomputed pair indices, with `sample_pairs` returning a `PairSample`, `coverage`,
-`state_dict`):
+forms on precomputed pair indices, with `sample_pairs` returning a `PairSample`, `successors`
+for the expected backup, `coverage`, `export`, and `state_dict` / `load_state_dict` for
+checkpoints):
 - `SlotModel` (the default) keeps at most `slots` observed successors per (s, a):
   memory O(S * 4 * slots). A fourth distinct successor is an error, never a silent drop.
 - `DenseModel` keeps the full (S, 4, S) table: the plain reading, for small maps and tests.
@@ -14,7 +15,9 @@ Both give the same counts, P_hat, R_hat and imaginary samples for the same draws
 `sample` walks the successors of a pair in increasing s' order in both.
 
 Indexing: rows are agents 0..N-1 (flat over runs and agents); `group[N]` maps each agent to
-its model, 0..G-1. A pair index is (g * S + s) * 4 + a; each pair holds `n_successors` cells
+its model, 0..G-1. The model is built for the whole batch's `group`; the trainer's hot path
+passes each acting row's own indices (`pair_base`, `group`), so it may act on any subset of
+rows without the model holding per-row vectors of that subset. A pair index is (g * S + s) * 4 + a; each pair holds `n_successors` cells
 (`slots`, or S for the dense table), cell index pair * n_successors + k; the tables carry one
 extra dummy row that the rows of agents that did not act write to.
 """
@@ -91,7 +94,6 @@ class _ModelBase:
             powers.append(powers[-1] * torch.tensor(eta, dtype=torch.float32))
         self.eta_powers = torch.stack(powers).to(dev)
         self.agent_index = torch.arange(self.n_agents, device=dev)
-        self.group_base4 = group * (n_states * N_ACTIONS)
         # The (1 - eta) eta^0 weight of eq. 4 for a cell hit by one row, as combine_rows
         # computes it, so the fast path below rounds exactly as the general one.
         self.single_weight = (1.0 - eta) * self.eta_powers[0]
@@ -99,9 +101,10 @@ class _ModelBase:
         """Skip the general duplicate and allocation steps when a check shows they have
         nothing to do. Each check is a host sync: cheap on CPU, costly on CUDA, so off there."""
 
-    def pair_of(self, sa: torch.Tensor) -> torch.Tensor:
-        """[N] pair index from sa = s * 4 + a (the trainer has sa already)."""
-        return self.group_base4 + sa
+    def pair_base(self, group: torch.Tensor) -> torch.Tensor:
+        """[n] the pair index of (s, a) = (0, 0) in each row's group model: the trainer keeps
+        it per row, and a row's pair index is pair_base + s * 4 + a."""
+        return group * (self.n_states * N_ACTIONS)
 
     def pair_index(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return (self.group * self.n_states + s) * N_ACTIONS + a
@@ -153,9 +156,42 @@ class _ModelBase:
             self.eta * self.task.index_select(0, task_cell) + (1 - self.eta) * r_task
         )
 
-    def coverage(self) -> torch.Tensor:
-        """[N] share of (s, a) pairs (s not a wall) observed in each agent's model."""
-        return self.pairs_seen[self.group].float() / self.valid_pairs
+    def coverage(self, group: torch.Tensor | None = None) -> torch.Tensor:
+        """[n] share of (s, a) pairs (s not a wall) observed in the models of `group` (default:
+        every agent's)."""
+        group = self.group if group is None else group
+        return self.pairs_seen.index_select(0, group).float() / self.valid_pairs
+
+    TABLES = ("pairs_seen", "pair_count", "common", "task")
+    """The tensors the model changes: what `state_dict` saves (storages add theirs)."""
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every table the model changes, whole (dummy rows included), for checkpoints."""
+        return {k: getattr(self, k) for k in self.TABLES}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Copy `state_dict` output back in place; ValueError naming the table if it does
+        not fit."""
+        load_tables(self.state_dict(), state)
+
+    def successors(self, pair: torch.Tensor, agent_pair: torch.Tensor, succ: torch.Tensor):
+        """The expected backup's terms: for each row's pair, every successor cell's state,
+        probability P_hat and reward sum_k R_hat_k.
+
+        Args: pair, agent_pair [n] as in `sample_pairs`; succ [n, n_successors] its
+            `PairSample.succ`. Returns succ (-1 -> 0), prob and reward, all [n, n_successors];
+            empty cells have probability 0.
+        """
+        w = self.n_successors
+        cells = pair[:, None] * w + torch.arange(w, device=pair.device)
+        count = self.count.index_select(0, cells.view(-1)).view(-1, w)
+        total = count.sum(1, keepdim=True)
+        prob = count.float() / total.clamp(min=1).float()
+        reward = self.common.index_select(0, cells.view(-1)).sum(1).view(-1, w)
+        task_cells = (agent_pair[:, None] * w + torch.arange(w, device=pair.device)).view(-1)
+        reward = reward + self.task.index_select(0, task_cells).sum(1).view(-1, w)
+        return succ.clamp(min=0), prob, reward
+
 
     def observed(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """[N] bool: the agent's model has seen (s[n], a[n])."""
@@ -236,7 +272,10 @@ class DenseModel(_ModelBase):
         reward = self.common[cell].sum(1) + self.task[task_cell].sum(1)
         return s_next, reward, self.pair_count[pair] > 0
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    TABLES = _ModelBase.TABLES + ("count",)
+
+    def export(self) -> dict[str, torch.Tensor]:
+        """The learnt counts in the dense layout and the pairs seen (for benchmarks' checks)."""
         return {"counts": self.counts().cpu(), "pairs_seen": self.pairs_seen[:-1].cpu()}
 
 
@@ -364,9 +403,24 @@ class SlotModel(_ModelBase):
             pair * self.slots + slot, pair, agent_pair * self.slots + slot, r_common, r_task, valid
         )
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    TABLES = _ModelBase.TABLES + ("successor", "count", "used", "overflowed")
+
+    def export(self) -> dict[str, torch.Tensor]:
+        """The successors, counts and pairs seen, without the dummy rows."""
         return {
             "successor": self.successor[:-1].cpu(),
             "count": self.count[:-1].cpu(),
             "pairs_seen": self.pairs_seen[:-1].cpu(),
         }
+
+
+def load_tables(tables: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> None:
+    """Copy state[name] into tables[name] in place, for each name of `tables` (the live
+    tensors, e.g. a `state_dict()`); ValueError naming the table when one is missing or has
+    another shape."""
+    for name, current in tables.items():
+        value = state.get(name)
+        if value is None or value.shape != current.shape:
+            found = "missing" if value is None else tuple(value.shape)
+            raise ValueError(f"{name}: {found} against {tuple(current.shape)}")
+        current.copy_(value)

@@ -65,15 +65,20 @@ class Streams:
         """[N, P] float32 uniforms in [0, 1) for this tick (24 bits of resolution)."""
         return self.uniforms_block(tick, 1)[0]
 
-    def uniforms_block(self, tick: int, n_ticks: int) -> torch.Tensor:
-        """[n_ticks, N, P] uniforms of ticks tick..tick+n_ticks-1; block[i] == uniforms(tick+i).
+    def uniforms_block(
+        self, tick: int, n_ticks: int, key: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """[n_ticks, n, P] uniforms of ticks tick..tick+n_ticks-1; block[i] == uniforms(tick+i).
 
         One call per block instead of per tick: the hash is ~25 tensor ops, so the trainer
         draws many ticks at once (the values are the same element by element).
+        key: [n] the rows' keys (a subset of `self.key`, which the trainer keeps per row);
+        default every row's.
         """
+        key = self.key if key is None else key
         salts = torch.tensor(
-            [_mix_int((tick + i) * _TICK_SALT + 7) for i in range(n_ticks)], device=self.key.device
+            [_mix_int((tick + i) * _TICK_SALT + 7) for i in range(n_ticks)], device=key.device
         )
-        base = mix32(self.key[None, :] ^ salts[:, None])  # [T, N]
+        base = mix32(key[None, :] ^ salts[:, None])  # [T, N]
         bits = mix32(base[:, :, None] ^ self.purpose_key)  # [T, N, P]
         return (bits >> 8).float() * (1.0 / (1 << 24))

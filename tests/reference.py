@@ -1,13 +1,13 @@
 """READ THIS FIRST: the plainest statement of the tabular algorithms, which the engine is
 tested against.
 
-This file is the spec in code. `trainers.tabular.TabularBatch` (the torch engine) runs every
+This file is the spec in code. `trainers.engine.Batch` (the torch engine) runs every
 agent of many configs as rows of a few tensors, with flat indices, dummy rows, compaction and
 two model storages; none of that is here. `Reference` is one config, a Python loop over agents
 and ticks, dicts for the models, and the rules of SPEC 3-4 written out literally. To learn what
 the engine computes, read this file; to learn how it computes it fast, read `trainers/`.
 
-How the engine is held to it: `run_side_by_side` steps a `TabularBatch` and a `Reference`
+How the engine is held to it: `run_side_by_side` steps a `Batch` and a `Reference`
 together and, after every tick, `assert_same_state` compares Q, the trials done, every trial
 record, the model (counts and both R_hat, in the dense layout via `model_tables`, for either
 storage) and Dyna-Q's last observations. The comparison is bitwise; the one exception is
@@ -19,7 +19,7 @@ mode, groups), tests/test_trainer.py and tests/test_models.py. The fused CPU eng
 meets this spec through it.
 
 What makes the comparison bitwise: it reads the same uniforms as the batch
-(`streams.uniforms(tick)`, the columns named by `trainers.tabular`), the world's one kernel
+(`streams.uniforms(tick)`, the columns named by `trainers.engine`), the world's one kernel
 (`envs.world.transition`) for a real move, and numpy float32 scalars wherever the rounding must
 match (Q, R_hat, the products u * n that pick an index). The rules, SPEC 3-4:
 
@@ -32,7 +32,7 @@ match (Q, R_hat, the products u * n that pick an index). The rules, SPEC 3-4:
   and updated by eq. 4 once per row in agent order, the goal kind's R_hat own-only, known own
   goals from own real steps; an imaginary step walks the successors in increasing s' and
   takes the first whose cumulative count exceeds floor(u * total); nothing happens at an
-  unobserved pair. Real or imaginary, rollouts and trials follow SPEC 4 as `TabularBatch.step`
+  unobserved pair. Real or imaginary, rollouts and trials follow SPEC 4 as `Batch.step`
   does: every model sample of a tick sees the model as it was before that tick's real steps.
 
 How it differs from benchmarks/plain_loop.py, and why both exist. Both are per-agent Python
@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from envs.world import COMMON_KINDS, N_DRAWS, transition
-from trainers.tabular import U_ACTION, U_CHOICE, U_EXPLORE, U_MODEL, U_PLAN, U_TIE, U_WORLD
+from trainers.engine import U_ACTION, U_CHOICE, U_EXPLORE, U_MODEL, U_PLAN, U_TIE, U_WORLD
 
 F32 = np.float32
 
@@ -359,14 +359,14 @@ batch's closed form of eq. 4 against the reference's sequential updates, |values
 
 
 def assert_same_state(batch, ref: Reference, exact: bool, where: str = "") -> None:
-    """Compare a TabularBatch of one config with the reference: Q, trials, metrics, models."""
-    q_b, q_r = batch.q.cpu().numpy(), ref.q_table()
+    """Compare a Batch of one config with the reference: Q, trials, metrics, models."""
+    q_b, q_r = batch.learner.q.cpu().numpy(), ref.q_table()
     if exact:
         np.testing.assert_array_equal(q_b, q_r, err_msg=f"Q {where}")
     else:
         np.testing.assert_allclose(q_b, q_r, rtol=RTOL, atol=ATOL, err_msg=f"Q {where}")
     done = ref.trials_done()
-    assert batch.trials_done.tolist() == done, f"trials done {where}"
+    assert batch.state["trials_done"].tolist() == done, f"trials done {where}"
     for n, ag in enumerate(ref.agents):
         np.testing.assert_array_equal(
             batch.metrics[n, : done[n]].cpu().numpy(),
@@ -374,7 +374,7 @@ def assert_same_state(batch, ref: Reference, exact: bool, where: str = "") -> No
             err_msg=f"trial metrics of row {n} {where}",
         )
     if ref.kshare:
-        counts, common, task = model_tables(batch.model)
+        counts, common, task = model_tables(batch.learner.model)
         np.testing.assert_array_equal(counts, ref.counts(), err_msg=f"counts {where}")
         check = (
             np.testing.assert_array_equal
@@ -388,7 +388,7 @@ def assert_same_state(batch, ref: Reference, exact: bool, where: str = "") -> No
         check(common, ref.common_rewards(), err_msg=f"common R_hat {where}")
         np.testing.assert_array_equal(task, ref.task_rewards(), err_msg=f"goal R_hat {where}")
     if ref.cfg.learner == "dyna":
-        d, S = batch.dyna_model, ref.n_states
+        d, S = batch.learner.model, ref.n_states
         assert d.n_visited.tolist() == [len(ag.visited) for ag in ref.agents]
         nxt, rew = d.next_state.view(-1, S, 4), d.reward.view(-1, S, 4)
         term = d.terminal.view(-1, S, 4)
@@ -405,10 +405,10 @@ def assert_same_state(batch, ref: Reference, exact: bool, where: str = "") -> No
 
 def run_side_by_side(cfg, world, ticks: int, exact: bool):
     """Step a batch and the reference together, comparing after every tick."""
-    from trainers.tabular import TabularBatch
+    from trainers.engine import Batch
 
     cfg = cfg.resolved()
-    batch = TabularBatch([cfg], world=world)
+    batch = Batch([cfg], world=world)
     ref = Reference(cfg, world, batch.streams)
     for t in range(ticks):
         batch.step()

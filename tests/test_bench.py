@@ -26,7 +26,7 @@ from plain_loop import PlainLoop  # noqa: E402
 from envs import World  # noqa: E402
 from envs.maps import parse_map  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
-from trainers.tabular import TabularBatch  # noqa: E402
+from trainers.engine import Batch  # noqa: E402
 
 SMALL7 = ".......\n.......\n..~~~..\n..~~~..\n..~~~..\n.......\n.......\n"
 """A 7 x 7 world with a 3 x 3 puddle in the middle; agents go corner to corner across it."""
@@ -58,7 +58,7 @@ def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
         p=p,
         seed=3,
     ).resolved()
-    batch = TabularBatch([cfg], world=world)
+    batch = Batch([cfg], world=world)
     batch.run(sync_every=64)
     m = batch.metrics[:, :trials].numpy()
     loop = PlainLoop(
@@ -88,15 +88,18 @@ def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
 @pytest.mark.parametrize("case", [1, 6])
 def test_envbase_path_is_bitwise_the_kernel_path(case):
     cfg = TrainConfig(case=case, runs=2, trials=3, step_cap=100, seed=1).resolved()
-    kernel, env = TabularBatch([cfg]), bench.EnvBatch([cfg])
+    kernel, env = Batch([cfg]), bench.EnvBatch([cfg])
     kernel.run(sync_every=64, compact=False)  # the env batch keeps every row too
     env.run(sync_every=64)
     assert kernel.tick == env.tick
-    for name in ("metrics", "q", "visits", "trials_done", "real_steps", "imag_steps"):
+    for name in ("metrics", "visits"):
         assert torch.equal(getattr(kernel, name), getattr(env, name)), name
+    for name in ("trials_done", "real_steps", "imag_steps"):
+        assert torch.equal(kernel.state[name], env.state[name]), name
+    assert torch.equal(kernel.learner.q, env.learner.q)
     if case == 6:
-        assert torch.equal(kernel.model.count, env.model.count)
-        assert torch.equal(kernel.model.common, env.model.common)
+        assert torch.equal(kernel.learner.model.count, env.learner.model.count)
+        assert torch.equal(kernel.learner.model.common, env.learner.model.common)
 
 
 def test_bench_functions_run_on_a_tiny_plan():

@@ -16,7 +16,7 @@ from trainers.config import (
     config_dict,
     config_from_dict,
 )
-from trainers.tabular import TabularBatch
+from trainers.engine import Batch
 
 
 def test_resolving_fills_the_preset_and_parses_the_agents_and_groups_once():
@@ -74,4 +74,4 @@ def test_a_bad_field_fails_when_resolving(fields, message):
 
 def test_the_batches_take_resolved_configs_only():
     with pytest.raises(TypeError, match="resolved"):
-        TabularBatch([TrainConfig(case=3, runs=1, trials=2)])
+        Batch([TrainConfig(case=3, runs=1, trials=2)])

@@ -143,7 +143,7 @@ def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny
     )
     batch = DQNBatch(cfg)
     batch.run()
-    ring, model = batch.imag_ring, batch.model
+    ring, model = batch.imag_ring, batch.learner.model
     S = batch.n_states
     held = torch.arange(ring.capacity)[None, :] < ring.size[:, None]  # [N, C]
     rows = torch.arange(batch.n_rows)[:, None].expand_as(held)[held]
@@ -185,9 +185,9 @@ def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabul
             torch.zeros(batch.n_rows, 1),
             valid,
         )
-    assert torch.equal(fresh.counts(), batch.model.counts())
+    assert torch.equal(fresh.counts(), batch.learner.model.counts())
     # Groups (1,2) of each run share one model, agent 3 has its own; runs never share.
-    counts = batch.model.counts().sum((1, 2, 3))  # [G]
+    counts = batch.learner.model.counts().sum((1, 2, 3))  # [G]
     per_agent = ring.count.view(cfg.runs, 3)
     expected = torch.stack([per_agent[:, :2].sum(1), per_agent[:, 2]], 1).reshape(-1)
     assert torch.equal(counts, expected)
@@ -373,7 +373,7 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
     batch = DQNBatch(cfg)
     for _ in range(256):
         batch.step()
-    assert 0 < int(batch.trials_done.sum()) < batch.n_rows * cfg.trials
+    assert 0 < int(batch.state["trials_done"].sum()) < batch.n_rows * cfg.trials
     save_checkpoint(
         batch,
         cut / CHECKPOINT_NAME,

@@ -17,7 +17,7 @@ from trainers.cli import main
 from trainers.config import ConfigError, TrainConfig
 from trainers.fused import FusedEngine, uniforms_block
 from trainers.run import train_many
-from trainers.tabular import TabularBatch
+from trainers.engine import Batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from tick_bench import MAZE_AGENTS, outputs  # noqa: E402
@@ -64,7 +64,7 @@ def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
         assert '"engine": "fused"' in (fused_run / "config.json").read_text()
 
 
-def _state(batch: TabularBatch) -> dict:
+def _state(batch: Batch) -> dict:
     return {**outputs(batch), "tick": torch.tensor(batch.tick)}
 
 
@@ -75,17 +75,17 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
         TrainConfig(case=4, **SMALL).resolved(),
         TrainConfig(case=1, **SMALL).resolved(),
     ]
-    whole = TabularBatch(cfgs)
+    whole = Batch(cfgs)
     whole.run()
-    part = TabularBatch(cfgs)
+    part = Batch(cfgs)
     if first == "torch":
         for _ in range(3 * 256):
             part.step()
     else:
         FusedEngine(part).ticks(3 * 256)
-    state = checkpoint.batch_state(part)
-    resumed = TabularBatch(cfgs)
-    checkpoint.restore(resumed, state)
+    state = part.state_dict()
+    resumed = Batch(cfgs)
+    resumed.load_state_dict(state)
     if then == "torch":
         resumed.run()
     else:
@@ -97,18 +97,18 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
 
 def test_progress_is_called_between_chunks_and_ends_with_every_trial():
     cfg = TrainConfig(case=3, runs=2, trials=6, step_cap=400, seed=0).resolved()
-    batch = TabularBatch([cfg])
+    batch = Batch([cfg])
     calls = []
     FusedEngine(batch).run(lambda done, real, imag: calls.append((done, real, imag)))
     assert len(calls) >= 2
     assert [c[0] for c in calls] == sorted(c[0] for c in calls)
     assert calls[-1][0] == 2 * 8 * 6
-    assert calls[-1][1] == int(batch.real_steps.sum()) and calls[-1][2] > 0
+    assert calls[-1][1] == int(batch.state["real_steps"].sum()) and calls[-1][2] > 0
 
 
 def test_a_model_overflow_is_an_error_in_both_engines():
     cfg = TrainConfig(case=6, runs=1, trials=2, step_cap=100, model_slots=1).resolved()
-    torch_batch, fused_batch = TabularBatch([cfg]), TabularBatch([cfg])
+    torch_batch, fused_batch = Batch([cfg]), Batch([cfg])
     with pytest.raises(RuntimeError, match="model overflow"):
         torch_batch.run()
     with pytest.raises(RuntimeError, match="model overflow"):

@@ -11,7 +11,7 @@ from kshare_torch.sharing import apply_ema, combine_rows
 from tests.reference import ATOL, RTOL, Reference, model_tables
 from tests.test_learners import AGENTS3, small_world
 from trainers.config import TrainConfig
-from trainers.tabular import METRICS, TabularBatch
+from trainers.engine import METRICS, Batch
 
 S = 12
 
@@ -141,10 +141,10 @@ def test_p_hat_rows_sum_to_one_where_observed_and_are_empty_elsewhere():
         step_cap=40,
         seed=2,
     ).resolved()
-    batch = TabularBatch([cfg], world=small_world())
+    batch = Batch([cfg], world=small_world())
     for _ in range(300):
         batch.step()
-    counts = batch.model.counts().double()
+    counts = batch.learner.model.counts().double()
     total = counts.sum(-1, keepdim=True)
     observed = total[..., 0] > 0
     p_hat = counts / total.clamp(min=1)
@@ -157,7 +157,7 @@ def test_p_hat_rows_sum_to_one_where_observed_and_are_empty_elsewhere():
     for s in range(batch.n_states):
         for a in range(4):
             want = observed[batch.group, s, a]
-            assert torch.equal(batch.model.observed(ones * s, ones * a), want)
+            assert torch.equal(batch.learner.model.observed(ones * s, ones * a), want)
 
 
 def test_an_imaginary_step_never_starts_from_an_unobserved_pair():
@@ -172,15 +172,15 @@ def test_an_imaginary_step_never_starts_from_an_unobserved_pair():
         step_cap=40,
         seed=7,
     ).resolved()
-    batch = TabularBatch([cfg], world=small_world())
+    batch = Batch([cfg], world=small_world())
     imagined = 0
     for _ in range(300):
-        q_before, s_before = batch.q.clone(), batch.s.clone()
-        observed_before = batch.model.counts().sum(-1) > 0  # [G, S, 4]
+        q_before, s_before = batch.learner.q.clone(), batch.state["s"].clone()
+        observed_before = batch.learner.model.counts().sum(-1) > 0  # [G, S, 4]
         im_before = int(batch.n_imag)
         batch.step()
-        observed_after = batch.model.counts().sum(-1) > 0
-        for row, s, a in (batch.q != q_before).nonzero().tolist():
+        observed_after = batch.learner.model.counts().sum(-1) > 0
+        for row, s, a in (batch.learner.q != q_before).nonzero().tolist():
             g = int(batch.group[row])
             if not observed_before[g, s, a]:
                 # Only a real step from the agent's real state may touch a new pair.
@@ -190,7 +190,7 @@ def test_an_imaginary_step_never_starts_from_an_unobserved_pair():
     # The per-agent loop, which agrees with the batch tick by tick (test_learners), imagines
     # only from pairs its group had observed before the tick.
     world = small_world()
-    ref = Reference(cfg, world, TabularBatch([cfg], world=world).streams)
+    ref = Reference(cfg, world, Batch([cfg], world=world).streams)
     for _ in range(300):
         seen = [set(gm.counts) for gm in ref.groups]
         start = len(ref.imagined_from)
@@ -207,14 +207,14 @@ def test_dyna_q_model_is_the_last_observation_of_each_pair():
     cfg = TrainConfig(
         learner="dyna", agents=AGENTS3, runs=1, trials=6, step_cap=40, seed=8
     ).resolved()
-    batch = TabularBatch([cfg], world=small_world())
+    batch = Batch([cfg], world=small_world())
     last: dict[tuple, tuple] = {}
     S4 = batch.n_states * 4
     for _ in range(150):
-        s_before = batch.s.clone()
+        s_before = batch.state["s"].clone()
         batch.step()
         # After each tick, every pair whose record changed holds this tick's transition.
-        d = batch.dyna_model
+        d = batch.learner.model
         for n in range(batch.n_rows):
             for pair in d.visited[n, : int(d.n_visited[n])].tolist():
                 rec = (
@@ -235,14 +235,14 @@ def test_dyna_q_model_is_the_last_observation_of_each_pair():
 def test_p_equal_one_gives_exactly_plain_q_learning():
     world = small_world()
     common = dict(agents=AGENTS3, runs=2, trials=6, step_cap=40, seed=9)
-    q = TabularBatch([TrainConfig(learner="q", **common).resolved()], world=world)
-    k = TabularBatch(
+    q = Batch([TrainConfig(learner="q", **common).resolved()], world=world)
+    k = Batch(
         [TrainConfig(learner="kshare", groups="all", p=1.0, **common).resolved()], world=world
     )
     q.run(sync_every=64)
     k.run(sync_every=64)
-    assert torch.equal(q.q, k.q)
-    assert torch.equal(q.trials_done, k.trials_done)
+    assert torch.equal(q.learner.q, k.learner.q)
+    assert torch.equal(q.state["trials_done"], k.state["trials_done"])
     keep = [i for i, m in enumerate(METRICS) if m != "coverage"]
     assert torch.equal(q.metrics[..., keep], k.metrics[..., keep])
     assert int(k.n_imag) == 0
@@ -252,11 +252,11 @@ def test_slot_model_overflow_raises_a_clear_error_through_check():
     cfg = TrainConfig(
         learner="kshare", agents=AGENTS3, runs=1, trials=50, step_cap=40, model_slots=1, seed=0
     ).resolved()
-    batch = TabularBatch([cfg], world=small_world(slip=0.2))
+    batch = Batch([cfg], world=small_world(slip=0.2))
     with pytest.raises(RuntimeError, match=r"model overflow.*more than 1 distinct successor"):
         batch.run(sync_every=64)
     with pytest.raises(RuntimeError, match="--model-slots"):
-        batch.model.check()
+        batch.learner.model.check()
 
 
 @settings(max_examples=60, deadline=None)

@@ -19,7 +19,7 @@ from kshare_torch.mdp import (
     value_iteration,
 )
 from trainers.config import TrainConfig
-from trainers.tabular import TabularBatch
+from trainers.engine import Batch
 
 SETTINGS = settings(
     max_examples=15,
@@ -82,7 +82,7 @@ def trained(world, agents, groups, ticks=600):
         p=0.5,
         seed=1,
     ).resolved()
-    batch = TabularBatch([cfg], world=world)
+    batch = Batch([cfg], world=world)
     for _ in range(ticks):
         batch.step()
     return batch
@@ -93,7 +93,7 @@ def trained(world, agents, groups, ticks=600):
 def test_p_hat_rows_are_distributions_over_true_successors(case):
     world, agents, groups = case
     batch = trained(world, agents, groups)
-    counts = batch.model.counts().double()  # [G, S, 4, S]
+    counts = batch.learner.model.counts().double()  # [G, S, 4, S]
     total = counts.sum(-1, keepdim=True)
     p_hat = torch.where(total > 0, counts / total.clamp(min=1), 0.0)
     observed = total[..., 0] > 0
@@ -114,7 +114,7 @@ def test_shared_counts_equal_the_sum_of_the_members_own_steps(case):
     world, agents, groups = case
     batch = trained(world, agents, groups)
     S = world.n_states
-    counts = batch.model.counts().sum(dim=(2, 3))  # [G, S]: steps taken from each state
+    counts = batch.learner.model.counts().sum(dim=(2, 3))  # [G, S]: steps taken from each state
     visits = batch.visits[:-1].view(batch.n_rows, batch.n_bands, S).sum(1)  # [N, S]
     per_group = torch.zeros_like(counts).index_add_(0, batch.group, visits)
     assert torch.equal(counts, per_group)

@@ -160,10 +160,10 @@ def _interrupted_run(tmp_path):
 def test_resume_with_a_checkpoint_of_another_config_exits_2_with_the_fix(tmp_path, capsys):
     from trainers import checkpoint
     from trainers.config import TrainConfig
-    from trainers.tabular import TabularBatch
+    from trainers.engine import Batch
 
     folder = _interrupted_run(tmp_path)
-    other = TabularBatch([TrainConfig(case=3, runs=1, trials=2).resolved()])
+    other = Batch([TrainConfig(case=3, runs=1, trials=2).resolved()])
     checkpoint.save(other, folder / "checkpoint-0.pt", {"outs": [str(folder)]})
     with pytest.raises(SystemExit) as exit_info:
         main(["run", "--resume", str(folder), "--no-progress"])

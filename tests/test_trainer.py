@@ -1,5 +1,6 @@
 """The trainer's behaviour: sharing groups, reproducibility and a learning check."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -12,13 +13,13 @@ from kshare_torch.models import SlotModel
 from tests.reference import ATOL, RTOL, model_tables, run_side_by_side
 from tests.test_learners import AGENTS3, small_world
 from trainers.config import TrainConfig
-from trainers.tabular import TabularBatch
+from trainers.engine import Batch
 
 KSHARE = dict(learner="kshare", agents=AGENTS3, p=0.3, horizon=6, step_cap=40)
 
 
-def stepped(cfg: TrainConfig, world: World, ticks: int) -> TabularBatch:
-    batch = TabularBatch([cfg.resolved()], world=world)
+def stepped(cfg: TrainConfig, world: World, ticks: int) -> Batch:
+    batch = Batch([cfg.resolved()], world=world)
     for _ in range(ticks):
         batch.step()
     return batch
@@ -32,12 +33,12 @@ def test_groups_of_one_give_the_same_results_as_no_sharing(groups):
     cfg = TrainConfig(**KSHARE, runs=2, trials=10, seed=11)
     alone = stepped(replace(cfg, groups="none"), small_world(), 300)
     ones = stepped(replace(cfg, groups=groups), small_world(), 300)
-    assert torch.equal(alone.q, ones.q)
+    assert torch.equal(alone.learner.q, ones.learner.q)
     assert torch.equal(alone.metrics, ones.metrics)
-    assert torch.equal(alone.trials_done, ones.trials_done)
+    assert torch.equal(alone.state["trials_done"], ones.state["trials_done"])
     # Each agent's model is the same object under either labelling of the groups.
-    a_counts, a_common, a_task = model_tables(alone.model)
-    o_counts, o_common, o_task = model_tables(ones.model)
+    a_counts, a_common, a_task = model_tables(alone.learner.model)
+    o_counts, o_common, o_task = model_tables(ones.learner.model)
     ga, go = alone.group.numpy(), ones.group.numpy()
     np.testing.assert_array_equal(a_counts[ga], o_counts[go])
     np.testing.assert_array_equal(a_common[ga], o_common[go])
@@ -49,7 +50,7 @@ def test_a_groups_counts_equal_the_sum_of_its_members_own_transitions(groups):
     cfg = TrainConfig(**KSHARE, groups=groups, runs=2, trials=10, seed=12)
     batch, ref = run_side_by_side(cfg, small_world(), ticks=250, exact=False)
     own = ref.own_counts()  # [N, S, 4, S], from each agent's own real steps
-    counts = batch.model.counts().numpy()
+    counts = batch.learner.model.counts().numpy()
     group = batch.group.numpy()
     for g in range(counts.shape[0]):
         members = np.nonzero(group == g)[0]
@@ -74,7 +75,7 @@ def test_an_agents_goal_reward_model_never_learns_from_another_agents_goal():
         seed=13,
     ).resolved()
     batch = stepped(cfg, world, 800)
-    counts, common, task = model_tables(batch.model)
+    counts, common, task = model_tables(batch.learner.model)
     goals = [world.state(4, 2), world.state(3, 2)]
     for n in range(batch.n_rows):
         own, other = goals[n % 2], goals[1 - n % 2]
@@ -153,35 +154,35 @@ def test_shuffling_agents_inside_a_group_changes_only_the_order_of_eq4():
 
 def test_the_same_config_and_seed_give_identical_metrics():
     cfg = TrainConfig(**KSHARE, groups="1,2;3", runs=2, trials=3, seed=21).resolved()
-    first = TabularBatch([cfg], world=small_world())
-    second = TabularBatch([cfg], world=small_world())
+    first = Batch([cfg], world=small_world())
+    second = Batch([cfg], world=small_world())
     first.run(sync_every=64)
     second.run(sync_every=64)
     assert torch.equal(first.metrics, second.metrics)
-    assert torch.equal(first.q, second.q)
-    assert torch.equal(first.model.counts(), second.model.counts())
+    assert torch.equal(first.learner.q, second.learner.q)
+    assert torch.equal(first.learner.model.counts(), second.learner.model.counts())
 
 
 @pytest.mark.parametrize("learner", ["kshare", "dyna"])
 def test_run_r_alone_equals_run_r_in_a_batch_of_four(learner):
     common = dict(KSHARE, learner=learner, groups="1,2;3", trials=3, seed=22)
-    batch = TabularBatch([TrainConfig(**common, runs=4).resolved()], world=small_world())
+    batch = Batch([TrainConfig(**common, runs=4).resolved()], world=small_world())
     batch.run(sync_every=64)
     for r in (0, 2):
-        alone = TabularBatch(
+        alone = Batch(
             [TrainConfig(**common, runs=1, first_run=r).resolved()], world=small_world()
         )
         alone.run(sync_every=64)
         rows = slice(3 * r, 3 * r + 3)
         assert torch.equal(alone.metrics, batch.metrics[rows])
-        assert torch.equal(alone.q, batch.q[rows])
+        assert torch.equal(alone.learner.q, batch.learner.q[rows])
         cols, final = alone.member_results(alone.members[0])
         assert set(cols["run"].unique().tolist()) == {r}
         if learner == "kshare":
-            assert torch.equal(alone.model.counts(), batch.model.counts()[2 * r : 2 * r + 2])
+            assert torch.equal(alone.learner.model.counts(), batch.learner.model.counts()[2 * r : 2 * r + 2])
 
 
-def compaction_batch() -> TabularBatch:
+def compaction_batch() -> Batch:
     """Rows that finish at very different ticks: budgets 2 to 6, three learners' modes."""
     world = small_world()
     cfgs = [
@@ -189,33 +190,33 @@ def compaction_batch() -> TabularBatch:
         TrainConfig(**KSHARE, groups="all", mode="trial", runs=2, trials=6, seed=23),
         TrainConfig(learner="q", agents=AGENTS3, step_cap=40, runs=1, trials=4, seed=23),
     ]
-    return TabularBatch([c.resolved() for c in cfgs], world=world)
+    return Batch([c.resolved() for c in cfgs], world=world)
 
 
-def final_tables(batch: TabularBatch) -> dict[str, torch.Tensor]:
+def final_tables(batch: Batch) -> dict[str, torch.Tensor]:
     """What a run folder is made of (dummy entries, never read, left out)."""
-    m = batch.model
+    m = batch.learner.model
     return {
         "metrics": batch.metrics[:, :-1],
-        "q": batch.q,
+        "q": batch.learner.q,
         "visits": batch.visits[:-1],
         "known_goal": batch.known_goal[:-1],
         "counts": m.counts(),
         "common": m.common[:-1],
         "task": m.task[:-1],
-        "trials_done": batch.trials_done,
-        "real_steps": batch.real_steps,
-        "imag_steps": batch.imag_steps,
+        "trials_done": batch.state["trials_done"],
+        "real_steps": batch.state["real_steps"],
+        "imag_steps": batch.state["imag_steps"],
     }
 
 
 def test_dropping_finished_rows_from_the_tick_changes_no_result():
     full, compacted = compaction_batch(), compaction_batch()
     sizes = []
-    compacted.run(progress=lambda *_: sizes.append(compacted.rows.numel()), sync_every=16)
+    compacted.run(progress=lambda *_: sizes.append(compacted.state.batch_size[0]), sync_every=16)
     full.run(sync_every=16, compact=False)
     assert min(sizes) < compacted.n_rows  # the working set did shrink
-    assert compacted.rows.numel() == compacted.n_rows  # and every row is back at the end
+    assert compacted.state.batch_size[0] == compacted.n_rows  # and every row is back at the end
     a, b = final_tables(full), final_tables(compacted)
     for name in a:
         assert torch.equal(a[name], b[name]), name
@@ -230,17 +231,14 @@ def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
     saved = {}
 
     def save_when_compacted(*_):
-        if not saved and first.rows.numel() < first.n_rows:
+        if not saved and first.state["row"].numel() < first.n_rows:
             saved["n_trials"] = int(first.n_trials)
-            saved["state"] = {
-                k: v.clone() if isinstance(v, torch.Tensor) else v
-                for k, v in checkpoint.batch_state(first).items()
-            }
+            saved["state"] = copy.deepcopy(first.state_dict())
 
     first.run(progress=save_when_compacted, sync_every=16)
     assert saved, "the batch never compacted"
     resumed = compaction_batch()
-    checkpoint.restore(resumed, saved["state"])
+    resumed.load_state_dict(saved["state"])
     assert int(resumed.n_trials) == saved["n_trials"]
     resumed.run(sync_every=16)
     a, b = final_tables(reference), final_tables(resumed)
@@ -249,16 +247,16 @@ def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
 
 
 def test_different_seeds_give_different_metrics():
-    a = TabularBatch(
+    a = Batch(
         [TrainConfig(**KSHARE, runs=2, trials=3, seed=0).resolved()], world=small_world()
     )
-    b = TabularBatch(
+    b = Batch(
         [TrainConfig(**KSHARE, runs=2, trials=3, seed=1).resolved()], world=small_world()
     )
     a.run(sync_every=64)
     b.run(sync_every=64)
     assert not torch.equal(a.metrics, b.metrics)
-    assert not torch.equal(a.q, b.q)
+    assert not torch.equal(a.learner.q, b.learner.q)
 
 
 # --- learning ------------------------------------------------------------------------------
@@ -279,9 +277,9 @@ def routes_found(learner: str, trials: int, **kw) -> tuple[int, list[int]]:
     best = greedy_route(world, value_iteration(build_mdp(world, goal), gamma=0.95), start, goal)
     assert len(best) == 11 and world.state(0, 2) in best
     cfg = TrainConfig(learner=learner, agents="0,0:6,0", runs=4, trials=trials, **kw)
-    batch = TabularBatch([cfg.resolved()], world=world)
+    batch = Batch([cfg.resolved()], world=world)
     batch.run(sync_every=64)
-    found = sum(greedy_route(world, batch.q[r].numpy(), start, goal) == best for r in range(4))
+    found = sum(greedy_route(world, batch.learner.q[r].numpy(), start, goal) == best for r in range(4))
     return found, best
 
 

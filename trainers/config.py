@@ -10,6 +10,7 @@ from typing import Literal
 import torch
 
 import kshare_torch
+from trainers import plugins
 from envs.agents import AgentSpec, parse_agents
 
 
@@ -167,6 +168,10 @@ class TrainConfig:
     """Steps after which a trial (real or imaginary) is cut off; it still counts as a trial."""
     planning_steps: int = 10
     """Dyna-Q's planning updates per real step."""
+    backup: Literal["sample", "expected"] = "sample"
+    """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
+    paper's wording) or expected (the expectation over P_hat; trainers/plugins/expected.py;
+    torch engine only)."""
     model: Literal["slot", "dense"] = "slot"
     """Model storage: slot keeps at most model_slots successors per (s, a); dense the full table."""
     model_slots: int = 4
@@ -241,7 +246,20 @@ class ResolvedConfig(TrainConfig):
     """Each agent's 0-based sharing group, parsed from `groups`."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "engine", resolve_engine(self.engine, self.learner, self.device))
+        if self.backup not in ("sample", "expected"):
+            raise ConfigError(f"--backup {self.backup!r}: choose sample or expected")
+        if self.backup == "expected" and self.learner != "kshare":
+            raise ConfigError(
+                f"--backup expected --learner {self.learner}: the expected backup is a reading "
+                "of the proposed method's imaginary update; use --learner kshare"
+            )
+        name = plugins.plugin_name(self)
+        object.__setattr__(self, "engine", resolve_engine(self.engine, name, self.device))
+        if self.mode not in plugins.REGISTRY[name].modes:
+            raise ConfigError(
+                f"--mode {self.mode}: the {self.learner} learner runs "
+                f"{' or '.join(plugins.REGISTRY[name].modes)} mode only; use --mode step"
+            )
         if not self.snapshot_trials:
             object.__setattr__(self, "snapshot_trials", default_snapshots(self.trials))
         specs, group_ids = check_shared_fields(self, "1 gives plain Q-learning")
@@ -254,10 +272,6 @@ class ResolvedConfig(TrainConfig):
         if self.learner == "dqn":
             raise_failed(
                 [
-                    (
-                        self.mode == "step",
-                        f"--mode {self.mode}: the DQN learner runs step mode only; use --mode step",
-                    ),
                     (
                         self.model == "slot",
                         f"--model {self.model}: the DQN learner uses the slot "
@@ -285,21 +299,20 @@ class ResolvedConfig(TrainConfig):
         return list(self.group_ids)
 
 
-FUSED_LEARNERS = ("q", "dyna", "kshare")
-"""Learners the fused engine runs (the tabular ones)."""
-
-
 def resolve_engine(engine: str, learner: str, device: str) -> str:
-    """The engine that runs: auto is fused for tabular learners on the CPU, else torch."""
+    """The engine that runs: auto is fused for the learners it runs (trainers.plugins.REGISTRY)
+    on the CPU, else torch. learner: the registry name (`plugins.plugin_name`)."""
     on_cpu = device == "cpu"
+    fused = "fused" in plugins.REGISTRY[learner].engines
     if engine not in ("auto", "torch", "fused"):
         raise ConfigError(f"--engine {engine!r}: choose auto, torch or fused")
     if engine == "auto":
-        return "fused" if on_cpu and learner in FUSED_LEARNERS else "torch"
-    if engine == "fused" and learner not in FUSED_LEARNERS:
+        return "fused" if on_cpu and fused else "torch"
+    if engine == "fused" and not fused:
+        names = ", ".join(k for k, v in plugins.REGISTRY.items() if "fused" in v.engines)
         raise ConfigError(
-            f"--engine fused --learner {learner}: the fused engine runs the "
-            "tabular learners (q, dyna, kshare); use --engine torch or auto"
+            f"--engine fused --learner {learner}: the fused engine runs the tabular learners "
+            f"({names}); use --engine torch or auto"
         )
     if engine == "fused" and not on_cpu:
         raise ConfigError(

@@ -1,6 +1,6 @@
-"""The fused CPU engine: many ticks of a `TabularBatch` per call, in compiled code (numba).
+"""The fused CPU engine: many ticks of a `Batch` per call, in compiled code (numba).
 
-`TabularBatch.step` is the reference: this file runs the same tick (its docstring lists the
+`Batch.step` is the reference: this file runs the same tick (its docstring lists the
 seven parts) for Q-learning, Dyna-Q and the proposed method, with no Python and no torch
 dispatch per tick, in place on the batch's own tensors (numpy views of their storage), and
 bitwise equal to the torch engine (tests/test_fused.py: trials.csv and final.pt byte for
@@ -32,9 +32,11 @@ import torch
 from numba import njit, prange
 
 from envs.world import COMMON_KINDS, REWARD_KINDS, kernel_tables
-from kshare_torch.models import DenseModel, SlotModel
+from kshare_torch.learners import LastObservationModel
+from kshare_torch.models import DenseModel, SlotModel, _ModelBase
 from kshare_torch.rng import _MASK, _MULT, _TICK_SALT
-from trainers.tabular import (
+from trainers import plugins
+from trainers.engine import (
     SYNC_EVERY,
     U_ACTION,
     U_CHOICE,
@@ -43,8 +45,11 @@ from trainers.tabular import (
     U_PLAN,
     U_TIE,
     U_WORLD,
-    TabularBatch,
+    Batch,
 )
+
+FUSED_PLUGINS = tuple(k for k, v in plugins.REGISTRY.items() if "fused" in v.engines)
+"""The learners (registry names) the kernel below implements."""
 
 CHUNK_SECONDS = 1.0
 """Wall time a kernel call aims at: progress, checkpoints and Ctrl-C happen between calls."""
@@ -225,7 +230,7 @@ def _plan(
     alpha,
     gamma,
 ):
-    """Dyna-Q (`TabularBatch._plan`): record the real step, then n planning updates."""
+    """Dyna-Q (`Batch._plan`): record the real step, then n planning updates."""
     pair = x * 4 + a
     idx = n * S * 4 + pair
     if not d_seen[idx]:
@@ -564,12 +569,14 @@ def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
 # --- the driver -----------------------------------------------------------------------------
 
 
-def supports(batch: TabularBatch) -> str | None:
+def supports(batch: Batch) -> str | None:
     """Why the fused engine cannot run this batch, or None when it can."""
     if batch.world.device.type != "cpu":
         return "the fused engine runs on the CPU; use --engine torch for CUDA"
-    model = batch.model
-    if model is not None and (model.common.shape[1] != 1 or model.task.shape[1] != 1):
+    model = getattr(batch.learner, "model", None)
+    if plugins.plugin_name(batch.cfg) not in FUSED_PLUGINS:
+        return f"the fused engine runs {', '.join(FUSED_PLUGINS)}; use --engine torch"
+    if isinstance(model, _ModelBase) and (model.common.shape[1] != 1 or model.task.shape[1] != 1):
         return "the fused engine handles one common and one task reward kind"
     return None
 
@@ -581,14 +588,14 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 class FusedEngine:
-    """Runs a `TabularBatch` in compiled chunks of ticks; the batch's tensors are the state.
+    """Runs a `Batch` in compiled chunks of ticks; the batch's tensors are the state.
 
     Args:
-        batch: a batch built by `TabularBatch(cfgs)` on the CPU, not compacted.
+        batch: a batch built by `Batch(cfgs)` on the CPU, not compacted.
         threads: numba threads over the blocks (0: numba's default, one per core).
     """
 
-    def __init__(self, batch: TabularBatch, threads: int = 0):
+    def __init__(self, batch: Batch, threads: int = 0):
         why = supports(batch)
         if why:
             raise ValueError(why)
@@ -597,40 +604,38 @@ class FusedEngine:
         cfg, S = batch.cfg, batch.n_states
         # Blocks are groups: rows of different groups never touch each other's tables (a
         # Dyna-Q or Q-learning row is a group of its own). In agent order inside a group.
-        group = batch.group.numpy() if batch.model is not None else np.arange(batch.n_rows)
+        learner, st = batch.learner, batch.state
+        md = learner.model
+        group = batch.group.numpy() if isinstance(md, _ModelBase) else np.arange(batch.n_rows)
         self.order = np.lexsort((np.arange(batch.n_rows), group)).astype(np.int64)
         starts = np.flatnonzero(np.diff(group[self.order])) + 1
         self.blocks = np.concatenate([[0], starts, [batch.n_rows]]).astype(np.int64)
         b = batch
         self.R = (
-            _np(b.streams.key),
-            _np(b.start),
-            _np(b.goal),
-            _np(b.group),
-            _np(b.p),
-            _np(b.trial_mode),
-            _np(b.horizon),
-            _np(b.budget),
-            _np(b.uses_model),
-            _np(b._c.visit_base),
+            _np(st["stream_key"]),
+            _np(st["start"]),
+            _np(st["goal"]),
+            _np(st["group"]),
+            _np(st["p"]),
+            _np(st["trial_mode"]),
+            _np(st["horizon"]),
+            _np(st["budget"]),
+            _np(st["uses_model"]),
+            _np(b.visit_bases),
             _np(b.streams.purpose_key),
         )
-        overflow = (
-            b.model.overflowed.view(1)
-            if isinstance(b.model, SlotModel)
-            else torch.zeros(1, dtype=torch.bool)
-        )
+        overflow = md.overflowed.view(1) if isinstance(md, SlotModel) else torch.zeros(1, dtype=bool)
         self.X = (
-            _np(b.s),
-            _np(b.im_s),
-            _np(b.im_len),
-            _np(b.trial_real),
-            _np(b.trial_acc),
-            _np(b.trials_done),
-            _np(b.active),
-            _np(b.real_steps),
-            _np(b.imag_steps),
-            _np(b.q.view(-1)),
+            _np(st["s"]),
+            _np(st["im_s"]),
+            _np(st["im_len"]),
+            _np(st["trial_real"]),
+            _np(st["trial_acc"]),
+            _np(st["trials_done"]),
+            _np(st["active"]),
+            _np(st["real_steps"]),
+            _np(st["imag_steps"]),
+            _np(learner.q.view(-1)),
             _np(b.known_goal),
             _np(b.metrics),
             _np(b.visits),
@@ -641,7 +646,7 @@ class FusedEngine:
             S,
             b.max_trials + 1,
             cfg.step_cap,
-            cfg.planning_steps if b.dyna else 0,
+            cfg.planning_steps if isinstance(md, LastObservationModel) else 0,
             f32(b.valid_pairs),
             f32(cfg.epsilon),
             f32(1 - cfg.alpha),
@@ -652,7 +657,6 @@ class FusedEngine:
         )
         self.W = kernel_tables(b.world)
         empty_i, empty_f = np.zeros(1, np.int64), np.zeros((1, 1), np.float32)
-        md = b.model
         if isinstance(md, SlotModel):
             self.kind = SLOT
             self.M = (
@@ -678,7 +682,7 @@ class FusedEngine:
                 _np(md.eta_powers),
             )
         else:
-            self.kind = DYNA if b.dyna else NO_MODEL
+            self.kind = DYNA if isinstance(md, LastObservationModel) else NO_MODEL
             self.M = (
                 np.zeros((1, 1), np.int64),
                 empty_i,
@@ -689,8 +693,8 @@ class FusedEngine:
                 empty_f,
                 np.zeros(1, np.float32),
             )
-        d = b.dyna_model
-        if d is not None:
+        d = md
+        if isinstance(d, LastObservationModel):
             self.Dm = (
                 _np(d.next_state),
                 _np(d.reward),
@@ -735,22 +739,21 @@ class FusedEngine:
             numba.set_num_threads(previous)
         b.tick += n_ticks
         # The next torch step reads visit_base (the visit band of each row's trial count).
-        b.visit_base = b._c.visit_base.index_select(0, b._c.rowT + b.trials_done)
-        b._u_block = None
+        st = b.state
+        st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
         return int(last)
 
     def run(self, progress=None) -> None:
-        """Tick until every agent has its trials, as `TabularBatch.run` does (same final
+        """Tick until every agent has its trials, as `Batch.run` does (same final
         tick); `progress(done, real, imag)` runs between chunks."""
         b = self.batch
         chunk = SYNC_EVERY
-        while bool(b.active.any()):
+        while b.any_active:
             t0 = time.perf_counter()
             start = b.tick
             last = self.ticks(chunk)
-            if b.model is not None and hasattr(b.model, "check"):
-                b.model.check()
-            if not bool(b.active.any()):
+            b.learner.check()
+            if not b.any_active:
                 # The torch engine stops at the first sync after the last row finished.
                 b.tick = start + SYNC_EVERY * math.ceil((last - start) / SYNC_EVERY)
             if progress is not None:
@@ -774,7 +777,7 @@ def warm_up() -> float:
     cfg = TrainConfig(
         case=6, runs=1, trials=1, step_cap=5, map="maze9", agents="0,0:8,8;8,8:0,0", groups="all"
     ).resolved()
-    FusedEngine(TabularBatch([cfg]), threads=1).ticks(SYNC_EVERY)
+    FusedEngine(Batch([cfg]), threads=1).ticks(SYNC_EVERY)
     return time.perf_counter() - t0
 
 

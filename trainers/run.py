@@ -12,7 +12,7 @@ import torch
 
 from envs.maps import load_map, validate_agents
 from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
-from trainers import checkpoint
+from trainers import checkpoint, plugins
 from trainers.checkpoint import Checkpointing
 from trainers.config import (
     ConfigError,
@@ -23,7 +23,7 @@ from trainers.config import (
     run_config_dict,
 )
 from trainers.progress import Progress
-from trainers.tabular import TabularBatch, batch_key
+from trainers.engine import Batch, batch_key
 
 
 def check_out(out: Path, force: bool) -> None:
@@ -74,11 +74,6 @@ def train_many(
     resumes from its checkpoint in `checkpoints.folder` when one for the same output folders
     is there. Returns the wall seconds of the batch each folder was trained in.
     """
-    if any(c.learner == "dqn" for c in cfgs):
-        raise ConfigError(
-            "--learner dqn: train DQN configs one at a time with "
-            "trainers.run.train (or trainers.dqn.train_dqn)"
-        )
     checkpoints = checkpoints or Checkpointing()
     total = sum(c.trials * c.runs * c.n_agents for c in cfgs)
     bar = Progress(total, desc, progress)
@@ -113,7 +108,7 @@ def _train_lane(
         batches[batch_key(cfg)].append(i)
     seconds: dict[Path, float] = {}
     for n, members in enumerate(batches.values()):
-        batch = TabularBatch([cfgs[i] for i in members])
+        batch = Batch([cfgs[i] for i in members])
         names = [str(outs[i]) for i in members]
         path = None
         elapsed = 0.0
@@ -123,7 +118,7 @@ def _train_lane(
                 state = checkpoint.load(path)
                 if state.get("extra", {}).get("outs") == names:
                     try:
-                        checkpoint.restore(batch, state)
+                        batch.load_state_dict(state)
                     except ConfigError as err:
                         raise ConfigError(
                             f"{path}: the checkpoint {err}; delete it to start the run again"
@@ -154,6 +149,7 @@ def _train_lane(
                 "ticks": batch.tick,
                 "real_steps": int(cols["steps"].sum()),
                 "imaginary_steps": int(cols["imaginary_steps"].sum()),
+                **batch.learner.summary(),
             }
             write_run(
                 outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final, summary
@@ -166,8 +162,8 @@ def _train_lane(
 
 def estimated_cost(cfg: ResolvedConfig) -> float:
     """Relative cost of a config: rows x trials x ticks per real step (a planning guess)."""
-    per_step = {"kshare": 1 / cfg.p, "q": 1.0, "dyna": 1.0 + cfg.planning_steps / 4}
-    return cfg.runs * cfg.n_agents * cfg.trials * per_step[cfg.learner]
+    per_step = plugins.info(cfg).cost_per_step(cfg)
+    return cfg.runs * cfg.n_agents * cfg.trials * per_step
 
 
 def split_lanes(cfgs: list[ResolvedConfig], lanes: int) -> list[list[int]]:
@@ -308,21 +304,16 @@ def _train_folder(
 ) -> Path:
     checkpoints = Checkpointing(out, every_trials, minutes)
     try:
-        if cfg.learner == "dqn":
-            from trainers.dqn import train_dqn
-
-            train_dqn(cfg, out, progress, checkpoints)
-        else:
-            # One config: the fused engine spreads its groups over every core (no result
-            # depends on it); the torch engine runs one batch in this process either way.
-            train_many(
-                [cfg],
-                [out],
-                progress,
-                desc=cfg.label(),
-                checkpoints=checkpoints,
-                workers=min(os.cpu_count() or 1, 4),
-            )
+        # One config: the fused engine spreads its groups over every core (no result
+        # depends on it); the torch engine runs one batch in this process either way.
+        train_many(
+            [cfg],
+            [out],
+            progress,
+            desc=cfg.label(),
+            checkpoints=checkpoints,
+            workers=min(os.cpu_count() or 1, 4),
+        )
     except KeyboardInterrupt:
         kept = (out / "checkpoint-0.pt").is_file()
         state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"

@@ -1,0 +1,518 @@
+"""The engine: many configs, runs and agents stepped together as one tensor batch.
+
+One tick = every agent that still has real trials to do takes one step (SPEC 4):
+1. draw its uniforms (counter-based, so a run's draws never depend on the batch);
+2. choose real or imaginary (step mode: w.p. p each step; trial mode: per trial);
+3. epsilon-greedy action from the real or the imaginary state;
+4. real rows go through the world's kernel, imaginary rows through the model's sample;
+5. the learner's updates (real: true reward; imaginary: the model's);
+6. the learner's model updates from the real rows only;
+7. known goals, visits and trial bookkeeping into preallocated tensors.
+Rows are agents, flat over (config, run, agent); no Python loop runs over them. Steps 5-6
+and the values of step 3 are the learner's (a plug-in, trainers/plugins); the rest is here.
+
+State as data: every per-row vector of the tick lives in one TensorDict, `state`, with batch
+size [n] (ROW_KEYS, plus the learner's `row_state`). `run` drops finished rows from it as they
+finish (`compact`: `state = full[keep]`), so stragglers do not pay for the whole batch, and
+writes them back (`full[rows] = state`) when it returns. The tables (Q, models, visits, trial
+records) are indexed by batch row and group, which the state carries. Results do not depend
+on compaction (tested bitwise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+
+from envs import World, agent_tensors, load_map, transition, validate_agents
+from envs.world import N_DRAWS
+from kshare_torch.learners import epsilon_greedy
+from kshare_torch.rng import Streams
+from trainers import plugins
+from trainers.config import ConfigError, ResolvedConfig
+from trainers.plugins import Step
+
+METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", "coverage")
+"""Columns of the per-trial record, in trials.csv order after run, agent, trial."""
+
+# Columns of each tick's uniforms; a learner's own (Dyna-Q's planning) follow from U_PLAN.
+U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
+U_PLAN = U_MODEL + 1
+
+BATCH_FIELDS = (
+    "learner",
+    "map",
+    "slip",
+    "alpha",
+    "gamma",
+    "eta",
+    "epsilon",
+    "step_cap",
+    "planning_steps",
+    "model",
+    "model_slots",
+    "seed",
+    "device",
+    "engine",
+)
+"""Fields that must agree for configs to share one batch; the others may differ per row.
+"learner" agrees by family (trainers.plugins.REGISTRY): Q-learning rows join the proposed
+method's batch as rows that never imagine."""
+
+ROW_KEYS = (
+    # What a row is (constant): batch row, config-given settings, indices into the tables.
+    "row",
+    "start",
+    "goal",
+    "group",
+    "p",
+    "trial_mode",
+    "horizon",
+    "budget",
+    "uses_model",
+    "run",
+    "agent",
+    "row_base",
+    "row4",
+    "row_trials",
+    "row_dummy",
+    "stream_key",
+    # What the tick changes.
+    "s",
+    "im_s",
+    "im_len",
+    "trial_real",
+    "trial_acc",
+    "trials_done",
+    "active",
+    "real_steps",
+    "imag_steps",
+    "visit_base",
+)
+"""The engine's per-row vectors in `state` (the learner may add its own)."""
+
+SYNC_EVERY = 256
+"""Ticks between syncs of `run` (progress, checkpoints, compaction); the fused engine calls
+its kernel in whole multiples of it, so both engines end (and checkpoint) on this grid."""
+
+COMPACT_BELOW = 0.75
+"""`run` compacts at a sync once at most this share of the working rows still acts."""
+
+U_BLOCK = 64
+"""Ticks of uniforms drawn per Streams call (the hash costs ~25 tensor ops per call)."""
+
+CHECKPOINT_FORMAT = 2
+"""Version of `state_dict`'s layout; a checkpoint of another version is refused."""
+
+
+def batch_key(cfg: ResolvedConfig) -> tuple:
+    family = plugins.info(cfg).family
+    key = (family,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
+    # A DQN config trains alone: its networks' settings and its runs are one batch.
+    return key + ((cfg.dqn, cfg.first_run, cfg.runs, cfg.agents, cfg.p) if family == "dqn" else ())
+
+
+@dataclass
+class Member:
+    """One config's rows in the batch: rows[start:stop] are its runs x agents."""
+
+    cfg: ResolvedConfig
+    start: int
+    stop: int
+    n_agents: int
+    n_groups: int
+    group_offset: int
+
+
+class Batch:
+    """A batch of configs of one learner family and hyperparameters, and its learner.
+
+    Args:
+        cfgs: resolved configs; `batch_key` must agree across them.
+        world: the world (defaults to the configs' map), already on the configs' device.
+    """
+
+    def __init__(self, cfgs: list[ResolvedConfig], world: World | None = None):
+        if not all(isinstance(c, ResolvedConfig) for c in cfgs):
+            raise TypeError("Batch takes resolved configs: pass cfg.resolved()")
+        if len({batch_key(c) for c in cfgs}) != 1:
+            raise ConfigError("configs in one batch must agree on " + ", ".join(BATCH_FIELDS))
+        base = cfgs[0]
+        self.cfg = base
+        self.device = dev = torch.device(base.device)
+        self.world = world or load_map(base.map, slip=base.slip, device=dev)
+        S = self.world.n_states
+        keys = ("start", "goal", "group", "run", "agent", "p", "trial_mode", "horizon")
+        rows: dict[str, list] = {k: [] for k in (*keys, "budget", "uses_model")}
+        snaps = []
+        self.members: list[Member] = []
+        n_rows, n_groups = 0, 0
+        for cfg in cfgs:
+            agents = cfg.specs
+            try:
+                validate_agents(self.world, agents)
+            except ValueError as err:
+                raise ConfigError(f"--agents on map {cfg.map}: {err}") from None
+            start, goal = agent_tensors(self.world, agents, "cpu")
+            local = cfg.group_ids
+            g_count = max(local) + 1
+            imagines = plugins.info(cfg).imagines
+            for r in range(cfg.runs):
+                for a in range(len(agents)):
+                    rows["start"].append(int(start[a]))
+                    rows["goal"].append(int(goal[a]))
+                    rows["group"].append(n_groups + r * g_count + local[a])
+                    rows["run"].append(cfg.first_run + r)
+                    rows["agent"].append(a)
+                    rows["p"].append(cfg.p if imagines else 1.0)
+                    rows["trial_mode"].append(cfg.mode == "trial")
+                    rows["horizon"].append(cfg.horizon if cfg.mode == "step" else cfg.step_cap)
+                    rows["budget"].append(cfg.trials)
+                    rows["uses_model"].append(imagines)
+                    snaps.append(list(cfg.snapshot_trials))
+            size = cfg.runs * len(agents)
+            self.members.append(Member(cfg, n_rows, n_rows + size, len(agents), g_count, n_groups))
+            n_rows += size
+            n_groups += cfg.runs * g_count
+        t = {k: torch.tensor(v, device=dev) for k, v in rows.items()}
+        t["p"] = t["p"].float()
+        self.run_index, self.agent_index = t["run"], t["agent"]  # [N] every row's (constant)
+        self.n_rows, self.n_states = n_rows, S
+        self.group = t["group"]  # [N] every row's group (the learner's model layout)
+        self.any_uses_model = bool(t["uses_model"].any())
+        self.valid_pairs = int((~self.world.is_wall).sum()) * 4
+        self.tick = 0
+        budget = t["budget"]
+        self.max_trials = int(budget.max())
+        T1 = self.max_trials + 1
+        n_snap = max(len(s) for s in snaps)
+        big = self.max_trials + 1
+        snapshots = torch.tensor([s + [big] * (n_snap - len(s)) for s in snaps], device=dev)
+        self.n_bands = n_snap + 1
+
+        # The tables, indexed by batch row (and the visit band). Rows that do not write this
+        # tick write to the dummy last entry (never read).
+        self.known_goal = torch.zeros(n_rows * S + 1, dtype=torch.bool, device=dev)
+        # The record of each row's trials in METRICS order; column max_trials is a dummy
+        # that the rows whose trial did not end write to. float64 holds the counts exactly.
+        self.metrics = torch.zeros(n_rows, T1, len(METRICS), dtype=torch.float64, device=dev)
+        self.visits = torch.zeros(n_rows * self.n_bands * S + 1, dtype=torch.long, device=dev)
+        # visit_bases[row_trials + trials_done] = (row * n_bands + band) * S: a row's visit
+        # counts for the snapshot band its trial count is in.
+        row = torch.arange(n_rows, device=dev)
+        trial = torch.arange(T1, device=dev)
+        band = (trial[None, :, None] >= snapshots[:, None, :]).sum(2)  # [N, T+1]
+        self.visit_bases = ((row[:, None] * self.n_bands + band) * S).reshape(-1)
+        self._one = torch.ones((), dtype=torch.long, device=dev)
+
+        self.learner = plugins.make(self)
+        n_purposes = U_PLAN + self.learner.extra_purposes
+        self.streams = Streams(base.seed, t["run"], t["agent"], n_purposes)
+        row_base = row * S
+        zeros = torch.zeros(n_rows, dtype=torch.long, device=dev)
+        self.state = TensorDict(
+            {
+                "row": row,
+                **t,
+                "row_base": row_base,
+                "row4": row_base * 4,
+                "row_trials": row * T1,
+                "row_dummy": row * T1 + self.max_trials,
+                "stream_key": self.streams.key,
+                "s": t["start"].clone(),
+                "im_s": t["start"].clone(),
+                "im_len": zeros.clone(),
+                # Trial mode: the current trial is real (the first one is: an empty model has
+                # nothing to imagine). Stored positively so `real` needs no negation per tick.
+                "trial_real": torch.ones(n_rows, dtype=torch.bool, device=dev),
+                # The running record of each row's current trial, in METRICS order; one
+                # [N, 6] tensor is written to `metrics` by one index_copy_ per tick.
+                "trial_acc": torch.zeros(n_rows, len(METRICS), dtype=torch.float64, device=dev),
+                "trials_done": zeros.clone(),
+                "active": zeros < budget,
+                "real_steps": zeros.clone(),
+                "imag_steps": zeros.clone(),
+                "visit_base": self.visit_bases.index_select(0, row * T1),
+                **self.learner.row_state(),
+            },
+            batch_size=[n_rows],
+            device=dev,
+        )
+        # While compacted: every row's state (`state` holds the acting rows'), and the
+        # trials, real and imaginary steps of the rows left out.
+        self._full: TensorDict | None = None
+        self.retired = torch.zeros(3, dtype=torch.long, device=dev)
+        self._u_block: tuple[int, torch.Tensor] | None = None
+
+    # --- counters -------------------------------------------------------------------------
+
+    @property
+    def n_real(self) -> torch.Tensor:
+        """[] long, real steps taken so far (all rows)."""
+        return self.state["real_steps"].sum() + self.retired[1]
+
+    @property
+    def n_imag(self) -> torch.Tensor:
+        """[] long, imaginary steps (kshare) or planning updates (Dyna-Q) so far."""
+        return self.state["imag_steps"].sum() + self.retired[2]
+
+    @property
+    def n_trials(self) -> torch.Tensor:
+        """[] long, real trials completed so far (all rows)."""
+        return self.state["trials_done"].sum() + self.retired[0]
+
+    @property
+    def any_active(self) -> bool:
+        return bool(self.state["active"].any())
+
+    # --- the working set of rows -------------------------------------------------------------
+
+    def compact(self) -> None:
+        """Keep only the rows that still act in `state`.
+
+        Rows that finished are inert (every write of theirs goes to a dummy entry), so
+        dropping them changes no result, only the cost of a tick.
+        """
+        st = self.state
+        keep = st["active"].nonzero()[:, 0]
+        if keep.numel() == st.batch_size[0]:
+            return
+        if self._full is None:
+            self._full = st.clone()
+        self._full[st["row"]] = st
+        self.state = st[keep]
+        full = self._full
+        self.retired = torch.stack(
+            [full["trials_done"].sum(), full["real_steps"].sum(), full["imag_steps"].sum()]
+        ) - torch.stack(
+            [
+                self.state["trials_done"].sum(),
+                self.state["real_steps"].sum(),
+                self.state["imag_steps"].sum(),
+            ]
+        )
+        self._u_block = None  # its rows were the old working set
+
+    def expand(self) -> None:
+        """Put every row back into `state` (undoes `compact`)."""
+        if self._full is None:
+            return
+        self._full[self.state["row"]] = self.state
+        self.state, self._full = self._full, None
+        self.retired = torch.zeros_like(self.retired)
+        self._u_block = None
+
+    # --- one tick -------------------------------------------------------------------------
+
+    def world_step(self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor):
+        """The real step of every row: the world's kernel. A subclass may route it elsewhere
+        (the benchmark drives it through PuddleWorldEnv.step to time the TorchRL path)."""
+        return transition(self.world, s, a, self.state["goal"], u)
+
+    def _uniforms(self) -> torch.Tensor:
+        """[n, P] this tick's uniforms, sliced from a block of U_BLOCK ticks drawn at once.
+
+        Blocks start at multiples of U_BLOCK, so a batch restored at any tick meets the same
+        values; the block is kept in a tuple so that checkpoints do not store it.
+        """
+        t0 = self.tick - self.tick % U_BLOCK
+        if self._u_block is None or self._u_block[0] != t0:
+            key = self.state["stream_key"]
+            self._u_block = (t0, self.streams.uniforms_block(t0, U_BLOCK, key))
+        return self._u_block[1][self.tick - t0]
+
+    def step(self) -> None:
+        """Advance every active agent by one step (real or imaginary)."""
+        cfg, st, learner = self.cfg, self.state, self.learner
+        u = self._uniforms()
+        self.tick += 1
+        active, s, row_base = st["active"], st["s"], st["row_base"]
+        trial_mode = st["trial_mode"]
+        if learner.imagines:
+            # p is 1 for rows without a model (u < 1 always), so they are always real.
+            choice = u[:, U_CHOICE] < st["p"]
+            real = torch.where(trial_mode, st["trial_real"], choice)
+            # A fresh rollout starts from the real state (step mode) or the start (trial).
+            im_len = st["im_len"]
+            im_s = torch.where(im_len == 0, torch.where(trial_mode, st["start"], s), st["im_s"])
+            x = torch.where(real, s, im_s)
+            real_act = active & real
+        else:
+            real, x, real_act = None, s, active
+        rx = row_base + x  # the row-state index into the learner's [N * S, 4] values
+        a = epsilon_greedy(
+            learner.values(st, x, rx),
+            u[:, U_EXPLORE],
+            u[:, U_ACTION],
+            u[:, U_TIE],
+            learner.epsilon(st),
+        )
+        qi = rx * 4 + a  # the flat index of Q(x, a) in each row's table
+        s_real, rewards, term = self.world_step(x, a, u[:, U_WORLD : U_WORLD + N_DRAWS])
+        r_real = rewards.sum(1)
+        own_u = u[:, U_PLAN:]
+        acc = st["trial_acc"]
+        if learner.imagines:
+            imag = active & ~real
+            dream = learner.imagine(st, qi, u[:, U_MODEL])
+            sample = dream[0]
+            stop_im = self.known_goal[row_base + sample.s_next]
+            imag_ok = imag & sample.observed
+            step = Step(x, a, qi, real, real_act, s_real, rewards, r_real, term, own_u,
+                        imag_ok, dream, stop_im)  # fmt: skip
+            learner.learn(st, step)
+            learner.observe(st, step)
+            # Rollouts end at a known own goal, an unobserved pair, or after the horizon.
+            length = torch.where(imag_ok, im_len + 1, 0)
+            rollout_end = imag & (~sample.observed | stop_im | (length >= st["horizon"]))
+            st["im_len"] = torch.where(imag, torch.where(rollout_end, 0, length), im_len)
+            st["im_s"] = torch.where(imag_ok, sample.s_next, im_s)
+            acc[:, 4] += imag_ok
+            st["imag_steps"] += imag_ok
+        else:
+            step = Step(x, a, qi, real, real_act, s_real, rewards, r_real, term, own_u)
+            planned = learner.learn(st, step)
+            learner.observe(st, step)
+            if planned is not None:
+                acc[:, 4] += planned
+                st["imag_steps"] += planned
+        self.known_goal[
+            torch.where(real_act & term, row_base + s_real, self.known_goal.shape[0] - 1)
+        ] = True
+        # Rows that did not act count in the dummy entry (never read).
+        self.visits.index_put_(
+            (torch.where(real_act, st["visit_base"] + x, self.visits.shape[0] - 1),),
+            self._one,
+            accumulate=True,
+        )
+        st["real_steps"] += real_act
+
+        acc[:, 0] += real_act
+        acc[:, 1] += torch.where(real_act, r_real, 0.0)
+        acc[:, 2] += real_act & (rewards[:, 1] != 0)
+        acc[:, 3] = term
+        acc[:, 5] = learner.coverage(st)
+        ended = real_act & (term | (acc[:, 0] >= cfg.step_cap))
+        # Every row writes its record; rows whose trial goes on write to the dummy column.
+        row_trials, trials_done = st["row_trials"], st["trials_done"]
+        self.metrics.view(-1, len(METRICS)).index_copy_(
+            0, torch.where(ended, row_trials + trials_done, st["row_dummy"]), acc
+        )
+        trials_done += ended
+        st["visit_base"] = self.visit_bases.index_select(0, row_trials + trials_done)
+        st["s"] = torch.where(ended, st["start"], torch.where(real_act, s_real, s))
+        acc *= ~ended[:, None]
+        if learner.imagines:
+            # Trial mode: a new trial (after a real one, or an imaginary one that ended) is
+            # real w.p. p.
+            new_trial = trial_mode & (ended | (imag & rollout_end))
+            st["trial_real"] = torch.where(new_trial, choice, st["trial_real"])
+        active = trials_done < st["budget"]
+        st["active"] = active
+        learner.after_tick(st, step, ended, self.tick)
+
+    # --- the loop ----------------------------------------------------------------------------
+
+    def run(self, progress=None, sync_every: int = SYNC_EVERY, compact: bool = True) -> None:
+        """Tick until every agent has its trials; `progress(done, real, imag)` runs at syncs.
+
+        compact: at syncs, drop finished rows from the tick (see `compact`); every row is
+        back when `run` returns.
+        """
+        try:
+            while True:
+                for _ in range(sync_every):
+                    self.step()
+                self.learner.check()
+                if progress is not None:  # may checkpoint, which expands the batch
+                    progress(int(self.n_trials), int(self.n_real), int(self.n_imag))
+                n_active = int(self.state["active"].sum())
+                if not n_active:
+                    break
+                small = n_active <= COMPACT_BELOW * self.state.batch_size[0]
+                if compact and self.learner.compacts and small:
+                    self.compact()
+        finally:
+            self.expand()
+
+    # --- checkpoints -------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything the batch changes: the tick, every row's state, the tables and the
+        learner's. The random streams are counter based, so the tick is their whole state."""
+        self.expand()  # a checkpoint always holds every row
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "learner": plugins.plugin_name(self.cfg),
+            "tick": self.tick,
+            "rows": {k: v.cpu() for k, v in self.state.items()},
+            "tables": {
+                "known_goal": self.known_goal.cpu(),
+                "metrics": self.metrics.cpu(),
+                "visits": self.visits.cpu(),
+            },
+            "learner_state": _to_cpu(self.learner.state_dict()),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load `state_dict` output into a batch built from the same configs; ConfigError
+        (one line) when it was written by another version or does not fit."""
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != plugins.plugin_name(
+            self.cfg
+        ):
+            raise ConfigError("was written by another version or learner of kshare_torch")
+        self.expand()
+        try:
+            for k, v in state["rows"].items():
+                if k not in self.state.keys() or self.state[k].shape != v.shape:
+                    raise ValueError(f"rows.{k}: {tuple(v.shape)}")
+                self.state[k].copy_(v)
+            for k, v in state["tables"].items():
+                current = getattr(self, k)
+                if current.shape != v.shape:
+                    raise ValueError(f"{k}: {tuple(v.shape)} against {tuple(current.shape)}")
+                current.copy_(v)
+            self.learner.load_state_dict(state["learner_state"])
+        except (KeyError, ValueError) as err:
+            raise ConfigError(f"does not fit this config ({err})") from None
+        self.tick = state["tick"]
+        self._u_block = None
+
+    # --- results ---------------------------------------------------------------------------
+
+    def member_results(self, m: Member) -> tuple[dict[str, torch.Tensor], dict]:
+        """The trial table (as columns) and final.pt contents of one config."""
+        self.expand()
+        cfg, R, A, S = m.cfg, m.cfg.runs, m.n_agents, self.n_states
+        rows = slice(m.start, m.stop)
+        rec = self.metrics[rows, : cfg.trials].cpu()  # [R*A, T, F]
+        st = self.state
+        cols = {
+            "run": st["run"][rows].cpu()[:, None].expand(-1, cfg.trials),
+            "agent": st["agent"][rows].cpu()[:, None].expand(-1, cfg.trials),
+            "trial": torch.arange(cfg.trials)[None, :].expand(R * A, -1),
+        }
+        for i, name in enumerate(METRICS):
+            cols[name] = rec[..., i]
+        visits = self.visits[:-1].view(self.n_rows, self.n_bands, S)[rows].cpu()
+        n_snap = len(cfg.snapshot_trials)
+        learnt = self.learner.export(m, st)
+        final = {
+            "q": learnt.pop("q"),
+            **{k: v for k, v in learnt.items() if k != "model"},
+            "visits": visits.sum(1).view(R, A, S),
+            "visits_at": visits[:, :n_snap].cumsum(1).view(R, A, n_snap, S),
+            "snapshot_trials": list(cfg.snapshot_trials),
+            "model": learnt.get("model", {}),
+        }
+        return cols, final
+
+
+def _to_cpu(tree):
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().cpu()
+    if isinstance(tree, dict):
+        return {k: _to_cpu(v) for k, v in tree.items()}
+    return tree

@@ -1,0 +1,162 @@
+"""Learners as plug-ins of the one engine (trainers/engine.py).
+
+The engine owns the tick (SPEC 4): the uniforms, the real/imaginary choice and the rollouts,
+the world kernel, known goals, visits and the trial records, compaction, checkpoints and the
+results. A learner owns its value function and its model, and fills in five steps of the tick:
+
+    values(state, x, rx)     [n, 4] the action values epsilon-greedy acts on (x: the states,
+                             rx = row * S + x)
+    imagine(state, qi, u)    an imaginary step of the rows' models (learners that imagine)
+    learn(state, step)       the value updates of one tick; returns the planning updates per row
+    observe(state, step)     the model updates from the real rows
+    coverage(state)          [n] share of (s, a) pairs in each row's model
+
+plus `export(member, state)` (its part of final.pt: "q", "model" and any other entries), `state_dict` / `load_state_dict` (its part of
+a checkpoint), `check()` (at syncs) and `row_state()` (per-row vectors the engine keeps in
+its state, so that compaction moves them with the rows). `state` is the engine's per-row
+TensorDict of the rows that act (see engine.ROW_KEYS), and `step` a `Step`.
+
+A new learner is one module with a `Learner` subclass and one line in `REGISTRY`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import torch
+
+
+class Step(NamedTuple):
+    """What one tick computed, for the learner's `learn` and `observe` (all [n])."""
+
+    x: torch.Tensor
+    """The state each row acted from (real or imaginary)."""
+    a: torch.Tensor
+    qi: torch.Tensor
+    """The flat index of Q(x, a) in the rows' tables: (row * S + x) * 4 + a."""
+    real: torch.Tensor | None
+    """True where the row took a real step (None: every row is real)."""
+    real_act: torch.Tensor
+    """Active and real: the rows whose real step counts."""
+    s_real: torch.Tensor
+    rewards: torch.Tensor
+    """[n, kinds] the real step's rewards by kind (envs.world.COMMON_KINDS order)."""
+    r_real: torch.Tensor
+    term: torch.Tensor
+    u: torch.Tensor
+    """[n, extra_purposes] the learner's own uniforms of the tick."""
+    imag_ok: torch.Tensor | None = None
+    """Active, imaginary, and the model had the pair: the rows whose imaginary step counts."""
+    dream: object = None
+    """What `imagine` returned (a kshare_torch.models.PairSample and the learner's context)."""
+    stop_im: torch.Tensor | None = None
+    """The imaginary successor is a known own goal (no bootstrap)."""
+
+
+class Learner:
+    """The plug-in interface; see the module docstring. Subclasses set the class fields."""
+
+    imagines: bool = False
+    """Rows may take imaginary steps in the model (step or trial mode, with probability p)."""
+    extra_purposes: int = 0
+    """Uniforms per row and tick the learner draws beyond the engine's (engine.U_PLAN...)."""
+    compacts: bool = True
+    """The learner's tables take any subset of rows, so the engine may drop finished rows."""
+
+    def __init__(self, batch):
+        self.cfg = batch.cfg
+
+    def row_state(self) -> dict[str, torch.Tensor]:
+        return {}
+
+    def values(self, state, x: torch.Tensor, rx: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def epsilon(self, state):
+        return self.cfg.epsilon
+
+    def imagine(self, state, qi: torch.Tensor, u: torch.Tensor):
+        raise NotImplementedError
+
+    def learn(self, state, step: Step) -> torch.Tensor | None:
+        raise NotImplementedError
+
+    def observe(self, state, step: Step) -> None:
+        pass
+
+    def coverage(self, state):
+        return 0.0
+
+    def after_tick(self, state, step: Step, ended: torch.Tensor, tick: int) -> None:
+        """After the trial records (tick: the ticks done); ended [n]: rows whose trial ended."""
+
+    def check(self) -> None:
+        pass
+
+    def summary(self) -> dict:
+        """Entries of the run's summary.json beyond the engine's."""
+        return {}
+
+    def export(self, member, state) -> dict:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        raise NotImplementedError
+
+    def load_state_dict(self, state: dict) -> None:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class LearnerInfo:
+    """One registered learner: where its plug-in lives and how the rest of the house treats
+    it (cases, batches, the cost estimate, validation)."""
+
+    plugin: str
+    """module:Class of the plug-in."""
+    family: str
+    """Configs of one family (and equal engine.BATCH_FIELDS) share one batch."""
+    engines: tuple[str, ...]
+    """Engines that run it: "torch" (trainers/engine.py), "fused" (trainers/fused.py)."""
+    modes: tuple[str, ...]
+    """Trial choices it supports (SPEC 4: "step", "trial")."""
+    cost_per_step: Callable
+    """cfg -> relative cost of one real step (planning guess for balancing lanes)."""
+    imagines: bool = False
+    """Its rows imagine with probability 1 - p (so p applies to it)."""
+
+
+REGISTRY: dict[str, LearnerInfo] = {
+    "q": LearnerInfo("trainers.plugins.kshare:KShare", "tabular", ("torch", "fused"),
+                     ("step", "trial"), lambda cfg: 1.0),
+    "kshare": LearnerInfo("trainers.plugins.kshare:KShare", "tabular", ("torch", "fused"),
+                          ("step", "trial"), lambda cfg: 1 / cfg.p, imagines=True),
+    "kshare-expected": LearnerInfo("trainers.plugins.expected:ExpectedKShare", "expected",
+                                   ("torch",), ("step", "trial"), lambda cfg: 2 / cfg.p,
+                                   imagines=True),
+    "dyna": LearnerInfo("trainers.plugins.dyna:DynaQ", "dyna", ("torch", "fused"),
+                        ("step", "trial"), lambda cfg: 1.0 + cfg.planning_steps / 4),
+    "dqn": LearnerInfo("trainers.plugins.dqn:DQN", "dqn", ("torch",), ("step",),
+                       lambda cfg: 50.0 / cfg.p, imagines=True),
+}  # fmt: skip
+"""Every learner, by the name `plugin_name(cfg)` gives it."""
+
+
+def plugin_name(cfg) -> str:
+    """The registry name of a config's learner: its `learner`, with the backup reading of the
+    proposed method (`backup = "expected"`: trainers/plugins/expected.py)."""
+    if cfg.learner == "kshare" and getattr(cfg, "backup", "sample") == "expected":
+        return "kshare-expected"
+    return cfg.learner
+
+
+def info(cfg) -> LearnerInfo:
+    return REGISTRY[plugin_name(cfg)]
+
+
+def make(batch) -> Learner:
+    """The plug-in of a batch (all its configs are of one family)."""
+    module, name = info(batch.cfg).plugin.split(":")
+    return getattr(importlib.import_module(module), name)(batch)

@@ -1,0 +1,154 @@
+"""The proposed method (SPEC 3), and Q-learning as its rows without a model.
+
+Q-values: one table [N, S, 4]. Real rows update it with the real reward (eq. 1); imaginary
+rows with a sample of their group's model (eq. 16: s' ~ P_hat, reward sum_k R_hat_k). The
+model (kshare_torch.models) is shared by the members of a group and learns from real steps
+only. A batch may mix Q-learning configs in: their rows have p = 1 (always real) and never
+write the model.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from envs.world import COMMON_KINDS
+from kshare_torch.learners import q_update_flat
+from kshare_torch.models import DenseModel, SlotModel
+from trainers.plugins import Learner, Step
+
+
+def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The columns of the world's rewards the group model shares, and the task's own."""
+    common = [i for i, c in enumerate(COMMON_KINDS) if c]
+    task = [i for i, c in enumerate(COMMON_KINDS) if not c]
+    return torch.tensor(common, device=device), torch.tensor(task, device=device)
+
+
+class KShare(Learner):
+    def __init__(self, batch):
+        super().__init__(batch)
+        cfg, dev = batch.cfg, batch.device
+        self.n_states = batch.n_states
+        self.q = torch.zeros(batch.n_rows, batch.n_states, 4, device=dev)
+        self._common_idx, self._task_idx = reward_kinds(dev)
+        self.model = None
+        self.group = batch.group  # [N] every row's group, for row_state and export
+        if batch.any_uses_model:
+            args = (
+                self.group,
+                batch.n_states,
+                batch.valid_pairs,
+                cfg.eta,
+                len(self._common_idx),
+                len(self._task_idx),
+            )
+            self.model = (
+                SlotModel(*args, slots=cfg.model_slots)
+                if cfg.model == "slot"
+                else DenseModel(*args)
+            )
+        self.imagines = self.model is not None
+
+    def row_state(self) -> dict[str, torch.Tensor]:
+        if self.model is None:
+            return {}
+        return {"pair_base": self.model.pair_base(self.group)}
+
+    def values(self, state, x, rx):
+        return self.q.view(-1, 4).index_select(0, rx)
+
+    def imagine(self, state, qi, u):
+        # qi - row4 = s * 4 + a; the model's pair index of the row's group.
+        pair = state["pair_base"] + (qi - state["row4"])
+        return self.model.sample_pairs(pair, qi, u), pair
+
+    def learn(self, state, step: Step):
+        cfg = self.cfg
+        if step.dream is None:  # no model: every acting row is real
+            q_update_flat(
+                self.q,
+                step.qi,
+                step.r_real,
+                state["row_base"] + step.s_real,
+                step.term,
+                step.real_act,
+                cfg.alpha,
+                cfg.gamma,
+            )
+            return None
+        sample, _ = step.dream
+        real = step.real
+        q_update_flat(
+            self.q,
+            step.qi,
+            torch.where(real, step.r_real, sample.reward),
+            state["row_base"] + torch.where(real, step.s_real, sample.s_next),
+            torch.where(real, step.term, step.stop_im),
+            step.real_act | step.imag_ok,
+            cfg.alpha,
+            cfg.gamma,
+        )
+        return None
+
+    def observe(self, state, step: Step) -> None:
+        if self.model is None:
+            return
+        sample, pair = step.dream
+        self.model.observe_pairs(
+            pair,
+            step.qi,
+            step.s_real,
+            step.rewards.index_select(1, self._common_idx),
+            step.rewards.index_select(1, self._task_idx),
+            step.real_act & state["uses_model"],
+            succ=sample.succ,
+        )
+
+    def coverage(self, state):
+        return self.model.coverage(state["group"]) if self.model is not None else 0.0
+
+    def check(self) -> None:
+        if self.model is not None and hasattr(self.model, "check"):
+            self.model.check()
+
+    def export(self, m, state) -> dict:
+        R, A, S = m.cfg.runs, m.n_agents, self.n_states
+        out = {"q": self.q[m.start : m.stop].cpu().view(R, A, S, 4).clone()}
+        out["model"] = self._member_model(m) if m.cfg.learner == "kshare" else {}
+        return out
+
+    def _member_model(self, m) -> dict[str, torch.Tensor]:
+        md = self.model
+        if md is None:
+            return {}
+        R, A, S = m.cfg.runs, m.n_agents, self.n_states
+        G = m.n_groups
+        g0, g1 = m.group_offset * S * 4, (m.group_offset + R * G) * S * 4
+        a0, a1 = m.start * S * 4, m.stop * S * 4
+        w = md.n_successors
+        # clone: a view would save the whole batch's table (every member and the dummy row
+        # the torch engine writes to) into this member's final.pt.
+        out = {
+            "common_reward": md.common[g0 * w : g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
+            "task_reward": md.task[a0 * w : a1 * w].view(R, A, S, 4, w, -1).cpu().clone(),
+            "group": self.group[m.start : m.stop].view(R, A).cpu()
+            - m.group_offset
+            - torch.arange(R)[:, None] * G,
+        }
+        if isinstance(md, SlotModel):
+            out["successor"] = md.successor[g0:g1].view(R, G, S, 4, w).to(torch.int32).cpu()
+        out["count"] = md.count[g0 * w : g1 * w].view(R, G, S, 4, w).to(torch.int32).cpu()
+        return out
+
+    def state_dict(self) -> dict:
+        out = {"q": self.q}
+        if self.model is not None:
+            out["model"] = self.model.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["q"].shape != self.q.shape:
+            raise ValueError(f"q: {tuple(state['q'].shape)} against {tuple(self.q.shape)}")
+        self.q.copy_(state["q"])
+        if self.model is not None:
+            self.model.load_state_dict(state["model"])
