@@ -72,6 +72,8 @@ class Claim:
     compared, or why it was not evaluated. supporting: a part reported as supporting
     evidence only, which does not enter the claim's verdict (`claim_verdicts`): claim 3's
     parts in real steps (3g-3i, issue 15), beside the trial-based parts the verdict rests on.
+    figure, panel: the report's figure (file stem) and its panel that show the compared
+    measure (`claim_figure`); "" when none does (claim 5: the optimality table).
     """
 
     number: int
@@ -84,6 +86,8 @@ class Claim:
     part: str = ""
     rule: str = ""
     supporting: bool = False
+    figure: str = ""
+    panel: str = ""
 
     @property
     def label(self) -> str:
@@ -97,6 +101,28 @@ RULE_NONINF = (
     "of mean(A) - mean(B) is above -{m:.0%} of mean(B)"
 )
 RULE_OPT = "near optimal: the lower bound of the 95% interval of the mean ratio is at least {t:.2f}"
+
+
+CLAIM_FIGURES = {
+    "plateau_sum": ("fig8_trials_to_plateau", "left"),
+    "steps_plateau_sum": ("fig8_trials_to_plateau", "right"),
+    "early_coverage": ("fig12_cases_7_9", "bottom left, trials 1-50"),
+    "agent1_early_gain": ("fig12_cases_7_9", "top left, trials 1-50"),
+}
+"""Measure -> (figure file stem, panel) of the figure that draws it; the gains of cases 1-6
+are in Fig. 4 (cases 1-3) or Fig. 5 (cases 3-6)."""
+
+
+def claim_figure(key: str, cases: Sequence[str]) -> tuple[str, str]:
+    """(figure file stem, panel or "") of the figure showing measure `key` of `cases`."""
+    if key in CLAIM_FIGURES:
+        return CLAIM_FIGURES[key]
+    if key in ("early_gain", "final_gain"):
+        early = "left, trials 1-50" if key == "early_gain" else "right, last 20% of trials"
+        if set(cases) <= {"case1", "case2", "case3"}:
+            return "fig4_gain_cases_1_3", early
+        return "fig5_gain_cases_3_6", early
+    return "", ""
 
 
 def _not_evaluated(number: int, part: str, text: str, rule: str, why: str) -> Claim:
@@ -186,6 +212,7 @@ def evaluate_claims(
 
     def cmp(number, part, text, key, a, b, direction):
         c.append(_compare(number, part, text, measures, key, a, b, direction, n_boot, seed, margin))
+        c[-1].figure, c[-1].panel = claim_figure(key, (a, b))
 
     t1 = "the proposed method (case 3) needs fewer real trials than Q-learning (case 1)"
     cmp(1, "a", t1 + ": smaller summed trials to plateau", "plateau_sum", "case3", "case1", "below")

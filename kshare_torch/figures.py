@@ -3,8 +3,16 @@
 Every function takes the dict of loaded runs (case name -> Run, as `kshare_torch.runs.load_run`
 gives) and returns a matplotlib Figure, or None when a case it needs is missing (logged).
 Curves are the mean over agents, then over runs; bands are pointwise 95% percentile
-bootstraps over runs (`stats.bootstrap_band`), computed on the curves after the trailing
-smoothing, so the band is that of the plotted line.
+bootstraps over runs (`stats.bootstrap_band`), computed on the plotted curves, so the band is
+that of the plotted line.
+
+Learning curves (Figs. 4, 5, 12 and step against trial mode) have two views side by side
+(`curve_views`): every trial on a log x axis, unsmoothed, so the first 50 trials (the early
+gain's window, where the claims live) take most of the width; and the trials after them,
+smoothed, with the y axis fitted to that part. On one linear axis the bands could not be
+seen (issue 15): the first trials' gain (about -10) set the y range while the band at the
+plateau is about 0.1 gain wide with 64 runs, under 1% of the axis, and drawn at alpha 0.2
+without edges. Bands now have edge lines and a stronger fill.
 
 Examples:
     >>> from tests.fixtures import make_synthetic_run
@@ -34,8 +42,12 @@ from kshare_torch.claims import case1_levels  # noqa: E402
 log = logging.getLogger(__name__)
 
 SMOOTH = 10
-"""Trailing window of the plotted gain curves (readability only; measures use raw gains)."""
+"""Trailing window of the plotted gain curves after the early window (readability only;
+measures use raw gains)."""
 N_BOOT = 1000
+EARLY_VIEW = stats.EARLY_TRIALS
+"""The late view of a learning curve starts after this many trials (the early gain's window)."""
+BAND_ALPHA = 0.3
 
 LABELS = {
     "case1": "case 1 (Q-learning)",
@@ -81,10 +93,53 @@ def _need(
 def _band(
     ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0, n_boot: int = N_BOOT
 ) -> None:
-    """Mean of curves [R, T] with its bootstrap band."""
+    """Mean of curves [R, T] with its bootstrap band (filled, with thin edge lines so a
+    narrow band still shows)."""
     mean, low, high = stats.bootstrap_band(curves, n_boot=n_boot, seed=seed)
-    (line,) = ax.plot(x, mean, label=label, lw=1.2)
-    ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, lw=0)
+    (line,) = ax.plot(x, mean, label=label, lw=1.3)
+    colour = line.get_color()
+    ax.fill_between(x, low, high, color=colour, alpha=BAND_ALPHA, lw=0)
+    for edge in (low, high):
+        ax.plot(x, edge, color=colour, lw=0.5, alpha=0.8)
+
+
+def late_start(trials: int) -> int:
+    """Index of the first trial of the late view: after the early window, or after half the
+    trials when a run is shorter than two early windows (a --quick run)."""
+    return EARLY_VIEW if trials > 2 * EARLY_VIEW else trials // 2
+
+
+def curve_views(
+    axes: Sequence[Any],
+    curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    ylabel: str,
+    smooth: int = SMOOTH,
+    n_boot: int = N_BOOT,
+) -> None:
+    """Draw label -> (raw [R, T], late [R, T]) curves in two views: axes[0] every trial on a
+    log x axis from the raw curves, axes[1] the trials after the early window from the late
+    curves (already smoothed by the caller), y fitted to them; mean and 95% band over runs
+    in both. A dotted line marks the end of the early window."""
+    ax_all, ax_late = axes
+    for label, (raw, late) in curves.items():
+        x = np.arange(1, raw.shape[1] + 1)
+        _band(ax_all, x, raw, label, n_boot=n_boot)
+        k = late_start(raw.shape[1])
+        _band(ax_late, x[k:], late[:, k:], label, n_boot=n_boot)
+    t = max(raw.shape[1] for raw, _ in curves.values())
+    ax_all.set_xscale("log")
+    ax_all.axvline(min(EARLY_VIEW, t), color="k", ls=":", lw=1)
+    ax_all.set_xlabel(
+        f"real trial (log scale; dotted: end of the first {min(EARLY_VIEW, t)} trials)"
+    )
+    ax_all.set_ylabel(ylabel + ", every trial")
+    ax_all.set_title("every trial, unsmoothed", fontsize=10)
+    ax_late.set_xlabel("real trial")
+    ax_late.set_ylabel(ylabel + (f", trailing mean of {smooth}" if smooth > 1 else ""))
+    ax_late.set_title(f"after trial {late_start(t)}, y zoomed", fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both" if ax is ax_all else "major")
+        ax.legend(fontsize=8)
 
 
 def _gain_curves(run: Any, agent: int | None = None, smooth: int = SMOOTH) -> np.ndarray:
@@ -101,21 +156,20 @@ def gain_figure(
     smooth: int = SMOOTH,
     n_boot: int = N_BOOT,
 ) -> Figure | None:
-    """Gain against real trial for `cases` (mean over agents, trailing mean of `smooth`),
-    mean and 95% band over runs; None (logged) when every case is missing. Figs. 4 and 5,
-    and the DQN experiment's figure, are this one."""
+    """Gain against real trial for `cases` (mean over agents), mean and 95% band over runs,
+    in the two views of `curve_views` (every trial, log x; after the early window, trailing
+    mean of `smooth`); None (logged) when every case is missing. Figs. 4 and 5, and the DQN
+    experiment's figure, are this one."""
     present = _need(runs, cases, title)
     if present is None:
         return None
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for case in present:
-        c = _gain_curves(runs[case], smooth=smooth)
-        _band(ax, np.arange(1, c.shape[1] + 1), c, _label(case), n_boot=n_boot)
-    ax.set_xlabel("real trial")
-    ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    curves = {
+        _label(c): (_gain_curves(runs[c], smooth=1), _gain_curves(runs[c], smooth=smooth))
+        for c in present
+    }
+    curve_views(axes, curves, "gain (mean over agents)", smooth, n_boot)
+    fig.suptitle(title + ": mean over runs, 95% bootstrap band")
     fig.tight_layout()
     return fig
 
@@ -304,25 +358,29 @@ def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
 
 
 def fig12_cases_7_9(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
-    """Fig. 12: agent 1's gain (left) and its model's coverage (right), cases 7-9."""
+    """Fig. 12: agent 1's gain (top) and its model's coverage (bottom), cases 7-9, in the two
+    views of `curve_views` (coverage is not smoothed)."""
     present = _need(runs, ["case7", "case8", "case9"], "Fig. 12")
     if present is None:
         return None
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
-    for case in present:
-        run = runs[case]
-        g = _gain_curves(run, agent=0, smooth=smooth)
-        x = np.arange(1, g.shape[1] + 1)
-        _band(ax1, x, g, _label(case))
-        cov = stats.metric_matrix(run.trials, "coverage")[:, 0]
-        _band(ax2, x, cov, _label(case))
-    ax1.set_ylabel(f"agent 1's gain (trailing mean of {smooth})")
-    ax2.set_ylabel("agent 1's model coverage (share of (s, a) observed)")
-    for ax in (ax1, ax2):
-        ax.set_xlabel("real trial")
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle("Fig. 12: cases 7-9")
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    gain = {
+        _label(c): (
+            _gain_curves(runs[c], agent=0, smooth=1),
+            _gain_curves(runs[c], agent=0, smooth=smooth),
+        )
+        for c in present
+    }
+    curve_views(axes[0], gain, "agent 1's gain", smooth)
+    cov = {}
+    for c in present:
+        cv = stats.metric_matrix(runs[c].trials, "coverage")[:, 0]
+        cov[_label(c)] = (cv, cv)
+    curve_views(axes[1], cov, "agent 1's model coverage", smooth=1)
+    fig.suptitle(
+        "Fig. 12: cases 7-9, agent 1's gain and coverage (share of (s, a) observed): "
+        "mean over runs, 95% band"
+    )
     fig.tight_layout()
     return fig
 
@@ -393,7 +451,8 @@ def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
 
 
 def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
-    """Step mode against trial mode (SPEC 4): gain of case 3 and case 6 in each mode."""
+    """Step mode against trial mode (SPEC 4): gain of case 3 (top) and case 6 (bottom) in
+    each mode, in the two views of `curve_views`."""
     pairs = [
         (a, b)
         for a, b in (("case3", "case3_trial"), ("case6", "case6_trial"))
@@ -402,21 +461,17 @@ def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure |
     if not pairs:
         log.info("skipping the step-vs-trial figure: no case with both modes")
         return None
-    fig, axes = plt.subplots(1, len(pairs), figsize=(6 * len(pairs), 4.5), squeeze=False)
-    for ax, pair in zip(axes[0], pairs, strict=True):
-        for case in pair:
-            c = _gain_curves(runs[case], smooth=smooth)
-            _band(
-                ax,
-                np.arange(1, c.shape[1] + 1),
-                c,
-                _label(case) + ("" if case.endswith("_trial") else ", step mode"),
+    fig, axes = plt.subplots(len(pairs), 2, figsize=(12, 4.3 * len(pairs)), squeeze=False)
+    for row, pair in zip(axes, pairs, strict=True):
+        curves = {
+            _label(c) + ("" if c.endswith("_trial") else ", step mode"): (
+                _gain_curves(runs[c], smooth=1),
+                _gain_curves(runs[c], smooth=smooth),
             )
-        ax.set_xlabel("real trial")
-        ax.set_ylabel(f"gain (mean over agents; trailing mean of {smooth})")
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle("Step mode vs trial mode")
+            for c in pair
+        }
+        curve_views(row, curves, "gain (mean over agents)", smooth)
+    fig.suptitle("Step mode vs trial mode: mean over runs, 95% bootstrap band")
     fig.tight_layout()
     return fig
 
@@ -488,6 +543,81 @@ def fig9_11_starts_goals(
     fig.suptitle("Figs. 9-11: starts (circles) and goals (stars) of cases 7-9")
     fig.tight_layout()
     return fig
+
+
+SWEEP_MEASURES = ("early_gain", "final_gain", "trials_to_plateau")
+"""The measures a sweep figure shows, in its panels' order."""
+SWEEP_LABELS = {
+    "early_gain": f"early gain (first {stats.EARLY_TRIALS} trials)",
+    "final_gain": f"final gain (last {stats.FINAL_FRACTION:.0%})",
+    "trials_to_plateau": "trials to plateau (sum over agents)",
+}
+
+
+def sweep_figure(
+    table: Any,
+    field: str,
+    swept: Sequence[str],
+    mark: float | None = None,
+    title: str | None = None,
+    name: Callable[[tuple], str] | None = None,
+) -> Figure:
+    """The three SWEEP_MEASURES against `field`'s value: mean over runs with a 95% bootstrap
+    band, one line per combination of the other `swept` columns of the tidy `table` (one
+    row per point and run, as `kshare sweep`'s sweep.csv); a dotted line at `mark` (the
+    default value). `name` turns a combination of the other columns' values into its legend
+    label (default: `field=value, ...`)."""
+    others = [f for f in swept if f != field]
+    values = list(dict.fromkeys(table[field]))
+    numeric = all(isinstance(v, int | float | np.number) for v in values)
+    if numeric:
+        values = sorted(values)
+    x = {v: (v if numeric else i) for i, v in enumerate(values)}
+    fig, axes = plt.subplots(1, len(SWEEP_MEASURES), figsize=(4.2 * len(SWEEP_MEASURES), 3.6))
+    groups = table.groupby(others, sort=False) if others else [((), table)]
+    for key, part in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        label = (
+            name(key)
+            if name is not None
+            else ", ".join(f"{f}={v}" for f, v in zip(others, key, strict=True)) or None
+        )
+        for ax, measure in zip(axes, SWEEP_MEASURES, strict=True):
+            rows = [
+                (x[v], *stats.bootstrap_ci(part.loc[part[field] == v, measure].to_numpy()))
+                for v in values
+                if (part[field] == v).any()
+            ]
+            xs, mean, low, high = (np.array(c, dtype=np.float64) for c in zip(*rows, strict=True))
+            (line,) = ax.plot(xs, mean, marker="o", label=label)
+            ax.fill_between(xs, low, high, color=line.get_color(), alpha=BAND_ALPHA, linewidth=0)
+    for ax, measure in zip(axes, SWEEP_MEASURES, strict=True):
+        ax.set(xlabel=field, ylabel=SWEEP_LABELS[measure])
+        if not numeric:
+            ax.set_xticks(range(len(values)), [str(v) for v in values])
+        if mark is not None and numeric:
+            ax.axvline(mark, color="k", ls=":", lw=1)
+        ax.grid(alpha=0.3)
+    if others:
+        axes[0].legend(fontsize=8)
+    fig.suptitle(title or f"sweep over {field}: mean over runs, 95% bootstrap band")
+    fig.tight_layout()
+    return fig
+
+
+def sensitivity_figure(table: Any, field: str, default: float | None = None) -> Figure:
+    """The sensitivity study's figure of one field (`kshare reproduce`): early gain, final
+    gain and trials to plateau against the field's value, one line per case, from the tidy
+    table of `sensitivity.csv` (columns case, field, value, run and the measures)."""
+    part = table[table["field"] == field].rename(columns={"value": field})
+    return sweep_figure(
+        part,
+        field,
+        ["case", field],
+        mark=default,
+        name=lambda key: _label(key[0]),
+        title=f"sensitivity to {field} (dotted: the default): mean over runs, 95% band",
+    )
 
 
 FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {

@@ -1,5 +1,7 @@
 """REPORT.md of a `kshare reproduce` results folder: configuration, timings, the numbers
-behind every figure, the verdict on each claim of SPEC section 6, and the optimality check.
+behind every figure, the sensitivity study of p, eta and H (when the folder has one), the
+verdict on each claim of SPEC section 6 with the figure that shows it, and the optimality
+check.
 
 `render_report(results_dir)` (what `kshare report DIR` calls) loads every case folder,
 rewrites the figures and the report. The same folder gives a byte-identical REPORT.md: no
@@ -34,6 +36,16 @@ log = logging.getLogger(__name__)
 FIGURE_DIR = "figures"
 OPTIMALITY_CSV = "optimality.csv"
 TIMINGS_JSON = "timings.json"
+SENSITIVITY_DIR = "sensitivity"
+SENSITIVITY_CSV = "sensitivity.csv"
+SENSITIVITY_JSON = "sensitivity.json"
+FIGURE_TITLES = {
+    "fig4_gain_cases_1_3": "Fig. 4",
+    "fig5_gain_cases_3_6": "Fig. 5",
+    "fig8_trials_to_plateau": "Fig. 8",
+    "fig12_cases_7_9": "Fig. 12",
+}
+"""Short names of the figures the claims table links (`claims.claim_figure`)."""
 # ----------------------------------------------------------------------------- formatting
 
 
@@ -291,8 +303,13 @@ def _figure_sections(
         "",
         "Every number is the mean over runs of a per-run value (mean or sum over agents), "
         "with a 95% percentile bootstrap interval over runs in brackets "
-        "(2000 resamples, seed 0). Curves in the figures are smoothed with a trailing "
-        "mean of 10 trials; the numbers use raw gains.",
+        "(2000 resamples, seed 0). Learning-curve figures (Figs. 4, 5, 12 and step vs trial "
+        "mode) draw the mean over runs with its pointwise 95% bootstrap band in two views: "
+        "left every trial, unsmoothed, on a log x axis, so the first 50 trials (the early "
+        "gain's window, where the claims live; dotted line) take most of the width; right "
+        "the trials after them, smoothed with a trailing mean of 10 trials, with the y axis "
+        "fitted to that part so the narrow bands of the plateau can be seen. The numbers "
+        "use raw gains.",
     ]
 
     def link(name, title):
@@ -476,10 +493,142 @@ def _figure_sections(
     )
     if rows:
         out += ["", _table(["difference", "measure", "step - trial [95% CI, paired by run]"], rows)]
+    reading = mode_reading(runs)
+    if reading:
+        out += ["", reading]
     return "\n".join(out)
 
 
-def _claims(claims: list[paper.Claim]) -> str:
+def _claim_figure(claim: paper.Claim, figs: Mapping[str, Path], fig_rel: str) -> str:
+    """The claims table's figure cell: a link to the figure that shows the claim's measure,
+    with its panel."""
+    if not claim.figure:
+        return "optimality table" if claim.number == 5 else ""
+    name = FIGURE_TITLES.get(claim.figure, claim.figure)
+    panel = f", {claim.panel}" if claim.panel else ""
+    if claim.figure not in figs:
+        return f"{name}{panel} (not drawn)"
+    return f"[{name}]({fig_rel}/{claim.figure}.png){panel}"
+
+
+MODE_PAIRS = (("case3", "case3_trial"), ("case6", "case6_trial"))
+
+
+def _late_per_run(run: Any, column: str) -> np.ndarray:
+    """[R, A, T'] of a trials column over the last FINAL_FRACTION of the trials."""
+    m = stats.metric_matrix(run.trials, column)
+    return m[..., int(round((1 - stats.FINAL_FRACTION) * m.shape[-1])) :]
+
+
+def mode_measures(run: Any) -> dict[str, np.ndarray]:
+    """Per run [R], over the last FINAL_FRACTION of the trials (where final gain is taken):
+    gain, real steps per trial and puddle hits per trial (means over agents and trials),
+    imaginary steps per real step, and the model's coverage at the last trial."""
+    steps = _late_per_run(run, "steps")
+    return {
+        "gain": _late_per_run(run, "gain").mean(axis=(1, 2)),
+        "steps": steps.mean(axis=(1, 2)),
+        "puddles": _late_per_run(run, "puddle_hits").mean(axis=(1, 2)),
+        "imaginary": _late_per_run(run, "imaginary_steps").sum(axis=(1, 2))
+        / np.maximum(steps.sum(axis=(1, 2)), 1),
+        "coverage": stats.metric_matrix(run.trials, "coverage")[..., -1].mean(axis=1),
+    }
+
+
+def mode_reading(runs: Mapping[str, Any]) -> str:
+    """One computed line on why trial mode ends with a higher gain than step mode: the
+    differences (trial - step, paired by run) over the last FINAL_FRACTION of the trials in
+    gain, real steps per trial, puddle hits per trial, imaginary steps per real step
+    and coverage, for each case run in both modes; "" when no case was."""
+    pairs = [(a, b) for a, b in MODE_PAIRS if a in runs and b in runs]
+    if not pairs:
+        return ""
+    words = {
+        "gain": ("gain", 3),
+        "steps": ("real steps per trial", 2),
+        "puddles": ("puddle hits per trial", 3),
+        "imaginary": ("imaginary steps per real step", 2),
+        "coverage": ("coverage at the last trial", 4),
+    }
+    bits, shorter, fewer, plans, wider, complete, gains = [], [], [], [], [], [], []
+    for step, trial in pairs:
+        ms, mt = mode_measures(runs[step]), mode_measures(runs[trial])
+        diffs = {k: stats.bootstrap_diff_ci(mt[k], ms[k]) for k in words}
+        bits.append(
+            f"{step}: "
+            + ", ".join(
+                f"{words[k][0]} {_f(ms[k].mean(), words[k][1])} vs "
+                f"{_f(mt[k].mean(), words[k][1])} ({_ci(*diffs[k], words[k][1])})"
+                for k in words
+            )
+        )
+        shorter.append(diffs["steps"][2] < 0)
+        gains.append(_direction(diffs["gain"]))
+        fewer.append(_direction(diffs["puddles"]))
+        plans.append(_direction(diffs["imaginary"]))
+        wider.append(_direction(diffs["coverage"]))
+        if min(ms["coverage"].mean(), mt["coverage"].mean()) >= 0.99:
+            complete.append(step)
+
+    def both(signs, less, same, more):
+        w = [{-1: less, 0: same, 1: more}[x] for x in signs]
+        if len(set(w)) == 1:
+            return w[0] + (" in both cases" if len(w) > 1 else "")
+        return " and ".join(f"{x} ({t})" for x, (_, t) in zip(w, pairs, strict=True))
+
+    better = all(g == 1 for g in gains)
+    head = {
+        True: "Why trial mode learns slightly better here",
+        False: "Step against trial mode (trial mode does not end higher in every case here)",
+    }[better]
+    return (
+        head + ", measured over the last "
+        f"{stats.FINAL_FRACTION:.0%} of the trials (step vs trial mode, then trial - step "
+        "[95% CI, paired by run]): "
+        + "; ".join(bits)
+        + ". In trial mode the real trials are "
+        + (
+            "shorter (fewer real steps to the goal)"
+            if all(shorter)
+            else "not shorter in every case"
+        )
+        + " and "
+        + both(fewer, "hit fewer puddles", "hit about as many puddles", "hit more puddles")
+        + ", its model "
+        + both(
+            wider,
+            "covers fewer state-action pairs",
+            "covers about as many state-action pairs",
+            "covers more state-action pairs",
+        )
+        + (
+            " (though both modes cover at least 99% in "
+            + ", ".join(complete)
+            + ", so there coverage cannot explain the difference)"
+            if complete
+            else ""
+        )
+        + ", and it plans "
+        + both(plans, "less per real step", "about as much per real step", "more per real step")
+        + (
+            ", so its better routes are not bought with more planning; what differs is where "
+            "planning starts: a whole imaginary trial from the start state (trial mode) "
+            "against rollouts of at most H steps from wherever the agent is (step mode)."
+            if better and 1 not in plans
+            else "."
+        )
+    )
+
+
+def _direction(ci: tuple[float, float, float]) -> int:
+    """-1, 0 or 1: the 95% interval lies below 0, holds 0, or lies above 0."""
+    return -1 if ci[2] < 0 else 1 if ci[1] > 0 else 0
+
+
+def _claims(
+    claims: list[paper.Claim], figs: Mapping[str, Path] | None = None, fig_rel: str = FIGURE_DIR
+) -> str:
+    figs = figs or {}
     rules = sorted({c.rule for c in claims})
     verdicts = paper.claim_verdicts(claims)
     out = [
@@ -496,16 +645,18 @@ def _claims(claims: list[paper.Claim]) -> str:
         "",
         "A claim holds when all its parts hold; a part whose case is missing is not "
         "evaluated. With few runs the percentile bootstrap is too narrow; trust the "
-        "verdicts more the more runs there are.",
+        "verdicts more the more runs there are. The figure column links the figure (and "
+        "panel) that draws each part's measure.",
         "",
         _table(
-            ["claim", "statement", "estimate [95% CI]", "verdict", "rule", "compared"],
+            ["claim", "statement", "estimate [95% CI]", "verdict", "figure", "rule", "compared"],
             [
                 [
                     c.label,
                     c.text,
                     _ci(c.estimate, c.low, c.high),
                     _verdict(c.holds) + (" (supporting)" if c.supporting else ""),
+                    _claim_figure(c, figs, fig_rel),
                     c.rule,
                     c.detail,
                 ]
@@ -574,12 +725,165 @@ def _optimality(optimality: pd.DataFrame | None) -> str:
     return "\n".join(out)
 
 
+SENSITIVITY_MEASURES = (
+    ("early_gain", "early gain", "highest", 1),
+    ("final_gain", "final gain", "highest", 1),
+    ("trials_to_plateau", "trials to plateau", "fewest", -1),
+)
+"""(column, words, best, sign): sign 1 when higher is better."""
+
+
+def _value(v: float) -> str:
+    return f"{float(v):.4g}"
+
+
+def _sensitivity_figures(
+    table: pd.DataFrame, settings: Mapping, out_dir: Path, dpi: int = 110
+) -> dict[str, Path]:
+    import matplotlib.pyplot as plt
+
+    from kshare_torch.figures import sensitivity_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for field in dict.fromkeys(table["field"]):
+        fig = sensitivity_figure(table, field, settings.get("defaults", {}).get(field))
+        path = out_dir / f"sensitivity_{field}.png"
+        fig.savefig(path, dpi=dpi, metadata={"Software": None})
+        plt.close(fig)
+        paths[f"sensitivity_{field}"] = path
+    return paths
+
+
+def _per_run(part: pd.DataFrame, value: float, measure: str) -> np.ndarray:
+    return part.loc[np.isclose(part["value"], value)].sort_values("run")[measure].to_numpy()
+
+
+def sensitivity_reading(part: pd.DataFrame, field: str) -> str:
+    """One computed line on one case's sweep of one field: per measure, the best value and
+    how it compares with the default (paired by run: every point shares the runs' streams).
+
+    part: the rows of sensitivity.csv of one case and field.
+    """
+    case = part["case"].iloc[0]
+    default = float(part.loc[part["default"].astype(bool), "value"].iloc[0])
+    values = sorted(set(part["value"].astype(float)))
+    bits = []
+    for measure, words, best_word, sign in SENSITIVITY_MEASURES:
+        means = {v: float(_per_run(part, v, measure).mean()) for v in values}
+        if np.ptp(list(means.values())) <= 1e-12 * max(1.0, abs(means[default])):
+            bits.append(f"{words} the same at every value ({_f(means[default], 3)})")
+            continue
+        best = max(values, key=lambda v: sign * means[v])
+        other = (
+            best
+            if best != default
+            else max(
+                (v for v in values if v != default), key=lambda v: sign * means[v], default=None
+            )
+        )
+        text = f"{words} {best_word} at {field}={_value(best)}" + (
+            " (the default)" if best == default else ""
+        )
+        if other is not None:
+            a, b = _per_run(part, other, measure), _per_run(part, default, measure)
+            est, low, high = stats.bootstrap_diff_ci(a, b)
+            apart = low > 0 or high < 0
+            digits = 1 if measure == "trials_to_plateau" else 3
+            diff = _ci(est, low, high, digits)
+            if best == default:
+                text += (
+                    f", ahead of the next best {field}={_value(other)} "
+                    + ("(separated" if apart else "(not separated")
+                    + f": {field}={_value(other)} - default {diff})"
+                )
+            else:
+                text += (
+                    ", separated from" if apart else ", not separated from"
+                ) + f" the default {field}={_value(default)} (difference {diff})"
+        bits.append(text)
+    return f"{case}, {field}: " + "; ".join(bits) + "."
+
+
+def _sensitivity(
+    table: pd.DataFrame, settings: Mapping, figs: Mapping[str, Path], fig_rel: str
+) -> str:
+    defaults = settings.get("defaults", {})
+    fields = list(dict.fromkeys(table["field"]))
+    cases = list(dict.fromkeys(table["case"]))
+    out = [
+        "## Sensitivity to p, eta and H (" + ", ".join(cases) + ")",
+        "",
+        "Each field varies alone, the others at their defaults ("
+        + ", ".join(f"{f} = {_value(defaults[f])}" for f in fields if f in defaults)
+        + "; eta is Table 3's, p and H the project's, as the paper gives neither), with "
+        f"{settings.get('runs', 'n/a')} runs of {settings.get('trials', 'n/a')} trials per "
+        f"point (step cap {settings.get('step_cap', 'n/a')}), smaller than the main "
+        "experiment so `kshare reproduce` stays within minutes. Run i of every point uses "
+        "the same random streams, so each point's difference to the default is paired by "
+        "run. The measures are `kshare sweep`'s: early gain over the first "
+        f"{stats.EARLY_TRIALS} trials and final gain over the last "
+        f"{stats.FINAL_FRACTION:.0%} (means over agents), and trials to plateau summed over "
+        "agents, where each point's plateau level is its own (90% of its final gain, so it "
+        "says how soon a point settles, not how high: read it with the final gain). "
+        "Folders: `sensitivity/<case>/<field>=<value>`, the defaults in "
+        "`sensitivity/<case>/base`; the table is `sensitivity/sensitivity.csv`.",
+        "",
+    ]
+    rows = []
+    for case in cases:
+        for field in fields:
+            part = table[(table["case"] == case) & (table["field"] == field)]
+            for v in sorted(set(part["value"].astype(float))):
+                pv = part.loc[np.isclose(part["value"], v)]
+                rows.append(
+                    [
+                        case,
+                        field,
+                        _value(v) + (" (default)" if bool(pv["default"].iloc[0]) else ""),
+                        pv["run"].nunique(),
+                        _boot(pv.sort_values("run")["early_gain"].to_numpy()),
+                        _boot(pv.sort_values("run")["final_gain"].to_numpy()),
+                        _boot(pv.sort_values("run")["trials_to_plateau"].to_numpy(), 1),
+                        int(pv["plateau_censored"].sum()),
+                    ]
+                )
+    out.append(
+        _table(
+            [
+                "case",
+                "field",
+                "value",
+                "runs",
+                f"early gain (first {stats.EARLY_TRIALS} trials)",
+                f"final gain (last {stats.FINAL_FRACTION:.0%})",
+                "trials to plateau (sum over agents)",
+                "censored agent-runs",
+            ],
+            rows,
+        )
+    )
+    for field in fields:
+        name = f"sensitivity_{field}"
+        out += ["", f"### Sensitivity to {field}", ""]
+        if name in figs:
+            out += [f"![sensitivity to {field}]({fig_rel}/{name}.png)", ""]
+        out += [
+            "- "
+            + sensitivity_reading(table[(table["case"] == c) & (table["field"] == field)], field)
+            for c in cases
+            if ((table["case"] == c) & (table["field"] == field)).any()
+        ]
+    return "\n".join(out)
+
+
 def write_report(
     results_dir: str | Path,
     runs: Mapping[str, Any],
     timings: Mapping[str, float] | None = None,
     optimality: pd.DataFrame | None = None,
     draw_figures: bool = True,
+    sensitivity: tuple[pd.DataFrame, Mapping] | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -587,6 +891,9 @@ def write_report(
         runs: case name -> loaded Run.
         timings: seconds of parts other than training (e.g. {"optimality": 12.3}), or None.
         optimality: `optimality_table`'s DataFrame, or None (claim 5 not evaluated).
+        sensitivity: the sensitivity study's table (`sensitivity.csv`: case, field, value,
+            default, run and `kshare sweep`'s measures) and its settings (`sensitivity.json`),
+            or None (no section).
     """
     from kshare_torch import figures
 
@@ -594,6 +901,8 @@ def write_report(
     results_dir.mkdir(parents=True, exist_ok=True)
     cases = ordered_cases(list(runs))
     figs = figures.save_all(runs, results_dir / FIGURE_DIR) if draw_figures else {}
+    if sensitivity is not None and draw_figures:
+        figs.update(_sensitivity_figures(*sensitivity, results_dir / FIGURE_DIR))
     levels = paper.case1_levels(runs)
     measures = {c: stats.run_measures(runs[c], levels) for c in cases}
     claims = paper.evaluate_claims(runs, optimality)
@@ -613,7 +922,9 @@ def write_report(
             "",
             _figure_sections(runs, figs, FIGURE_DIR, measures),
         ]
-    parts += ["", _claims(claims), "", _optimality(optimality), ""]
+    if sensitivity is not None:
+        parts += ["", _sensitivity(*sensitivity, figs, FIGURE_DIR)]
+    parts += ["", _claims(claims, figs, FIGURE_DIR), "", _optimality(optimality), ""]
     path = results_dir / "REPORT.md"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
@@ -660,4 +971,15 @@ def render_report(
             table.to_csv(csv, index=False)
             # Re-read so a fresh table and a cached one format the same floats.
             table = pd.read_csv(csv)
-    return write_report(results_dir, runs, timings, table)
+    return write_report(
+        results_dir, runs, timings, table, sensitivity=load_sensitivity(results_dir)
+    )
+
+
+def load_sensitivity(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | None:
+    """The sensitivity study of a results folder (`sensitivity/sensitivity.csv` and
+    `sensitivity.json`, written by `kshare reproduce`), or None when it has none."""
+    root = Path(results_dir) / SENSITIVITY_DIR
+    if not (root / SENSITIVITY_CSV).is_file() or not (root / SENSITIVITY_JSON).is_file():
+        return None
+    return pd.read_csv(root / SENSITIVITY_CSV), json.loads((root / SENSITIVITY_JSON).read_text())

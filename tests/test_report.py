@@ -276,3 +276,110 @@ def test_render_report_loads_every_case_folder_and_rewrites_the_same_report(
     assert "Cases loaded: case1, case3, case7, case8, case9." in first
     assert "| reproduce | 12.0 |" in first
     assert (tmp_path / "figures" / "fig12_cases_7_9.png").is_file()
+
+
+# ----------------------------------------------------------------------------- issue 15
+
+
+def test_learning_curves_show_every_trial_on_a_log_axis_and_a_visible_band_per_case(tiny_runs):
+    fig = figures.fig5_gain_cases_3_6(tiny_runs)
+    every, late = fig.axes[:2]
+    assert every.get_xscale() == "log" and late.get_xscale() == "linear"
+    for ax in (every, late):
+        bands = ax.collections  # one fill_between per case
+        assert len(bands) == 4
+        assert all(b.get_alpha() >= 0.25 for b in bands)
+    # The late view starts after the early window and fits its y axis to that part.
+    x = late.lines[0].get_xdata()
+    assert x[0] == figures.late_start(60) + 1 and x[-1] == 60
+    matplotlib.pyplot.close(fig)
+
+
+def test_the_claims_table_links_the_figure_that_shows_each_part(tiny_runs, tmp_path):
+    text = report.write_report(tmp_path, tiny_runs, None, _fake_optimality(tiny_runs)).read_text()
+    rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
+    assert "[Fig. 8](figures/fig8_trials_to_plateau.png), left" in rows["1a"]
+    assert "[Fig. 4](figures/fig4_gain_cases_1_3.png), left, trials 1-50" in rows["1b"]
+    assert "[Fig. 5](figures/fig5_gain_cases_3_6.png)" in rows["3d"]
+    assert "[Fig. 8](figures/fig8_trials_to_plateau.png), right" in rows["3g"]
+    assert "[Fig. 12](figures/fig12_cases_7_9.png), bottom left" in rows["4a"]
+    assert "optimality table" in rows["5a"]
+
+
+def _sensitivity_table(best: float) -> pd.DataFrame:
+    """A sensitivity.csv of one case and field whose early gain peaks at `best`, clearly."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for v in (0.05, 1 / 11, 0.2, 0.5):
+        for r in range(8):
+            rows.append(
+                {
+                    "case": "case6",
+                    "field": "p",
+                    "value": v,
+                    "default": v == 1 / 11,
+                    "run": r,
+                    "early_gain": (2.0 if v == best else 1.0) + 0.01 * rng.standard_normal(),
+                    "final_gain": 3.0 + 0.01 * rng.standard_normal(),
+                    "trials_to_plateau": 100.0 + r,
+                    "plateau_censored": 0,
+                    "steps_to_plateau": 1000.0,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+SENS_SETTINGS = {"defaults": {"p": 1 / 11}, "runs": 8, "trials": 60, "step_cap": 500}
+
+
+@pytest.mark.parametrize("best", [0.2, 0.05])
+def test_the_sensitivity_reading_is_computed_from_the_table(best):
+    line = report.sensitivity_reading(_sensitivity_table(best), "p")
+    assert line.startswith("case6, p: early gain highest at p=" + f"{best:.4g}")
+    assert "separated from the default p=0.09091" in line
+    assert "not separated from the default" in line.split(";")[1]  # final gain: all equal
+
+
+def test_the_sensitivity_reading_names_the_default_when_it_is_best():
+    line = report.sensitivity_reading(_sensitivity_table(1 / 11), "p")
+    assert "early gain highest at p=0.09091 (the default), ahead of the next best" in line
+    assert "(separated:" in line
+
+
+def test_write_report_has_a_sensitivity_section_with_its_table_figures_and_readings(
+    tiny_runs, tmp_path
+):
+    table = _sensitivity_table(0.2)
+    table = pd.concat([table, table.assign(case="case3")], ignore_index=True)
+    text = report.write_report(
+        tmp_path, tiny_runs, None, None, sensitivity=(table, SENS_SETTINGS)
+    ).read_text()
+    assert "## Sensitivity to p, eta and H (case6, case3)" in text
+    assert "| case6 | p | 0.09091 (default) | 8 |" in text
+    assert "![sensitivity to p](figures/sensitivity_p.png)" in text
+    assert (tmp_path / "figures" / "sensitivity_p.png").stat().st_size > 5_000
+    assert "- case3, p: early gain highest at p=0.2" in text
+
+
+def _shifted(run, gain: float):
+    trials = run.trials.assign(gain=run.trials["gain"] + gain)
+    return SyntheticRun(run.path, run.config, trials, run.final, run.summary)
+
+
+@pytest.mark.parametrize(
+    ("shift", "head"),
+    [
+        (0.5, "Why trial mode learns slightly better here"),
+        (-0.5, "Step against trial mode (trial mode does not end higher in every case here)"),
+    ],
+)
+def test_the_step_against_trial_line_is_measured_from_the_runs(tiny_runs, shift, head):
+    step = tiny_runs["case3"]
+    line = report.mode_reading({"case3": step, "case3_trial": _shifted(step, shift)})
+    assert line.startswith(head + ", measured over the last 20% of the trials")
+    for words in ("real steps per trial", "imaginary steps per real step", "coverage"):
+        assert words in line
+    # The same steps and planning in both modes: the line reads them, nothing is typed in.
+    assert "not shorter in every case" in line and "plans about as much per real step" in line
+    assert ("not bought with more planning" in line) == (shift > 0)
+    assert report.mode_reading({"case3": step}) == ""

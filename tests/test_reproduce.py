@@ -6,9 +6,11 @@ import os
 from pathlib import Path
 
 import nbformat
+import pandas as pd
 import pytest
 from nbclient import NotebookClient
 
+import trainers.reproduce
 from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
 from trainers.cli import main
@@ -42,10 +44,16 @@ SMALL_REPRODUCE = [
 """A reproduction small enough for a test: every case, short trials."""
 
 
+TINY_SENSITIVITY = {"p": (1 / 11, 0.5), "eta": (0.5, 0.9), "horizon": (10, 50)}
+"""Two values per field (the default and one other): 4 run folders per case."""
+
+
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("results")
-    main([*SMALL_REPRODUCE, "--out", str(out)])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+        main([*SMALL_REPRODUCE, "--out", str(out)])
     return out
 
 
@@ -59,6 +67,25 @@ def test_reproduce_writes_every_case_every_figure_and_the_report(results):
         assert section in report
 
 
+def test_reproduce_runs_the_sensitivity_study_once_per_distinct_config(results):
+    root = results / "sensitivity"
+    folders = sorted(p.relative_to(root).as_posix() for p in root.glob("case*/*"))
+    assert folders == [
+        f"case{c}/{name}" for c in (3, 6) for name in ("base", "eta=0.5", "horizon=10", "p=0.5")
+    ]
+    assert load_run(root / "case6" / "p=0.5").config["p"] == 0.5
+    assert load_run(root / "case3" / "base").config["case"] == 3
+    table = pd.read_csv(root / "sensitivity.csv")
+    # 2 cases x 3 fields x 2 values x 2 runs, the defaults' rows from the shared base folder.
+    assert len(table) == 2 * 3 * 2 * 2
+    assert table.groupby(["case", "field"])["default"].sum().eq(2).all()
+    report = (results / "REPORT.md").read_text()
+    assert "## Sensitivity to p, eta and H (case3, case6)" in report
+    for field in ("p", "eta", "horizon"):
+        assert (results / "figures" / f"sensitivity_{field}.png").stat().st_size > 5_000
+        assert f"- case6, {field}: early gain " in report  # "highest at ..." or "the same ..."
+
+
 def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     before = (results / "REPORT.md").read_bytes()
     main(["report", str(results)])
@@ -66,11 +93,13 @@ def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     assert render_report(results).read_bytes() == before
 
 
-def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys):
-    stamp = (results / "case1" / "trials.csv").stat().st_mtime_ns
+def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys, monkeypatch):
+    monkeypatch.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+    kept = [results / "case1", results / "sensitivity" / "case6" / "base"]
+    stamps = [(p / "trials.csv").stat().st_mtime_ns for p in kept]
     main([*SMALL_REPRODUCE, "--out", str(results)])
     assert "already complete" in capsys.readouterr().out
-    assert (results / "case1" / "trials.csv").stat().st_mtime_ns == stamp
+    assert [(p / "trials.csv").stat().st_mtime_ns for p in kept] == stamps
 
 
 def test_the_notebook_runs_on_a_tiny_results_folder(results):

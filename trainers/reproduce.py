@@ -1,7 +1,9 @@
-"""`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), figures, report."""
+"""`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), the sensitivity
+study of p, eta and H (cases 3 and 6), figures, report."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -14,7 +16,7 @@ from trainers.config import ConfigError, ResolvedConfig, TrainConfig, default_sn
 from trainers.run import Interrupted, make_folder, train_many
 from trainers.tracking import Logger
 
-QUICK = {"runs": 4, "trials": 30, "step_cap": 500}
+QUICK = {"runs": 4, "trials": 30, "step_cap": 500, "sensitivity_runs": 2, "sensitivity_trials": 20}
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
 CHECKPOINT_MINUTES = 3.0
 
@@ -24,8 +26,9 @@ class ReproduceConfig:
     """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
 
     runs: int = 64
-    """Independent runs per case (64: about 2.5 min here with the fused engine; twice the 32 the
-    torch engine could afford, for tighter intervals on claims 3 and 4)."""
+    """Independent runs per case (64: about 2.5 min here with the fused engine, plus about 2 min
+    for the sensitivity study; twice the 32 the torch engine could afford, for tighter
+    intervals on claims 3 and 4)."""
     trials: int = 500
     """Real trials per agent."""
     out: Path = Path("results")
@@ -33,7 +36,8 @@ class ReproduceConfig:
     seed: int = 0
     """Seed of the random streams (run r of every case shares its streams: common numbers)."""
     quick: bool = False
-    """A small version (4 runs x 30 trials, step cap 500) that shows every part working."""
+    """A small version (4 runs x 30 trials, step cap 500; the sensitivity study at 2 runs x 20
+    trials) that shows every part working."""
     trial_mode: bool = True
     """Also run cases 3 and 6 in trial mode, for the step-against-trial figure."""
     step_cap: int = 5000
@@ -47,6 +51,14 @@ class ReproduceConfig:
     fused engine, processes of the torch engine."""
     force: bool = False
     """Retrain every case, even those whose folders are complete."""
+    sensitivity: bool = True
+    """Also run the sensitivity study, cases 3 and 6, one field at a time: p 0.05, 1/11, 0.2,
+    0.5; eta 0.5, 0.7, 0.9, 0.99; H 10, 25, 50, 100 (folders under --out/sensitivity; about
+    2 min at the default size here)."""
+    sensitivity_runs: int = 16
+    """Runs per point of the sensitivity study (at most --runs)."""
+    sensitivity_trials: int = 300
+    """Real trials per agent at each point of the sensitivity study (at most --trials)."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
@@ -92,6 +104,121 @@ def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     return {name: c.resolved() for name, c in cases.items()}
 
 
+SENSITIVITY_CASES = (3, 6)
+SENSITIVITY_VALUES: dict[str, tuple[float, ...]] = {
+    "p": (0.05, 1 / 11, 0.2, 0.5),
+    "eta": (0.5, 0.7, 0.9, 0.99),
+    "horizon": (10, 25, 50, 100),
+}
+"""The values of each field in the sensitivity study, around the defaults: Table 3's
+eta = 0.9, and p = 1/11 and H = 50 (the paper gives neither, SPEC 4). One field varies at a
+time, the others keep their defaults."""
+SENSITIVITY_DIR = "sensitivity"
+SENSITIVITY_JSON = "sensitivity.json"
+
+
+def sensitivity_points(cfg: ReproduceConfig) -> tuple[dict[str, ResolvedConfig], list[dict]]:
+    """The sensitivity study's run folders and its points.
+
+    Returns (folder -> resolved config, one folder per distinct config: the defaults are
+    one folder, "case6/base", shared by the three fields), and the points in table order:
+    {"case", "field", "value", "default", "folder"}, folders relative to --out/sensitivity.
+    Each field's values go through `kshare sweep`'s parser and checks (`sweep.grid`).
+    """
+    from trainers import sweep
+
+    base = TrainConfig(
+        runs=min(cfg.sensitivity_runs, cfg.runs),
+        trials=min(cfg.sensitivity_trials, cfg.trials),
+        seed=cfg.seed,
+        device=cfg.device,
+        step_cap=cfg.step_cap,
+        engine=cfg.engine,
+    )
+    folders: dict[str, ResolvedConfig] = {}
+    points = []
+    for case in SENSITIVITY_CASES:
+        case_base = dataclasses.replace(base, case=case)
+        for field, values in SENSITIVITY_VALUES.items():
+            default = getattr(case_base, field)
+            texts = ",".join(repr(v) for v in values)
+            for (point, resolved), name in zip(
+                grid := sweep.grid(case_base, [f"{field}={texts}"]),
+                sweep.folder_names(grid),
+                strict=True,
+            ):
+                value = point[field]
+                is_default = value == default
+                folder = f"case{case}/" + ("base" if is_default else name)
+                folders[folder] = resolved
+                points.append(
+                    {
+                        "case": f"case{case}",
+                        "field": field,
+                        "value": value,
+                        "default": is_default,
+                        "folder": folder,
+                    }
+                )
+    return folders, points
+
+
+def run_sensitivity(cfg: ReproduceConfig, out: Path, workers: int) -> int:
+    """Train the sensitivity study's missing folders under out/sensitivity (all in one
+    `train_many` call, so points batch and share the cores), then write its table
+    (`sensitivity.csv`: one row per point and run, `kshare sweep`'s measures) and
+    `sensitivity.json` (sizes, values, defaults). Returns how many folders it trained."""
+    import pandas as pd
+
+    from kshare_torch.report import SENSITIVITY_CSV
+    from trainers import sweep
+
+    root = out / SENSITIVITY_DIR
+    folders, points = sensitivity_points(cfg)
+    todo = [
+        f
+        for f, c in folders.items()
+        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
+    ]
+    if todo:
+        make_folder(root)
+        train_many(
+            [folders[f] for f in todo],
+            [root / f for f in todo],
+            cfg.progress,
+            desc="sensitivity",
+            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
+            workers=workers,
+        )
+    measures = {f: sweep.point_measures(root / f) for f in folders}
+    rows = [
+        measures[pt["folder"]].assign(**{k: pt[k] for k in ("case", "field", "value", "default")})
+        for pt in points
+    ]
+    table = pd.concat(rows, ignore_index=True)
+    first = ["case", "field", "value", "default"]
+    table = table[first + [c for c in table.columns if c not in first]]
+    make_folder(root)
+    table.to_csv(root / SENSITIVITY_CSV, index=False)
+    any_cfg = next(iter(folders.values()))
+    (root / SENSITIVITY_JSON).write_text(
+        json.dumps(
+            {
+                "cases": [f"case{c}" for c in SENSITIVITY_CASES],
+                "values": {k: list(v) for k, v in SENSITIVITY_VALUES.items()},
+                "defaults": {k: getattr(TrainConfig(), k) for k in SENSITIVITY_VALUES},
+                "runs": any_cfg.runs,
+                "trials": any_cfg.trials,
+                "step_cap": any_cfg.step_cap,
+                "folders": len(folders),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return len(todo)
+
+
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
     from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
@@ -132,6 +259,19 @@ def reproduce(cfg: ReproduceConfig) -> Path:
             time.perf_counter() - t_train, 1
         )
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
+    if cfg.sensitivity:
+        t_sens = time.perf_counter()
+        try:
+            trained = run_sensitivity(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
+        except KeyboardInterrupt:
+            raise Interrupted(
+                "interrupted; finished sensitivity points and the last checkpoint are kept: "
+                "run the same kshare reproduce command to continue"
+            ) from None
+        if trained:
+            timings[f"sensitivity study, training {trained} run folders, wall clock"] = round(
+                time.perf_counter() - t_sens, 1
+            )
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)

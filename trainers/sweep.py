@@ -57,11 +57,6 @@ from trainers.run import check_world, make_folder, train_many
 CSV = "sweep.csv"
 MEASURES = ("early_gain", "final_gain", "trials_to_plateau")
 """The measures each figure shows (sweep.csv also has plateau_censored, steps_to_plateau)."""
-LABELS = {
-    "early_gain": "early gain (first 50 trials)",
-    "final_gain": "final gain (last 20%)",
-    "trials_to_plateau": "trials to plateau (sum over agents)",
-}
 REFUSED = {
     "snapshot_trials": "a tuple of trials; give it as --snapshot-trials for every point",
     "dqn": "the DQN settings; the sweep trains the tabular learners only",
@@ -299,39 +294,8 @@ def write_table(points: Sequence[Point], folders: Sequence[Path], path: Path) ->
 
 def sweep_figure(table: pd.DataFrame, field: str, swept: Sequence[str]):
     """The three measures against `field`'s value: mean over runs with a 95% bootstrap band,
-    one line per combination of the other swept fields."""
-    import matplotlib
+    one line per combination of the other swept fields (`kshare_torch.figures.sweep_figure`,
+    which the report's sensitivity study shares)."""
+    from kshare_torch.figures import sweep_figure as draw
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    others = [f for f in swept if f != field]
-    values = list(dict.fromkeys(table[field]))
-    numeric = all(isinstance(v, int | float | np.number) for v in values)
-    if numeric:
-        values = sorted(values)
-    x = {v: (v if numeric else i) for i, v in enumerate(values)}
-    fig, axes = plt.subplots(1, len(MEASURES), figsize=(4.2 * len(MEASURES), 3.6))
-    groups = table.groupby(others, sort=False) if others else [((), table)]
-    for key, part in groups:
-        key = key if isinstance(key, tuple) else (key,)
-        label = ", ".join(f"{f}={v}" for f, v in zip(others, key, strict=True)) or None
-        for ax, measure in zip(axes, MEASURES, strict=True):
-            rows = [
-                (x[v], *stats.bootstrap_ci(part.loc[part[field] == v, measure].to_numpy()))
-                for v in values
-                if (part[field] == v).any()
-            ]
-            xs, mean, low, high = (np.array(c, dtype=np.float64) for c in zip(*rows, strict=True))
-            (line,) = ax.plot(xs, mean, marker="o", label=label)
-            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
-    for ax, measure in zip(axes, MEASURES, strict=True):
-        ax.set(xlabel=field, ylabel=LABELS[measure])
-        if not numeric:
-            ax.set_xticks(range(len(values)), [str(v) for v in values])
-        ax.grid(alpha=0.3)
-    if others:
-        axes[0].legend(fontsize=8)
-    fig.suptitle(f"sweep over {field}: mean over runs, 95% bootstrap band")
-    fig.tight_layout()
-    return fig
+    return draw(table, field, swept)
