@@ -13,15 +13,22 @@ from kshare_torch.dqn import BatchedQNet, DQNLearner
 from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
 from kshare_torch.models import SlotModel
 from trainers.cli import main
-from trainers.config import ConfigError, config_dict, run_config_dict
-from trainers.dqn import (
-    CHECKPOINT_NAME,
-    DQNBatch,
-    _config_text,
-    dqn_config,
-    save_checkpoint,
-    train_dqn,
-)
+from trainers.config import ConfigError, config_dict
+from trainers import checkpoint
+from trainers.dqn import dqn_config, train_dqn
+from trainers.engine import Batch
+
+CHECKPOINT_NAME = "checkpoint-0.pt"
+
+
+def DQNBatch(cfg) -> Batch:
+    """The engine's batch of one DQN config."""
+    return Batch([cfg])
+
+
+def greedy_q(batch: Batch) -> torch.Tensor:
+    """[R, A, S, 4] final.pt's q of the batch's one config."""
+    return batch.member_results(batch.members[0])[1]["q"]
 
 TINY_MAP = """\
 .....
@@ -126,7 +133,7 @@ def test_dqn_reaches_the_optimal_greedy_route_on_a_small_map_within_60_trials(ti
     start, goal = world.state(0, 0), world.state(4, 0)
     q_star = value_iteration(build_mdp(world, goal), gamma=cfg.gamma)
     best = greedy_route(world, q_star, start, goal)
-    q = batch.greedy_q().numpy()
+    q = greedy_q(batch).numpy()
     for r in range(cfg.runs):
         assert greedy_route(world, q[r, 0], start, goal) == best
 
@@ -143,7 +150,7 @@ def test_imaginary_transitions_come_only_from_observed_pairs_and_successors(tiny
     )
     batch = DQNBatch(cfg)
     batch.run()
-    ring, model = batch.imag_ring, batch.learner.model
+    ring, model = batch.learner.imag_ring, batch.learner.model
     S = batch.n_states
     held = torch.arange(ring.capacity)[None, :] < ring.size[:, None]  # [N, C]
     rows = torch.arange(batch.n_rows)[:, None].expand_as(held)[held]
@@ -168,7 +175,7 @@ def test_the_shared_model_counts_every_real_transition_of_the_group_as_the_tabul
     )
     batch = DQNBatch(cfg)
     batch.run()
-    ring, S = batch.real_ring, batch.n_states
+    ring, S = batch.learner.real_ring, batch.n_states
     assert int(ring.count.max()) <= ring.capacity
     # Feed the same real transitions, one tick at a time, to a fresh model with the tabular
     # learner's group layout; the counts must agree exactly.
@@ -299,7 +306,8 @@ def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(t
     cfg = run.config
     assert (cfg["learner"], cfg["case"], cfg["groups"]) == ("dqn", 6, [0, 0, 0])
     assert cfg["dqn"]["train_every"] == 2 and cfg["dqn"]["hidden"] == [8]
-    assert run.summary["complete"] and run.summary["gradient_steps"] == run.summary["ticks"] // 2
+    # One gradient step every 2 ticks while any agent acts (the run ends at a sync point).
+    assert run.summary["complete"] and 0 < run.summary["gradient_steps"] <= run.summary["ticks"] // 2
     assert (run.trials["imaginary_steps"] > 0).any()
     assert not (out / "checkpoint-0.pt").exists()
     # The optimality check reads the folder as it reads a tabular one.
@@ -374,11 +382,7 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
     for _ in range(256):
         batch.step()
     assert 0 < int(batch.state["trials_done"].sum()) < batch.n_rows * cfg.trials
-    save_checkpoint(
-        batch,
-        cut / CHECKPOINT_NAME,
-        {"config": _config_text(run_config_dict(cfg, batch.world)), "elapsed": 0.0},
-    )
+    checkpoint.save(batch, cut / CHECKPOINT_NAME, {"outs": [str(cut)], "elapsed": 0.0})
     main(["run", "--resume", str(cut), "--no-progress"])
     assert (cut / "trials.csv").read_bytes() == (whole / "trials.csv").read_bytes()
     assert (cut / "config.json").read_bytes() == (whole / "config.json").read_bytes()
@@ -389,13 +393,11 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
 
 
 def test_a_dqn_run_writes_checkpoints_while_it_trains(tmp_path, monkeypatch):
-    import trainers.dqn as dqn
-
     saved = []
-    real_save = dqn.save_checkpoint
+    real_save = checkpoint.save
     monkeypatch.setattr(
-        dqn,
-        "save_checkpoint",
+        checkpoint,
+        "save",
         lambda b, path, extra: (saved.append(b.tick), real_save(b, path, extra)),
     )
     out = tmp_path / "ck"
@@ -458,7 +460,7 @@ def test_the_same_code_runs_on_cuda(tiny_map):
         dqn_config(map=tiny_map, agents="0,0:4,0", runs=2, trials=2, step_cap=50, device="cuda")
     )
     batch.run()
-    assert batch.greedy_q().shape == (2, 1, 15, 4)
+    assert greedy_q(batch).shape == (2, 1, 15, 4)
 
 
 def test_the_sharing_verdicts_follow_the_intervals():
@@ -501,12 +503,12 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
     alone.run()
     both = DQNBatch(dqn_config(agents="0,0:1,0;0,2:4,0", **kw))
     both.run()
-    a, b = alone.results(), both.results()
+    a, b = (x.member_results(x.members[0]) for x in (alone, both))
     assert torch.equal(a[0]["steps"][0], b[0]["steps"][0])
-    assert both.tick > alone.tick
+    assert both.learner.dqn.steps > alone.learner.dqn.steps  # it trained on after agent 1
     torch.testing.assert_close(b[1]["q"][0, 0], a[1]["q"][0, 0])
     torch.testing.assert_close(b[1]["weights"]["w1"][0], a[1]["weights"]["w1"][0])
-    live = both.learner.net.all_states()[0] / 0.01
+    live = both.learner.dqn.net.all_states()[0] / 0.01
     assert not torch.allclose(live, b[1]["q"][0, 0])  # it did train on after finishing
 
 
@@ -523,12 +525,12 @@ def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp
 
 
 def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, monkeypatch):
-    import trainers.dqn as dqn
+    import trainers.engine as engine
 
     seen = []
-    real = dqn.epsilon_greedy
+    real = engine.epsilon_greedy
     monkeypatch.setattr(
-        dqn,
+        engine,
         "epsilon_greedy",
         lambda q, ue, ua, ut, eps: (seen.append(eps), real(q, ue, ua, ut, eps))[1],
     )

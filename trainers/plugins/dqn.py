@@ -57,7 +57,7 @@ class DQN(KShare):
             net_cfg.encoding,
             seeds=(cfg.seed, run.tolist(), agent.tolist()),
         )
-        self.learner = DQNLearner(
+        self.dqn = DQNLearner(
             net.to(dev),
             cfg.gamma,
             net_cfg.lr,
@@ -74,7 +74,7 @@ class DQN(KShare):
         self.final_weights = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
 
     def values(self, state, x, rx):
-        return self.learner.q_values(x)
+        return self.dqn.q_values(x)
 
     def epsilon(self, state):
         eps, over = self.cfg.epsilon, self.cfg.dqn.explore_trials
@@ -110,7 +110,7 @@ class DQN(KShare):
         samples of an agent that holds fewer than `warmup` transitions (or none of the kind).
         """
         B = self.cfg.dqn.batch_size
-        u = self.batch_streams.uniforms(self.learner.steps)  # [N, 2B]
+        u = self.batch_streams.uniforms(self.dqn.steps)  # [N, 2B]
         use_imag = (u[:, B:] >= self.p[:, None]) & (self.imag_ring.size[:, None] > 0)
         real_t = self.real_ring.gather(self.real_ring.index(u[:, :B]))
         imag_t = self.imag_ring.gather(self.imag_ring.index(u[:, :B]))
@@ -125,16 +125,16 @@ class DQN(KShare):
     def train_step(self) -> None:
         s, a, r, s_next, stop, weight, _ = self.sample_batch()
         if bool(weight.any()):
-            self.learner.update(s, a, r, s_next, stop, weight)
+            self.dqn.update(s, a, r, s_next, stop, weight)
         else:
-            self.learner.steps += 1
+            self.dqn.steps += 1
 
     @torch.no_grad()
     def _freeze(self, rows: torch.Tensor) -> None:
         """Keep the Q-values on every state and the weights of the networks of `rows`."""
-        q = self.learner.net.all_states()
+        q = self.dqn.net.all_states()
         self.final_q[rows] = q[rows]
-        for k, v in self.learner.net.named_parameters():
+        for k, v in self.dqn.net.named_parameters():
             self.final_weights[k][rows] = v[rows]
 
     # --- results and checkpoints -----------------------------------------------------------
@@ -146,9 +146,9 @@ class DQN(KShare):
         R, A, S = m.cfg.runs, m.n_agents, self.n_states
         rows = slice(m.start, m.stop)
         active = state["active"][rows]
-        live = self.learner.net.all_states()[rows]
+        live = self.dqn.net.all_states()[rows]
         q = torch.where(active[:, None, None], live, self.final_q[rows]) / self.cfg.dqn.reward_scale
-        params = dict(self.learner.net.named_parameters())
+        params = dict(self.dqn.net.named_parameters())
         shape = (-1,) + (1,) * (params["w0"].dim() - 1)
         weights = {
             k: torch.where(active.view(shape), params[k].detach()[rows], v[rows]).cpu()
@@ -162,9 +162,9 @@ class DQN(KShare):
 
     def state_dict(self) -> dict:
         out = {
-            "gradient_steps": self.learner.steps,
-            "loss": {k: v.detach() for k, v in self.learner.loss.state_dict().items()},
-            "optim": self.learner.optim.state_dict(),
+            "gradient_steps": self.dqn.steps,
+            "loss": {k: v.detach() for k, v in self.dqn.loss.state_dict().items()},
+            "optim": self.dqn.optim.state_dict(),
             "final_q": self.final_q,
             "final_weights": dict(self.final_weights),
             "real_ring": {k: getattr(self.real_ring, k) for k in RING_TABLES},
@@ -175,14 +175,14 @@ class DQN(KShare):
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        self.learner.loss.load_state_dict(state["loss"])
-        self.learner.optim.load_state_dict(state["optim"])
+        self.dqn.loss.load_state_dict(state["loss"])
+        self.dqn.optim.load_state_dict(state["optim"])
         mine = self.state_dict()
         for part in ("final_weights", "real_ring", "imag_ring", "model"):
             if part in mine:
                 load_tables(mine[part], state[part])
         load_tables({"final_q": self.final_q}, state)
-        self.learner.steps = state["gradient_steps"]
+        self.dqn.steps = state["gradient_steps"]
 
     def summary(self) -> dict:
-        return {"gradient_steps": self.learner.steps}
+        return {"gradient_steps": self.dqn.steps}
