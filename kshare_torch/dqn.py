@@ -14,11 +14,16 @@ its own rows at its own rate with one masked write per tick.
 
 State encoding (`encoding`):
 - "onehot": the one-hot of the cell, S inputs. The first layer of a one-hot input is a row
-  lookup, so it is computed as `gather(w1, s)`: exactly the one-hot matmul, O(hidden) per
-  sample instead of O(S * hidden).
+  lookup, so it is computed as `index_select` of weight rows: exactly the one-hot matmul,
+  O(hidden) per sample instead of O(S * hidden) (its backward, an `index_add_` into the
+  rows, is ~7x cheaper than a `gather` over the stacked weights and sums in the same order).
 - "xy": the cell's (x, y) scaled to [-1, 1], 2 inputs (a dense first layer).
 Each network belongs to one agent with one fixed goal, so goal features would be a constant
 input and are left out.
+
+The bridge to the table (tests/test_dqn_bridge.py): one-hot input, hidden (), no bias, zero
+init, SGD with step size alpha on half_l2, no target network, one step per transition: then
+an update of network n is w0[n, s, a] += alpha * (target - Q(s, a)), tabular Q-learning.
 
 Examples:
     >>> net = BatchedQNet(n_nets=6, n_states=81, width=9, hidden=(32,))
@@ -31,6 +36,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import Categorical
@@ -39,6 +45,10 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 N_ACTIONS = 4
 ENCODINGS = ("onehot", "xy")
+INITS = ("uniform", "zeros")
+LOSSES = ("smooth_l1", "l2", "half_l2")
+TARGETS = ("soft", "hard", "none")
+OPTIMIZERS = ("adam", "sgd")
 
 
 def _init_generator(seed: int, run: int, agent: int) -> torch.Generator:
@@ -51,11 +61,15 @@ class BatchedQNet(nn.Module):
 
     Args:
         n_nets: N.  n_states: S.  width: the grid width (s = y * width + x).
-        hidden: sizes of the hidden layers (ReLU).  encoding: one of ENCODINGS.
+        hidden: sizes of the hidden layers (ReLU); () is one linear layer.
+        encoding: one of ENCODINGS.
         seeds: optional (seed, run [N], agent [N]) so that each network's init depends on its
             own (seed, run, agent) only; default: torch's global generator.
+        bias: each layer has a bias `b{k}` (False: none).
+        init: "uniform" (nn.Linear's) or "zeros" (every weight and bias 0: every Q is 0).
 
-    forward(s [N, B] long) -> Q [N, B, 4]; row n of s is evaluated by network n only.
+    forward(s [N, B] long, params=None) -> Q [N, B, 4]; row n of s is evaluated by network n
+    only; `params` (name -> tensor, e.g. a target network's) replaces the module's own.
     """
 
     def __init__(
@@ -66,11 +80,16 @@ class BatchedQNet(nn.Module):
         hidden: tuple[int, ...] = (64,),
         encoding: str = "onehot",
         seeds: tuple[int, list, list] | None = None,
+        bias: bool = True,
+        init: str = "uniform",
     ):
         super().__init__()
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding {encoding!r}: choose one of {ENCODINGS}")
+        if init not in INITS:
+            raise ValueError(f"init {init!r}: choose one of {INITS}")
         self.n_nets, self.n_states, self.width, self.encoding = n_nets, n_states, width, encoding
+        self.bias = bias
         height = n_states // width
         ys, xs = torch.arange(n_states) // width, torch.arange(n_states) % width
         xy = torch.stack([2 * xs / max(width - 1, 1) - 1, 2 * ys / max(height - 1, 1) - 1], 1)
@@ -78,32 +97,60 @@ class BatchedQNet(nn.Module):
         sizes = [n_states if encoding == "onehot" else 2, *hidden, N_ACTIONS]
         self.n_layers = len(sizes) - 1
         for k, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-            # PyTorch's nn.Linear init (uniform +-1/sqrt(fan_in)), one draw per network; the
-            # one-hot layer uses fan_in 1 (a lookup feeds one row), as nn.Embedding would.
-            bound = 1 / math.sqrt(1 if (k == 0 and encoding == "onehot") else fan_in)
-            w = torch.empty(n_nets, fan_in, fan_out)
-            b = torch.empty(n_nets, 1, fan_out)
-            for n in range(n_nets):  # init only, never on the hot path
-                gen = (
-                    None
-                    if seeds is None
-                    else _init_generator(seeds[0], int(seeds[1][n]), int(seeds[2][n]) + 7919 * k)
-                )
-                w[n].uniform_(-bound, bound, generator=gen)
-                b[n].uniform_(-bound, bound, generator=gen)
-            if k == 0 and encoding == "onehot":
-                w.mul_(0.1)  # small first-layer rows: initial Q values near 0, as tabular
+            w = torch.zeros(n_nets, fan_in, fan_out)
+            b = torch.zeros(n_nets, 1, fan_out)
+            if init == "uniform":
+                # PyTorch's nn.Linear init (uniform +-1/sqrt(fan_in)), one draw per network;
+                # the one-hot layer uses fan_in 1 (a lookup feeds one row), as nn.Embedding
+                # would. The bias is drawn with bias=False too, so the weights do not depend
+                # on it.
+                bound = 1 / math.sqrt(1 if (k == 0 and encoding == "onehot") else fan_in)
+                for n in range(n_nets):  # init only, never on the hot path
+                    gen = (
+                        None
+                        if seeds is None
+                        else _init_generator(
+                            seeds[0], int(seeds[1][n]), int(seeds[2][n]) + 7919 * k
+                        )
+                    )
+                    w[n].uniform_(-bound, bound, generator=gen)
+                    b[n].uniform_(-bound, bound, generator=gen)
+                if k == 0 and encoding == "onehot":
+                    w.mul_(0.1)  # small first-layer rows: initial Q values near 0, as tabular
             setattr(self, f"w{k}", nn.Parameter(w))
-            setattr(self, f"b{k}", nn.Parameter(b))
+            if bias:
+                setattr(self, f"b{k}", nn.Parameter(b))
+        self._row_offsets: dict[torch.device, torch.Tensor] = {}
+        self._names = [f"{c}{k}" for k in range(self.n_layers) for c in ("wb" if bias else "w")]
 
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        w0, b0 = self.w0, self.b0
+    def _rows(self, device: torch.device) -> torch.Tensor:
+        """[N, 1] n * S: network n's first row in w0 viewed as [N * S, hidden]."""
+        off = self._row_offsets.get(device)
+        if off is None:
+            off = torch.arange(self.n_nets, device=device)[:, None] * self.n_states
+            self._row_offsets[device] = off
+        return off
+
+    def forward(self, s: torch.Tensor, params: dict | None = None) -> torch.Tensor:
+        # getattr, not self._parameters: TorchRL's loss swaps parameters in as attributes.
+        p = params if params is not None else {k: getattr(self, k) for k in self._names}
+        w0 = p["w0"]
+        n, b = s.shape
         if self.encoding == "onehot":
-            h = torch.gather(w0, 1, s[..., None].expand(-1, -1, w0.shape[-1])) + b0
+            # The one-hot matmul is a row lookup: network n's row s of w0.
+            rows = (self._rows(s.device) + s).reshape(-1)
+            h = w0.reshape(-1, w0.shape[-1]).index_select(0, rows).view(n, b, -1)
+            if self.bias:
+                h = h + p["b0"]
+        elif self.bias:
+            h = torch.baddbmm(p["b0"], self.xy[s], w0)
         else:
-            h = torch.baddbmm(b0, self.xy[s], w0)
+            h = torch.bmm(self.xy[s], w0)
         for k in range(1, self.n_layers):
-            h = torch.baddbmm(getattr(self, f"b{k}"), torch.relu(h), getattr(self, f"w{k}"))
+            if self.bias:
+                h = torch.baddbmm(p[f"b{k}"], torch.relu(h), p[f"w{k}"])
+            else:
+                h = torch.bmm(torch.relu(h), p[f"w{k}"])
         return h  # [N, B, 4]
 
     def all_states(self) -> torch.Tensor:
@@ -154,9 +201,18 @@ class DQNLearner:
     """The networks, TorchRL's DQNLoss with a target network, the target updater and Adam.
 
     Args:
-        net: the online BatchedQNet.  gamma: discount.  lr: Adam's step size.
-        loss: "smooth_l1" (Huber) or "l2".  target: "soft" (Polyak, rate tau per step) or
-        "hard" (copy every `target_interval` gradient steps).
+        net: the online BatchedQNet.  gamma: discount.  lr: the optimiser's step size.
+        loss: "smooth_l1" (Huber), "l2" (squared TD error) or "half_l2" (half of it).
+        target: "soft" (Polyak, rate tau per step), "hard" (copy every `target_interval`
+        gradient steps) or "none" (the TD target uses the online network, held fixed).
+        optimizer: "adam" (fused) or "sgd" (plain, no momentum).
+        compile: run the loss and its backward through `torch.compile` (same arithmetic up to
+        the order inductor fuses it in; see benchmarks/dqn_bench.py for whether it pays).
+
+    `update` computes TorchRL's DQNLoss (TD(0) target from the target network, the loss on
+    the taken action's Q) directly on the stacked tensors: the same values bit for bit as
+    `update_torchrl`, which goes through the TensorDict and the loss module, without their
+    per-call cost (tests/test_dqn_bridge.py checks both agree exactly).
 
     Examples:
         >>> net = BatchedQNet(2, 9, 3, (8,))
@@ -175,8 +231,17 @@ class DQNLearner:
         target: str = "soft",
         tau: float = 0.01,
         target_interval: int = 100,
+        optimizer: str = "adam",
+        compile: bool = False,
     ):
-        self.net = net
+        for name, value, allowed in (
+            ("loss", loss, LOSSES),
+            ("target", target, TARGETS),
+            ("optimizer", optimizer, OPTIMIZERS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} {value!r}: choose one of {allowed}")
+        self.net, self.loss_name, self.target_kind = net, loss, target
         self.actor = QValueActor(
             module=net,
             in_keys=["observation"],
@@ -185,22 +250,57 @@ class DQNLearner:
         )
         self.loss = DQNLoss(
             self.actor,
-            loss_function=loss,
-            delay_value=True,
+            loss_function="l2" if loss == "half_l2" else loss,
+            delay_value=target != "none",
             action_space="categorical",
             reduction="none",
         )
         self.loss.make_value_estimator(gamma=gamma)
         self.updater = (
-            SoftUpdate(self.loss, tau=tau)
+            None
+            if target == "none"
+            else SoftUpdate(self.loss, tau=tau)
             if target == "soft"
             else HardUpdate(self.loss, value_network_update_interval=target_interval)
         )
+        # The TD(0) estimator's own gamma (a float32 tensor), so targets round as TorchRL's.
+        self.gamma = self.loss._value_estimator.gamma
         # fused: one kernel over each parameter instead of ~10 elementwise passes; the same
         # Adam update (measured 0.9 ms against 8.4 ms per step for 32 networks on puddle25,
         # where the one-hot layer holds 625 x 64 weights per network).
-        self.optim = torch.optim.Adam(net.parameters(), lr=lr, fused=True)
+        self.optim = (
+            torch.optim.Adam(net.parameters(), lr=lr, fused=True)
+            if optimizer == "adam"
+            else torch.optim.SGD(net.parameters(), lr=lr)
+        )
         self.steps = 0
+        self._loss_fn = torch.compile(self._loss_of, dynamic=False) if compile else self._loss_of
+
+    def target_params(self) -> dict[str, torch.Tensor] | None:
+        """The target network's parameters as the tensors TorchRL keeps (name -> [N, ...]),
+        updated in place by the updater; None without a target network."""
+        if self.target_kind == "none":
+            return None
+        params = self.loss.target_value_network_params
+        return {k.split(".")[-1]: v for k, v in params.flatten_keys(".").items()}
+
+    def _loss_of(self, s, a, r, s_next, stop, weight, target_params):
+        """The summed per-network loss: TorchRL's DQNLoss term by term (see `update`)."""
+        pred = torch.gather(self.net(s), -1, a[..., None]).squeeze(-1)
+        with torch.no_grad():
+            next_q = self.net(s_next, target_params)
+            # QValueActor's chosen_action_value: the Q of the argmax action, i.e. the max.
+            next_value = next_q.amax(-1, keepdim=True)
+            not_terminated = (~stop[..., None]).int()
+            target = (r[..., None] + self.gamma * not_terminated * next_value).squeeze(-1)
+        if self.loss_name == "smooth_l1":
+            per_sample = F.smooth_l1_loss(pred, target, reduction="none")
+        else:
+            per_sample = F.mse_loss(pred, target, reduction="none")
+            if self.loss_name == "half_l2":
+                per_sample = 0.5 * per_sample
+        w = weight.float()
+        return ((per_sample * w).sum(1) / w.sum(1).clamp(min=1)).sum()
 
     def update(self, s, a, r, s_next, stop, weight) -> torch.Tensor:
         """One gradient step on every network at once. All [N, B]; weight masks samples.
@@ -208,6 +308,11 @@ class DQNLearner:
         The loss of network n is the weighted mean over its own B samples; the total is their
         sum over n, so each network's gradient is that of its own loss alone, whatever N is.
         """
+        loss = self._loss_fn(s, a, r, s_next, stop, weight, self.target_params())
+        return self._step(loss)
+
+    def update_torchrl(self, s, a, r, s_next, stop, weight) -> torch.Tensor:
+        """`update` through TorchRL's TensorDict and DQNLoss module (the reference)."""
         n, b = s.shape
         td = TensorDict(
             {
@@ -224,24 +329,30 @@ class DQNLearner:
             device=s.device,
         )
         per_sample = self.loss(td)["loss"].reshape(n, b)  # reduction none
+        if self.loss_name == "half_l2":
+            per_sample = 0.5 * per_sample
         w = weight.float()
         loss = ((per_sample * w).sum(1) / w.sum(1).clamp(min=1)).sum()
+        return self._step(loss)
+
+    def _step(self, loss: torch.Tensor) -> torch.Tensor:
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
-        self.updater.step()
+        if self.updater is not None:
+            self.updater.step()
         self.steps += 1
         return loss.detach()
 
     @torch.no_grad()
     def q_values(self, s: torch.Tensor) -> torch.Tensor:
-        """[N] states -> [N, 4] online Q-values (one state per network)."""
+        """[N] states -> [N, 4] online Q-values (one state per network: its row only)."""
         return self.net(s[:, None])[:, 0]
 
     def target_net(self) -> dict[str, torch.Tensor]:
-        """The target network's parameters (name -> [N, ...])."""
-        params = self.loss.target_value_network_params
-        return {
-            k.split(".")[-1] if isinstance(k, str) else k[-1]: v.detach().clone()
-            for k, v in params.flatten_keys(".").items()
-        }
+        """The target network's parameters (name -> [N, ...]); the online network's without
+        a target network."""
+        params = self.target_params()
+        if params is None:
+            params = dict(self.net.named_parameters())
+        return {k: v.detach().clone() for k, v in params.items()}

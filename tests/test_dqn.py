@@ -232,7 +232,7 @@ def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
         ("lr", -1.0, "--dqn.lr"),
         ("encoding", "pixels", "--dqn.encoding"),
         ("hidden", (0,), "--dqn.hidden"),
-        ("hidden", (), "--dqn.hidden"),
+        ("hidden", (8, 0), "--dqn.hidden"),
         ("target", "lazy", "--dqn.target"),
         ("groups", "1;1", "--groups"),
         ("batch_size", 0, "--dqn.batch-size"),

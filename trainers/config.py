@@ -44,9 +44,24 @@ class DQNSettings:
     encoding: Literal["onehot", "xy"] = "onehot"
     """State encoding: onehot (the cell, S inputs) or xy (the cell's x, y scaled to [-1, 1])."""
     hidden: tuple[int, ...] = (64,)
-    """Hidden layer sizes of each agent's MLP (ReLU)."""
+    """Hidden layer sizes of each agent's MLP (ReLU); () is one linear layer, state -> Q."""
+    bias: bool = True
+    """Each layer has a bias (False: none; with one-hot input and hidden () the network is
+    then exactly a Q-table, one weight row per state)."""
+    init: Literal["uniform", "zeros"] = "uniform"
+    """Initial weights: uniform (nn.Linear's, one draw per network) or zeros (every Q = 0,
+    as the tabular learners start; meant for hidden (): hidden units started equal stay
+    equal)."""
+    optimizer: Literal["adam", "sgd"] = "adam"
+    """adam: fused Adam; sgd: plain SGD (no momentum), w <- w - lr * grad."""
     lr: float = 3e-3
-    """Adam step size."""
+    """Step size of the optimiser."""
+    train: Literal["replay", "online"] = "replay"
+    """replay: every train_every ticks a minibatch from the rings; online: every tick one
+    gradient step on that tick's own transition of each agent (real, or imaginary), nothing
+    sampled: with one-hot input, hidden (), no bias, zero init, sgd with lr alpha, loss
+    half_l2, target none and reward_scale 1 this is tabular Q-learning
+    (tests/test_dqn_bridge.py)."""
     batch_size: int = 32
     """Samples per agent per gradient step."""
     buffer_size: int = 20000
@@ -57,16 +72,23 @@ class DQNSettings:
     """Ticks between gradient steps (4: as good as 1 and 3.7x faster; docs/dqn.md)."""
     warmup: int = 32
     """Transitions an agent must hold (real plus imaginary) before its samples count."""
-    target: Literal["soft", "hard"] = "soft"
-    """Target network update: soft (Polyak averaging, rate tau) or hard (copy)."""
+    target: Literal["soft", "hard", "none"] = "soft"
+    """Target network update: soft (Polyak averaging, rate tau) or hard (copy); none: no
+    target network, the TD target uses the online network (held fixed in the step)."""
     tau: float = 0.01
     """Soft target update rate per gradient step."""
     target_interval: int = 200
     """Gradient steps between hard target copies."""
-    loss: Literal["smooth_l1", "l2"] = "smooth_l1"
-    """TD loss: smooth_l1 (Huber) or l2."""
+    loss: Literal["smooth_l1", "l2", "half_l2"] = "smooth_l1"
+    """TD loss: smooth_l1 (Huber), l2 (squared TD error) or half_l2 (half of it: its
+    gradient is the TD error, so an SGD step of size alpha is the tabular update)."""
     reward_scale: float = 0.01
     """Rewards are multiplied by this in the loss (final.pt's q is divided back)."""
+    compile: bool = False
+    """Run the loss and its backward through torch.compile. On this 2-core CPU it gains
+    nothing measurable (the update's time is Adam's and the target's passes over the
+    weights) and costs seconds to compile; its float rounding is inductor's, so results
+    differ from uncompiled ones in the last bits. benchmarks/dqn_bench.py --compile."""
     explore_trials: int = 10
     """Real trials over which each agent's epsilon falls linearly from 1 to --epsilon (0: off,
     --epsilon throughout). Without it most agents on puddle25 stay at the step cap (the
@@ -80,8 +102,20 @@ class DQNSettings:
                     f"--dqn.encoding {self.encoding!r}: choose onehot or xy",
                 ),
                 (
-                    len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-                    f"--dqn.hidden {self.hidden}: give at least one layer, each of at least 1 unit",
+                    all(h >= 1 for h in self.hidden),
+                    f"--dqn.hidden {self.hidden}: each layer needs at least 1 unit",
+                ),
+                (
+                    self.init in ("uniform", "zeros"),
+                    f"--dqn.init {self.init!r}: choose uniform or zeros",
+                ),
+                (
+                    self.optimizer in ("adam", "sgd"),
+                    f"--dqn.optimizer {self.optimizer!r}: choose adam or sgd",
+                ),
+                (
+                    self.train in ("replay", "online"),
+                    f"--dqn.train {self.train!r}: choose replay or online",
                 ),
                 (self.lr > 0 and math.isfinite(self.lr), f"--dqn.lr {self.lr}: must be > 0"),
                 (self.batch_size >= 1, f"--dqn.batch-size {self.batch_size}: must be at least 1"),
@@ -99,8 +133,8 @@ class DQNSettings:
                 ),
                 (self.warmup >= 0, f"--dqn.warmup {self.warmup}: must be >= 0"),
                 (
-                    self.target in ("soft", "hard"),
-                    f"--dqn.target {self.target!r}: choose soft or hard",
+                    self.target in ("soft", "hard", "none"),
+                    f"--dqn.target {self.target!r}: choose soft, hard or none",
                 ),
                 (0 < self.tau <= 1, f"--dqn.tau {self.tau}: must be in (0, 1]"),
                 (
@@ -108,8 +142,8 @@ class DQNSettings:
                     f"--dqn.target-interval {self.target_interval}: must be at least 1",
                 ),
                 (
-                    self.loss in ("smooth_l1", "l2"),
-                    f"--dqn.loss {self.loss!r}: choose smooth_l1 or l2",
+                    self.loss in ("smooth_l1", "l2", "half_l2"),
+                    f"--dqn.loss {self.loss!r}: choose smooth_l1, l2 or half_l2",
                 ),
                 (
                     self.reward_scale > 0 and math.isfinite(self.reward_scale),

@@ -130,6 +130,8 @@ class DQNBatch:
             net_cfg.hidden,
             net_cfg.encoding,
             seeds=(cfg.seed, self.run_index.tolist(), self.agent_index.tolist()),
+            bias=net_cfg.bias,  # issue 17
+            init=net_cfg.init,  # issue 17
         )
         self.learner = DQNLearner(
             net.to(dev),
@@ -139,6 +141,8 @@ class DQNBatch:
             net_cfg.target,
             net_cfg.tau,
             net_cfg.target_interval,
+            optimizer=net_cfg.optimizer,  # issue 17
+            compile=net_cfg.compile,  # issue 17
         )
         self.real_ring = AgentRing(N, net_cfg.buffer_size, dev)
         self.imag_ring = AgentRing(N, net_cfg.imag_buffer_size, dev)
@@ -228,6 +232,25 @@ class DQNBatch:
             self.im_s = torch.where(imag_ok, s_im, im_s)
             self.im_count += imag_ok
             self.n_imag += imag_ok.sum()
+        # --- issue 17, train "online": one gradient step on this tick's own transition,
+        # real or imaginary, where the tabular learner updates its Q (tabular.py step()).
+        if cfg.dqn.train == "online":
+            if self.model is not None:
+                r_t = torch.where(real, r_real, r_im)
+                s_t = torch.where(real, s_real, s_im)
+                stop_t = torch.where(real, term, stop_im)
+                ok_t = real_act | imag_ok
+            else:
+                r_t, s_t, stop_t, ok_t = r_real, s_real, term, real_act
+            self.learner.update(
+                x[:, None],
+                a[:, None],
+                (r_t * cfg.dqn.reward_scale)[:, None],
+                s_t[:, None],
+                stop_t[:, None],
+                ok_t[:, None],
+            )
+        # --- end issue 17
         self.known_goal[
             torch.where(real_act & term, self.row_base + s_real, self.known_goal.shape[0] - 1)
         ] = True
@@ -268,7 +291,7 @@ class DQNBatch:
         self.puddles *= keep
         self.im_count *= keep
         self.active = self.trials_done < cfg.trials
-        if self.tick % cfg.dqn.train_every == 0:
+        if cfg.dqn.train == "replay" and self.tick % cfg.dqn.train_every == 0:  # issue 17
             self.train_step()
 
     def sample_batch(self) -> tuple[torch.Tensor, ...]:

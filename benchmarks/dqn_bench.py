@@ -1,0 +1,186 @@
+"""The DQN tick, today's code path against the new one, in the same process (issue 17).
+
+    python benchmarks/dqn_bench.py                      # case 6, 4 runs (the issue's setting)
+    python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
+
+The baseline is the code as it was before issue 17 (`--baseline-rev`, default abdd9f9):
+kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
+as modules of their own, so both paths run side by side on one config. Both batches start
+from the same config, so (the new path's results being byte-identical) they walk the same
+trajectory: after `--warmup` ticks each, they are timed in alternating blocks of `--ticks`
+ticks; the ratios of the medians (and of the minima, steadier on a loaded machine) are
+printed, with the update alone (one gradient step on one sampled minibatch, the same for
+both) and the new update's time by part (loss, backward, optimiser, target update).
+One CPU thread (as `train_dqn` uses); prints `uptime` so a loaded machine shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import os
+import statistics
+import subprocess
+import sys
+import time
+import types
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+import torch  # noqa: E402
+
+from trainers.dqn import DQNBatch, dqn_config  # noqa: E402
+
+BASELINE_REV = "abdd9f9"
+"""The last commit before issue 17's DQN changes."""
+
+
+def load_baseline(rev: str) -> types.ModuleType:
+    """trainers/dqn.py of `rev`, importing kshare_torch/dqn.py of `rev` (both from git)."""
+
+    def source(path: str) -> str:
+        return subprocess.run(
+            ["git", "-C", ROOT, "show", f"{rev}:{path}"],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+
+    def module(name: str, text: str) -> types.ModuleType:
+        spec = importlib.util.spec_from_loader(name, loader=None)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        exec(compile(text, f"<{rev}:{name}>", "exec"), mod.__dict__)
+        return mod
+
+    module("_baseline_kshare_dqn", source("kshare_torch/dqn.py"))
+    trainer = source("trainers/dqn.py").replace(
+        "from kshare_torch.dqn import", "from _baseline_kshare_dqn import"
+    )
+    return module("_baseline_trainers_dqn", trainer)
+
+
+def timed(fn, n: int) -> float:
+    """ms per call of fn over n calls."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e3
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", type=int, default=6)
+    ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--trials", type=int, default=200)
+    ap.add_argument("--warmup", type=int, default=400, help="ticks before timing")
+    ap.add_argument("--ticks", type=int, default=200, help="ticks per timed block")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating blocks per path")
+    ap.add_argument("--baseline-rev", default=BASELINE_REV)
+    ap.add_argument("--compile", action="store_true", help="also time the compiled loss")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = dqn_config(case=args.case, runs=args.runs, trials=args.trials, device=args.device)
+    compiled = dataclasses.replace(cfg.dqn, compile=True)
+    old_mod = load_baseline(args.baseline_rev)
+    sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
+
+    batches = {"today": old_mod.DQNBatch(cfg), "new": DQNBatch(cfg)}
+    if args.compile:  # --dqn.compile: the same trajectory here, the last bits may differ
+        batches["new+compile"] = DQNBatch(dataclasses.replace(cfg, dqn=compiled))
+    print(
+        f"case {args.case}, {args.runs} runs: {batches['new'].n_rows} networks, "
+        f"{batches['new'].n_states} states, hidden {cfg.dqn.hidden}, batch {cfg.dqn.batch_size}, "
+        f"train_every {cfg.dqn.train_every}; torch {torch.__version__}, {args.device}, 1 thread"
+    )
+    t0 = time.perf_counter()
+    for name, b in batches.items():
+        for _ in range(args.warmup):
+            b.step()
+        print(f"warm-up {name}: {time.perf_counter() - t0:.1f} s")
+        t0 = time.perf_counter()
+
+    def tick_block(b):
+        def run():
+            for _ in range(args.ticks):
+                b.step()
+            sync()
+
+        return run
+
+    ticks = {name: [] for name in batches}
+    for _ in range(args.rounds):
+        for name, b in batches.items():
+            ticks[name].append(timed(tick_block(b), 1) / args.ticks)
+    same = all(torch.equal(b.s, batches["today"].s) for b in batches.values())
+
+    # The update alone, on one sampled minibatch (the same for every path).
+    sample = batches["new"].sample_batch()
+    updates = {name: [] for name in batches}
+    for _ in range(args.rounds):
+        for name, b in batches.items():
+
+            def upd(b=b):
+                b.learner.update(*sample[:6])
+                sync()
+
+            updates[name].append(timed(upd, 50))
+
+    # Where the new update's time goes: the loss, its backward, the optimiser, the target.
+    learner = batches["new"].learner
+    parts = {"loss (forward)": [], "backward": [], "optimiser step": [], "target update": []}
+    for _ in range(args.rounds):
+        acc = dict.fromkeys(parts, 0.0)
+        for _ in range(50):
+            t = time.perf_counter()
+            loss = learner._loss_fn(*sample[:6], learner.target_params())
+            sync()
+            t1 = time.perf_counter()
+            learner.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            sync()
+            t2 = time.perf_counter()
+            learner.optim.step()
+            sync()
+            t3 = time.perf_counter()
+            if learner.updater is not None:
+                learner.updater.step()
+            sync()
+            t4 = time.perf_counter()
+            for k, d in zip(parts, (t1 - t, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                acc[k] += d / 50 * 1e3
+        for k in parts:
+            parts[k].append(acc[k])
+
+    def stat(xs):
+        return statistics.median(xs), min(xs)
+
+    base_tick, base_tick_min = stat(ticks["today"])
+    base_upd, base_upd_min = stat(updates["today"])
+    print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    print(f"same trajectory in every path: {same}")
+    print(
+        "| path | ms/tick median (min) | tick ratio median (min) | ms/update median (min) "
+        "| update ratio median (min) |"
+    )
+    print("|---|---|---|---|---|")
+    for name in batches:
+        tk, tk_min = stat(ticks[name])
+        up, up_min = stat(updates[name])
+        print(
+            f"| {name} | {tk:.3f} ({tk_min:.3f}) | {base_tick / tk:.2f}x "
+            f"({base_tick_min / tk_min:.2f}x) | {up:.3f} ({up_min:.3f}) | "
+            f"{base_upd / up:.2f}x ({base_upd_min / up_min:.2f}x) |"
+        )
+    print(f"\nthe new update, by part (ms, median (min) of {args.rounds} x 50):")
+    for k, xs in parts.items():
+        m, lo = stat(xs)
+        print(f"- {k}: {m:.3f} ({lo:.3f})")
+    print(f"a gradient step every {cfg.dqn.train_every} ticks")
+
+
+if __name__ == "__main__":
+    main()
