@@ -56,6 +56,8 @@ class DQN(KShare):
             net_cfg.hidden,
             net_cfg.encoding,
             seeds=(cfg.seed, run.tolist(), agent.tolist()),
+            bias=net_cfg.bias,
+            init=net_cfg.init,
         )
         self.dqn = DQNLearner(
             net.to(dev),
@@ -65,6 +67,8 @@ class DQN(KShare):
             net_cfg.target,
             net_cfg.tau,
             net_cfg.target_interval,
+            optimizer=net_cfg.optimizer,
+            compile=net_cfg.compile,
         )
         self.real_ring = AgentRing(N, net_cfg.buffer_size, dev)
         self.imag_ring = AgentRing(N, net_cfg.imag_buffer_size, dev)
@@ -91,6 +95,19 @@ class DQN(KShare):
             sample, _ = step.dream
             self.imag_ring.add(step.x, step.a, sample.reward * scale, sample.s_next,
                                step.stop_im, step.imag_ok)  # fmt: skip
+        if self.cfg.dqn.train == "online":
+            # One gradient step on this tick's own transition, real or imaginary, where the
+            # table updates its Q: with the bridge settings it is the tabular update (a test).
+            if step.dream is not None:
+                real = step.real
+                r = torch.where(real, step.r_real, sample.reward)
+                s_next = torch.where(real, step.s_real, sample.s_next)
+                stop = torch.where(real, step.term, step.stop_im)
+                ok = step.real_act | step.imag_ok
+            else:
+                r, s_next, stop, ok = step.r_real, step.s_real, step.term, step.real_act
+            self.dqn.update(step.x[:, None], step.a[:, None], (r * scale)[:, None],
+                            s_next[:, None], stop[:, None], ok[:, None])  # fmt: skip
         return None
 
     def after_tick(self, state, step: Step, ended, tick: int) -> None:
@@ -98,7 +115,8 @@ class DQN(KShare):
         if bool(finished.any()):
             self._freeze(finished)
         # Train while any agent acted this tick (the engine ticks on to its sync point).
-        if tick % self.cfg.dqn.train_every == 0 and bool((state["active"] | ended).any()):
+        replay = self.cfg.dqn.train == "replay"
+        if replay and tick % self.cfg.dqn.train_every == 0 and bool((state["active"] | ended).any()):
             self.train_step()
 
     # --- training ------------------------------------------------------------------------
