@@ -1,0 +1,75 @@
+"""The expected-backup reading of eq. 16 (`backup="expected"`, trainers/plugins/expected.py):
+the plug-in that shows a new learner is one module plus one registry line."""
+
+import pytest
+import torch
+
+from envs.world import World
+from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
+from trainers.config import ConfigError, TrainConfig
+from trainers.engine import Batch
+from trainers.plugins import REGISTRY, plugin_name
+
+# A corridor without slip: every (s, a) has one successor, so P_hat is one-hot.
+CORRIDOR = World.from_cells(torch.zeros(1, 6, dtype=torch.long), slip=0.0)
+
+
+def _pair(world, **kw):
+    common = dict(agents="0,0:5,0;5,0:0,0", groups="all", p=0.3, runs=2, trials=8,
+                  step_cap=60, seed=5, engine="torch", **kw)  # fmt: skip
+    return (
+        Batch([TrainConfig(backup="sample", **common).resolved()], world=world),
+        Batch([TrainConfig(backup="expected", **common).resolved()], world=world),
+    )
+
+
+def test_the_expected_backup_is_registered_and_selected_by_the_config():
+    cfg = TrainConfig(case=6, backup="expected").resolved()
+    assert plugin_name(cfg) == "kshare-expected" and cfg.engine == "torch"
+    assert REGISTRY["kshare-expected"].engines == ("torch",)
+    assert type(Batch([cfg]).learner).__name__ == "ExpectedKShare"
+
+
+def test_it_equals_the_sampled_update_when_every_pair_has_one_successor():
+    sample, expected = _pair(CORRIDOR)
+    sample.run(sync_every=32)
+    expected.run(sync_every=32)
+    assert int(expected.n_imag) > 0
+    assert torch.equal(sample.learner.q, expected.learner.q)
+    assert torch.equal(sample.metrics, expected.metrics)
+
+
+def test_it_differs_from_the_sampled_update_in_a_stochastic_world():
+    world = World.from_cells(torch.zeros(3, 6, dtype=torch.long), slip=0.2)
+    sample, expected = _pair(world)
+    sample.run(sync_every=32)
+    expected.run(sync_every=32)
+    assert not torch.equal(sample.learner.q, expected.learner.q)
+
+
+def test_it_learns_the_optimal_route_on_a_small_map():
+    world = World.from_cells(torch.zeros(3, 5, dtype=torch.long), slip=0.1)
+    cfg = TrainConfig(agents="0,0:4,2", groups="all", p=0.2, runs=4, trials=100, step_cap=200,
+                      seed=3, backup="expected").resolved()  # fmt: skip
+    batch = Batch([cfg], world=world)
+    batch.run(sync_every=64)
+    start, goal = world.state(0, 0), world.state(4, 2)
+    q_star = value_iteration(build_mdp(world, goal), gamma=cfg.gamma)
+    best = greedy_route(world, q_star, start, goal)
+    q = batch.learner.q.view(cfg.runs, 1, world.n_states, 4)
+    for r in range(cfg.runs):
+        # A shortest route (in a grid without puddles several are optimal).
+        assert len(greedy_route(world, q[r, 0], start, goal)) == len(best)
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        (dict(learner="q", backup="expected"), "--backup expected --learner q"),
+        (dict(case=6, backup="expected", engine="fused"), "--engine fused"),
+        (dict(case=6, backup="mean"), "--backup 'mean'"),
+    ],
+)
+def test_bad_backup_choices_are_refused_with_the_reason(kw, words):
+    with pytest.raises(ConfigError, match=words.replace("-", r"\-").replace("'", "'")):
+        TrainConfig(**kw).resolved()
