@@ -27,10 +27,10 @@ sys.path.insert(0, _ROOT)
 import torch  # noqa: E402
 
 from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
-try:
-    from trainers.engine import Batch  # noqa: E402
-except ImportError:  # an older checkout (--root)
+try:  # an older checkout (--root) has the engine in trainers/tabular.py
     from trainers.tabular import TabularBatch as Batch  # noqa: E402
+except ImportError:
+    from trainers.engine import Batch  # noqa: E402
 
 MAZE_AGENTS = "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8"
 

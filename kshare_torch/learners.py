@@ -134,7 +134,8 @@ class LastObservationModel:
         """
         n = self.n_visited.index_select(0, rows)[:, None]
         k = (u * n).long().clamp_(max=(n - 1).clamp(min=0))
-        pair = self.visited.index_select(0, rows).gather(1, k)
+        width = self.visited.shape[1]
+        pair = self.visited.view(-1)[(rows * width)[:, None] + k]
         idx = (rows * (self.n_states * N_ACTIONS))[:, None] + pair
         return idx, self.next_state[idx], self.reward[idx], self.terminal[idx]
 
