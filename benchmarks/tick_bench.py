@@ -27,6 +27,7 @@ sys.path.insert(0, _ROOT)
 import torch  # noqa: E402
 
 from trainers.config import ResolvedConfig, TrainConfig  # noqa: E402
+
 try:  # an older checkout (--root) has the engine in trainers/tabular.py
     from trainers.tabular import TabularBatch as Batch  # noqa: E402
 except ImportError:

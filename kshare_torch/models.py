@@ -17,9 +17,10 @@ Both give the same counts, P_hat, R_hat and imaginary samples for the same draws
 Indexing: rows are agents 0..N-1 (flat over runs and agents); `group[N]` maps each agent to
 its model, 0..G-1. The model is built for the whole batch's `group`; the trainer's hot path
 passes each acting row's own indices (`pair_base`, `group`), so it may act on any subset of
-rows without the model holding per-row vectors of that subset. A pair index is (g * S + s) * 4 + a; each pair holds `n_successors` cells
-(`slots`, or S for the dense table), cell index pair * n_successors + k; the tables carry one
-extra dummy row that the rows of agents that did not act write to.
+rows without the model holding per-row vectors of that subset. A pair index is
+(g * S + s) * 4 + a; each pair holds `n_successors` cells (`slots`, or S for the dense table),
+cell index pair * n_successors + k; the tables carry one extra dummy row that the rows of
+agents that did not act write to.
 """
 
 from __future__ import annotations
@@ -191,7 +192,6 @@ class _ModelBase:
         task_cells = (agent_pair[:, None] * w + torch.arange(w, device=pair.device)).view(-1)
         reward = reward + self.task.index_select(0, task_cells).sum(1).view(-1, w)
         return succ.clamp(min=0), prob, reward
-
 
     def observed(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """[N] bool: the agent's model has seen (s[n], a[n])."""

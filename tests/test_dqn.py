@@ -12,9 +12,9 @@ from kshare_torch import load_run
 from kshare_torch.dqn import BatchedQNet, DQNLearner
 from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
 from kshare_torch.models import SlotModel
+from trainers import checkpoint
 from trainers.cli import main
 from trainers.config import ConfigError, config_dict
-from trainers import checkpoint
 from trainers.dqn import dqn_config, train_dqn
 from trainers.engine import Batch
 
@@ -29,6 +29,7 @@ def DQNBatch(cfg) -> Batch:
 def greedy_q(batch: Batch) -> torch.Tensor:
     """[R, A, S, 4] final.pt's q of the batch's one config."""
     return batch.member_results(batch.members[0])[1]["q"]
+
 
 TINY_MAP = """\
 .....
@@ -307,7 +308,9 @@ def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(t
     assert (cfg["learner"], cfg["case"], cfg["groups"]) == ("dqn", 6, [0, 0, 0])
     assert cfg["dqn"]["train_every"] == 2 and cfg["dqn"]["hidden"] == [8]
     # One gradient step every 2 ticks while any agent acts (the run ends at a sync point).
-    assert run.summary["complete"] and 0 < run.summary["gradient_steps"] <= run.summary["ticks"] // 2
+    assert (
+        run.summary["complete"] and 0 < run.summary["gradient_steps"] <= run.summary["ticks"] // 2
+    )
     assert (run.trials["imaginary_steps"] > 0).any()
     assert not (out / "checkpoint-0.pt").exists()
     # The optimality check reads the folder as it reads a tabular one.

@@ -12,12 +12,11 @@ import pytest
 import torch
 
 from kshare_torch.rng import Streams
-from trainers import checkpoint
 from trainers.cli import main
 from trainers.config import ConfigError, TrainConfig
+from trainers.engine import Batch
 from trainers.fused import FusedEngine, uniforms_block
 from trainers.run import train_many
-from trainers.engine import Batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from tick_bench import MAZE_AGENTS, outputs  # noqa: E402

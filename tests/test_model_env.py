@@ -8,8 +8,8 @@ from torchrl.envs.utils import check_env_specs
 from kshare_torch import load_run
 from kshare_torch.model_env import ModelEnv
 from trainers.config import TrainConfig
-from trainers.run import train
 from trainers.engine import Batch
+from trainers.run import train
 
 CFG = TrainConfig(
     map="maze9", agents="0,0:8,8;8,8:0,0", groups="all", runs=2, trials=3, step_cap=300
@@ -131,7 +131,9 @@ def test_a_step_is_the_trainers_imaginary_draw_for_the_same_uniforms(batch):
     nxt = env.step(td.set("action", pick[:, 1]))["next"]
     u = torch.rand(B, generator=torch.Generator().manual_seed(7))
     sa = pick[:, 0] * 4 + pick[:, 1]
-    s_next, reward, ok = batch.learner.model.sample_pairs(env.pair_base + sa, env.agent_base + sa, u)[:3]
+    s_next, reward, ok = batch.learner.model.sample_pairs(
+        env.pair_base + sa, env.agent_base + sa, u
+    )[:3]
     assert ok.all()
     assert torch.equal(nxt["observation"], s_next)
     assert torch.equal(nxt["reward"][:, 0], reward)

@@ -169,9 +169,7 @@ def test_run_r_alone_equals_run_r_in_a_batch_of_four(learner):
     batch = Batch([TrainConfig(**common, runs=4).resolved()], world=small_world())
     batch.run(sync_every=64)
     for r in (0, 2):
-        alone = Batch(
-            [TrainConfig(**common, runs=1, first_run=r).resolved()], world=small_world()
-        )
+        alone = Batch([TrainConfig(**common, runs=1, first_run=r).resolved()], world=small_world())
         alone.run(sync_every=64)
         rows = slice(3 * r, 3 * r + 3)
         assert torch.equal(alone.metrics, batch.metrics[rows])
@@ -179,7 +177,9 @@ def test_run_r_alone_equals_run_r_in_a_batch_of_four(learner):
         cols, final = alone.member_results(alone.members[0])
         assert set(cols["run"].unique().tolist()) == {r}
         if learner == "kshare":
-            assert torch.equal(alone.learner.model.counts(), batch.learner.model.counts()[2 * r : 2 * r + 2])
+            assert torch.equal(
+                alone.learner.model.counts(), batch.learner.model.counts()[2 * r : 2 * r + 2]
+            )
 
 
 def compaction_batch() -> Batch:
@@ -224,7 +224,6 @@ def test_dropping_finished_rows_from_the_tick_changes_no_result():
 
 
 def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
-    from trainers import checkpoint
 
     reference, first = compaction_batch(), compaction_batch()
     reference.run(sync_every=16)
@@ -247,12 +246,8 @@ def test_a_checkpoint_of_a_compacted_batch_resumes_to_the_same_result():
 
 
 def test_different_seeds_give_different_metrics():
-    a = Batch(
-        [TrainConfig(**KSHARE, runs=2, trials=3, seed=0).resolved()], world=small_world()
-    )
-    b = Batch(
-        [TrainConfig(**KSHARE, runs=2, trials=3, seed=1).resolved()], world=small_world()
-    )
+    a = Batch([TrainConfig(**KSHARE, runs=2, trials=3, seed=0).resolved()], world=small_world())
+    b = Batch([TrainConfig(**KSHARE, runs=2, trials=3, seed=1).resolved()], world=small_world())
     a.run(sync_every=64)
     b.run(sync_every=64)
     assert not torch.equal(a.metrics, b.metrics)
@@ -279,7 +274,9 @@ def routes_found(learner: str, trials: int, **kw) -> tuple[int, list[int]]:
     cfg = TrainConfig(learner=learner, agents="0,0:6,0", runs=4, trials=trials, **kw)
     batch = Batch([cfg.resolved()], world=world)
     batch.run(sync_every=64)
-    found = sum(greedy_route(world, batch.learner.q[r].numpy(), start, goal) == best for r in range(4))
+    found = sum(
+        greedy_route(world, batch.learner.q[r].numpy(), start, goal) == best for r in range(4)
+    )
     return found, best
 
 

@@ -32,9 +32,7 @@ class Checkpointing:
 
 
 def save(batch: Batch, path: Path, extra: dict | None = None) -> None:
-    """Write atomically: a temporary file, then a rename, so no crash leaves a torn file.
-
-    """
+    """Write atomically: a temporary file, then a rename, so no crash leaves a torn file."""
     tmp = path.with_name(path.name + ".tmp")
     torch.save({**batch.state_dict(), "extra": extra or {}}, tmp)
     os.replace(tmp, path)

@@ -10,8 +10,8 @@ from typing import Literal
 import torch
 
 import kshare_torch
-from trainers import plugins
 from envs.agents import AgentSpec, parse_agents
+from trainers import plugins
 
 
 class ConfigError(ValueError):

@@ -624,7 +624,9 @@ class FusedEngine:
             _np(b.visit_bases),
             _np(b.streams.purpose_key),
         )
-        overflow = md.overflowed.view(1) if isinstance(md, SlotModel) else torch.zeros(1, dtype=bool)
+        overflow = (
+            md.overflowed.view(1) if isinstance(md, SlotModel) else torch.zeros(1, dtype=bool)
+        )
         self.X = (
             _np(st["s"]),
             _np(st["im_s"]),

@@ -22,8 +22,8 @@ from trainers.config import (
     config_from_dict,
     run_config_dict,
 )
-from trainers.progress import Progress
 from trainers.engine import Batch, batch_key
+from trainers.progress import Progress
 
 
 def check_out(out: Path, force: bool) -> None:

@@ -11,9 +11,10 @@ results. A learner owns its value function and its model, and fills in five step
     observe(state, step)     the model updates from the real rows
     coverage(state)          [n] share of (s, a) pairs in each row's model
 
-plus `export(member, state)` (its part of final.pt: "q", "model" and any other entries), `state_dict` / `load_state_dict` (its part of
-a checkpoint), `check()` (at syncs) and `row_state()` (per-row vectors the engine keeps in
-its state, so that compaction moves them with the rows). `state` is the engine's per-row
+plus `export(member, state)` (its part of final.pt: "q", "model" and any other entries),
+`state_dict` / `load_state_dict` (its part of a checkpoint), `check()` (at syncs),
+`summary()` (its entries of summary.json) and `row_state()` (per-row vectors the engine keeps
+in its state, so that compaction moves them with the rows). `state` is the engine's per-row
 TensorDict of the rows that act (see engine.ROW_KEYS), and `step` a `Step`.
 
 A new learner is one module with a `Learner` subclass and one line in `REGISTRY`.
@@ -22,8 +23,9 @@ A new learner is one module with a `Learner` subclass and one line in `REGISTRY`
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 

@@ -116,7 +116,11 @@ class DQN(KShare):
             self._freeze(finished)
         # Train while any agent acted this tick (the engine ticks on to its sync point).
         replay = self.cfg.dqn.train == "replay"
-        if replay and tick % self.cfg.dqn.train_every == 0 and bool((state["active"] | ended).any()):
+        if (
+            replay
+            and tick % self.cfg.dqn.train_every == 0
+            and bool((state["active"] | ended).any())
+        ):
             self.train_step()
 
     # --- training ------------------------------------------------------------------------
