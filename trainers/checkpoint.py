@@ -54,8 +54,7 @@ class Checkpointer:
     average) or every `minutes`, whichever comes first; 0 turns a rule off. Checkpoints
     fall on the batch's sync points, so a resumed batch meets the same ticks.
 
-    `batch` needs n_rows, n_trials and any_active; `save_to(batch, path, extra)` writes the file
-    (default `save`)."""
+    `batch` needs n_rows, n_trials, any_active and state_dict."""
 
     def __init__(
         self,
@@ -65,10 +64,8 @@ class Checkpointer:
         every_trials: int = 0,
         minutes: float = 5.0,
         extra=dict,
-        save_to=None,
     ):
         self.batch, self.path, self.progress = batch, path, progress
-        self.save_to = save_to or save
         self.every = every_trials * batch.n_rows
         self.seconds = minutes * 60
         self.extra = extra  # called at each save: what else the checkpoint records
@@ -83,5 +80,5 @@ class Checkpointer:
         due_trials = self.every and done - self.last_done >= self.every
         due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
         if due_trials or due_time:
-            self.save_to(self.batch, self.path, self.extra())
+            save(self.batch, self.path, self.extra())
             self.last_done, self.last_time = done, time.monotonic()
