@@ -135,7 +135,7 @@ def main(argv=None) -> None:
     same = all(torch.equal(_states(b), _states(batches["today"])) for b in batches.values())
 
     # The update alone, on one sampled minibatch (the same for every path).
-    sample = batches["new"].learner.sample_batch()
+    sample = batches["new"].learner.sample_batch(batches["new"].state["p"])
     updates = {name: [] for name in batches}
     for _ in range(args.rounds):
         for name, b in batches.items():

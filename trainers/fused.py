@@ -230,7 +230,8 @@ def _plan(
     alpha,
     gamma,
 ):
-    """Dyna-Q (`Batch._plan`): record the real step, then n planning updates."""
+    """Dyna-Q (`trainers.plugins.dyna.DynaQ.learn`): record the real step, then n planning
+    updates."""
     pair = x * 4 + a
     idx = n * S * 4 + pair
     if not d_seen[idx]:

@@ -111,6 +111,27 @@ class Learner:
         raise NotImplementedError
 
 
+class QTable(Learner):
+    """What the tabular learners share: one Q-table [N, S, 4] indexed by batch row."""
+
+    def __init__(self, batch):
+        super().__init__(batch)
+        self.n_states = batch.n_states
+        self.q = torch.zeros(batch.n_rows, batch.n_states, 4, device=batch.device)
+
+    def values(self, state, x, rx):
+        return self.q.view(-1, 4).index_select(0, rx)
+
+    def member_q(self, m) -> torch.Tensor:
+        """[R, A, S, 4] the Q-tables of one config's rows (a copy)."""
+        return self.q[m.start : m.stop].cpu().view(m.cfg.runs, m.n_agents, self.n_states, 4).clone()
+
+    def load_q(self, state: dict) -> None:
+        from kshare_torch.models import load_tables
+
+        load_tables({"q": self.q}, state)
+
+
 @dataclass(frozen=True)
 class LearnerInfo:
     """One registered learner: where its plug-in lives and how the rest of the house treats

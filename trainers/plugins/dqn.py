@@ -20,10 +20,10 @@ from __future__ import annotations
 import torch
 
 from kshare_torch.dqn import AgentRing, BatchedQNet, DQNLearner
-from kshare_torch.models import SlotModel, load_tables
+from kshare_torch.models import load_tables
 from kshare_torch.rng import Streams
-from trainers.plugins import Step
-from trainers.plugins.kshare import KShare, reward_kinds
+from trainers.plugins import Learner, Step
+from trainers.plugins.kshare import KShare
 
 # The minibatch streams are keyed by the gradient step; a salted seed keeps them apart.
 _BATCH_SEED_SALT = 0x5DEECE66
@@ -34,17 +34,11 @@ class DQN(KShare):
     compacts = False
 
     def __init__(self, batch):
+        Learner.__init__(self, batch)  # no Q-table: the networks are the values
         cfg, dev, net_cfg = batch.cfg, batch.device, batch.cfg.dqn
-        self.cfg, self.n_states, self.group = cfg, batch.n_states, batch.group
+        self.n_states = batch.n_states
         N, S = batch.n_rows, batch.n_states
-        self._common_idx, self._task_idx = reward_kinds(dev)
-        self.model = None
-        if cfg.p < 1:  # p = 1: real steps only, no model
-            n_common, n_task = len(self._common_idx), len(self._task_idx)
-            self.model = SlotModel(
-                self.group, S, batch.valid_pairs, cfg.eta, n_common, n_task, cfg.model_slots
-            )
-        self.imagines = self.model is not None
+        self._init_model(batch, cfg.p < 1)  # p = 1: real steps only, no model (slot storage)
         run, agent = batch.run_index, batch.agent_index
         self.batch_streams = Streams(
             cfg.seed ^ _BATCH_SEED_SALT, run, agent, 2 * net_cfg.batch_size
@@ -72,7 +66,6 @@ class DQN(KShare):
         )
         self.real_ring = AgentRing(N, net_cfg.buffer_size, dev)
         self.imag_ring = AgentRing(N, net_cfg.imag_buffer_size, dev)
-        self.p = torch.full((N,), cfg.p, device=dev)
         # Each agent's network as it was when the agent finished its last real trial.
         self.final_q = torch.zeros(N, S, 4, device=dev)
         self.final_weights = {k: torch.zeros_like(v) for k, v in net.named_parameters()}
@@ -121,19 +114,20 @@ class DQN(KShare):
             and tick % self.cfg.dqn.train_every == 0
             and bool((state["active"] | ended).any())
         ):
-            self.train_step()
+            self.train_step(state["p"])
 
     # --- training ------------------------------------------------------------------------
 
-    def sample_batch(self) -> tuple[torch.Tensor, ...]:
+    def sample_batch(self, p: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """B transitions per agent: imaginary w.p. 1 - p (when it holds any), else real.
+        p: [N] each row's p (the engine's state: DQN rows are never compacted).
 
         Returns s, a, r, s_next, stop, weight, imaginary: all [N, B]; weight is False for
         samples of an agent that holds fewer than `warmup` transitions (or none of the kind).
         """
         B = self.cfg.dqn.batch_size
         u = self.batch_streams.uniforms(self.dqn.steps)  # [N, 2B]
-        use_imag = (u[:, B:] >= self.p[:, None]) & (self.imag_ring.size[:, None] > 0)
+        use_imag = (u[:, B:] >= p[:, None]) & (self.imag_ring.size[:, None] > 0)
         real_t = self.real_ring.gather(self.real_ring.index(u[:, :B]))
         imag_t = self.imag_ring.gather(self.imag_ring.index(u[:, :B]))
         s, a, r, s_next, stop = (
@@ -144,8 +138,8 @@ class DQN(KShare):
         weight = enough & (use_imag | (self.real_ring.size[:, None] > 0))
         return s, a, r, s_next, stop, weight, use_imag
 
-    def train_step(self) -> None:
-        s, a, r, s_next, stop, weight, _ = self.sample_batch()
+    def train_step(self, p: torch.Tensor) -> None:
+        s, a, r, s_next, stop, weight, _ = self.sample_batch(p)
         if bool(weight.any()):
             self.dqn.update(s, a, r, s_next, stop, weight)
         else:

@@ -6,19 +6,15 @@ from __future__ import annotations
 import torch
 
 from kshare_torch.learners import LastObservationModel, q_update_flat
-from trainers.plugins import Learner, Step
+from trainers.plugins import QTable, Step
 
 
-class DynaQ(Learner):
+class DynaQ(QTable):
     def __init__(self, batch):
         super().__init__(batch)
-        self.n_states, self.valid_pairs = batch.n_states, batch.valid_pairs
+        self.valid_pairs = batch.valid_pairs
         self.extra_purposes = batch.cfg.planning_steps
-        self.q = torch.zeros(batch.n_rows, batch.n_states, 4, device=batch.device)
         self.model = LastObservationModel(batch.n_rows, batch.n_states, batch.device)
-
-    def values(self, state, x, rx):
-        return self.q.view(-1, 4).index_select(0, rx)
 
     def learn(self, state, step: Step) -> torch.Tensor:
         """The real update, then n planning updates from visited pairs.
@@ -61,7 +57,7 @@ class DynaQ(Learner):
         d = self.model
         span = slice(m.start * S * 4, m.stop * S * 4)
         return {
-            "q": self.q[m.start : m.stop].cpu().view(R, A, S, 4).clone(),
+            "q": self.member_q(m),
             "model": {
                 "next_state": d.next_state[span].view(R, A, S, 4).cpu().clone(),
                 "reward": d.reward[span].view(R, A, S, 4).cpu().clone(),
@@ -73,7 +69,5 @@ class DynaQ(Learner):
         return {"q": self.q, "model": self.model.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        if state["q"].shape != self.q.shape:
-            raise ValueError(f"q: {tuple(state['q'].shape)} against {tuple(self.q.shape)}")
-        self.q.copy_(state["q"])
+        self.load_q(state)
         self.model.load_state_dict(state["model"])

@@ -14,7 +14,7 @@ import torch
 from envs.world import COMMON_KINDS
 from kshare_torch.learners import q_update_flat
 from kshare_torch.models import DenseModel, SlotModel
-from trainers.plugins import Learner, Step
+from trainers.plugins import QTable, Step
 
 
 def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -24,16 +24,18 @@ def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.tensor(common, device=device), torch.tensor(task, device=device)
 
 
-class KShare(Learner):
+class KShare(QTable):
     def __init__(self, batch):
         super().__init__(batch)
-        cfg, dev = batch.cfg, batch.device
-        self.n_states = batch.n_states
-        self.q = torch.zeros(batch.n_rows, batch.n_states, 4, device=dev)
-        self._common_idx, self._task_idx = reward_kinds(dev)
-        self.model = None
+        self._init_model(batch, batch.any_uses_model)
+
+    def _init_model(self, batch, wanted: bool) -> None:
+        """The group model (when `wanted`), the reward kinds it splits, and `imagines`."""
+        cfg = batch.cfg
+        self._common_idx, self._task_idx = reward_kinds(batch.device)
         self.group = batch.group  # [N] every row's group, for row_state and export
-        if batch.any_uses_model:
+        self.model = None
+        if wanted:
             args = (
                 self.group,
                 batch.n_states,
@@ -53,9 +55,6 @@ class KShare(Learner):
         if self.model is None:
             return {}
         return {"pair_base": self.model.pair_base(self.group)}
-
-    def values(self, state, x, rx):
-        return self.q.view(-1, 4).index_select(0, rx)
 
     def imagine(self, state, qi, u):
         # qi - row4 = s * 4 + a; the model's pair index of the row's group.
@@ -112,10 +111,8 @@ class KShare(Learner):
             self.model.check()
 
     def export(self, m, state) -> dict:
-        R, A, S = m.cfg.runs, m.n_agents, self.n_states
-        out = {"q": self.q[m.start : m.stop].cpu().view(R, A, S, 4).clone()}
-        out["model"] = self._member_model(m) if m.cfg.learner == "kshare" else {}
-        return out
+        model = self._member_model(m) if m.cfg.learner == "kshare" else {}
+        return {"q": self.member_q(m), "model": model}
 
     def _member_model(self, m) -> dict[str, torch.Tensor]:
         md = self.model
@@ -147,8 +144,6 @@ class KShare(Learner):
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        if state["q"].shape != self.q.shape:
-            raise ValueError(f"q: {tuple(state['q'].shape)} against {tuple(self.q.shape)}")
-        self.q.copy_(state["q"])
+        self.load_q(state)
         if self.model is not None:
             self.model.load_state_dict(state["model"])
