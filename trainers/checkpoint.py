@@ -79,6 +79,6 @@ class Checkpointer:
             return
         due_trials = self.every and done - self.last_done >= self.every
         due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
-        if due_trials or due_time:
+        if self.batch.exchange.agree(bool(due_trials or due_time)):  # every process, or none
             save(self.batch, self.path, self.extra())
             self.last_done, self.last_time = done, time.monotonic()

@@ -14,6 +14,7 @@ from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
 from trainers.dqn_experiment import DQNExperimentCommand
 from trainers.reproduce import ReproduceConfig
+from trainers.distributed import RankFailed
 from trainers.run import Interrupted
 from trainers.tracking import Logger
 
@@ -38,6 +39,10 @@ class RunCommand(TrainConfig):
     """Send the finished run to a TorchRL logger (per-trial scalars, config as hparams)."""
     logger_dir: Path | None = None
     """Where the logger writes (default: the run folder's logs/)."""
+    nprocs: int = 1
+    """Run the agents in this many local processes that share their models through
+    torch.distributed (gloo); the run folder is the same byte for byte (proposed method and
+    Q-learning; trainers/distributed.py). --resume reuses the run's own count."""
 
     def execute(self) -> None:
         from trainers.run import resume, train
@@ -52,6 +57,7 @@ class RunCommand(TrainConfig):
             "checkpoint_trials",
             "logger",
             "logger_dir",
+            "nprocs",
         )
         check_logger(self.logger)  # a missing extra fails now, not after hours of training
         every = (self.checkpoint_trials, self.checkpoint_minutes)
@@ -59,7 +65,9 @@ class RunCommand(TrainConfig):
             path = resume(self.resume, self.progress, *every)
         else:
             fields = {k: v for k, v in self.__dict__.items() if k not in own}
-            path = train(TrainConfig(**fields), self.out, self.progress, self.force, *every)
+            path = train(
+                TrainConfig(**fields), self.out, self.progress, self.force, *every, self.nprocs
+            )
         print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
         logs = log_run(path, self.logger, self.logger_dir)
         if logs is not None:
@@ -214,6 +222,9 @@ def main(argv: list[str] | None = None) -> None:
     except Interrupted as err:
         print(str(err), file=sys.stderr)
         sys.exit(130)
+    except RankFailed as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(3)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)

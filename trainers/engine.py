@@ -32,6 +32,7 @@ from kshare_torch.learners import epsilon_greedy
 from kshare_torch.rng import Streams
 from trainers import plugins
 from trainers.config import ConfigError, ResolvedConfig
+from trainers.exchange import Local
 from trainers.plugins import Step
 
 METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", "coverage")
@@ -240,9 +241,13 @@ class Batch:
             batch_size=[n_rows],
             device=dev,
         )
-        # While compacted: every row's state (`state` holds the acting rows'), and the
-        # trials, real and imaginary steps of the rows left out.
+        # While compacted or restricted: every row's state (`state` holds the acting rows'),
+        # and the trials, real and imaginary steps of the home rows left out.
         self._full: TensorDict | None = None
+        self.home: torch.Tensor | None = None
+        """The rows this process runs (`restrict`; None: every row)."""
+        self.exchange = Local()
+        """How this process's rows meet the others' (trainers/exchange.py)."""
         self.retired = torch.zeros(3, dtype=torch.long, device=dev)
         self._u_block: tuple[int, torch.Tensor] | None = None
 
@@ -265,9 +270,21 @@ class Batch:
 
     @property
     def any_active(self) -> bool:
-        return bool(self.state["active"].any())
+        """Whether any row acts still, in this process or (distributed) in any other."""
+        return bool(self.exchange.total(self.state["active"].sum()) > 0)
 
     # --- the working set of rows -------------------------------------------------------------
+
+    def restrict(self, rows: torch.Tensor, exchange) -> None:
+        """Run only `rows` (this process's shard) from now on; `exchange` meets the others'.
+
+        The tables stay whole (indexed by batch row); the other rows never act here.
+        """
+        self.home, self.exchange = rows, exchange
+        self.learner.exchange = exchange
+        self._full = self._every_row().clone()
+        self.state = self._full[rows]
+        self._retire()
 
     def compact(self) -> None:
         """Keep only the rows that still act in `state`.
@@ -279,30 +296,42 @@ class Batch:
         keep = st["active"].nonzero()[:, 0]
         if keep.numel() == st.batch_size[0]:
             return
+        full = self._every_row()
         if self._full is None:
-            self._full = st.clone()
-        self._full[st["row"]] = st
+            self._full = full.clone()
         self.state = st[keep]
-        full = self._full
-        self.retired = torch.stack(
-            [full["trials_done"].sum(), full["real_steps"].sum(), full["imag_steps"].sum()]
-        ) - torch.stack(
-            [
-                self.state["trials_done"].sum(),
-                self.state["real_steps"].sum(),
-                self.state["imag_steps"].sum(),
-            ]
-        )
+        self._retire()
         self._u_block = None  # its rows were the old working set
 
     def expand(self) -> None:
-        """Put every row back into `state` (undoes `compact`)."""
+        """Put every home row back into `state` (undoes `compact`)."""
         if self._full is None:
             return
-        self._full[self.state["row"]] = self.state
-        self.state, self._full = self._full, None
-        self.retired = torch.zeros_like(self.retired)
+        full = self._every_row()
+        if self.home is None:
+            self.state, self._full = full, None
+        else:
+            self.state = full[self.home]
+        self._retire()
         self._u_block = None
+
+    def _every_row(self) -> TensorDict:
+        """Every row's state, the working rows written back (the state itself if whole)."""
+        if self._full is None:
+            return self.state
+        self._full[self.state["row"]] = self.state
+        return self._full
+
+    def _retire(self) -> None:
+        """Count the trials and steps of the home rows that `state` leaves out."""
+        if self._full is None:
+            self.retired = torch.zeros_like(self.retired)
+            return
+        home = self._full if self.home is None else self._full[self.home]
+        keys = ("trials_done", "real_steps", "imag_steps")
+        self.retired = torch.stack([home[k].sum() for k in keys]) - torch.stack(
+            [self.state[k].sum() for k in keys]
+        )
 
     # --- one tick -------------------------------------------------------------------------
 
@@ -426,12 +455,16 @@ class Batch:
                 for _ in range(sync_every):
                     self.step()
                 self.learner.check()
-                if progress is not None:  # may checkpoint, which expands the batch
-                    progress(int(self.n_trials), int(self.n_real), int(self.n_imag))
-                n_active = int(self.state["active"].sum())
-                if not n_active:
+                counts = torch.stack(
+                    [self.n_trials, self.n_real, self.n_imag, self.state["active"].sum()]
+                )
+                done, real, imag, n_active = self.exchange.total(counts).tolist()
+                if progress is not None:  # may checkpoint
+                    progress(done, real, imag)
+                if not n_active:  # no row acts in any process
                     break
-                small = n_active <= COMPACT_BELOW * self.state.batch_size[0]
+                here = int(counts[3])  # this process's own rows decide its compaction
+                small = here <= COMPACT_BELOW * self.state.batch_size[0]
                 if compact and self.learner.compacts and small:
                     self.compact()
         finally:
@@ -442,12 +475,11 @@ class Batch:
     def state_dict(self) -> dict:
         """Everything the batch changes: the tick, every row's state, the tables and the
         learner's. The random streams are counter based, so the tick is their whole state."""
-        self.expand()  # a checkpoint always holds every row
         return {
             "format": CHECKPOINT_FORMAT,
             "learner": plugins.plugin_name(self.cfg),
             "tick": self.tick,
-            "rows": {k: v.cpu() for k, v in self.state.items()},
+            "rows": {k: v.cpu() for k, v in self._every_row().items()},  # every row
             "tables": {
                 "known_goal": self.known_goal.cpu(),
                 "metrics": self.metrics.cpu(),
@@ -463,12 +495,12 @@ class Batch:
             self.cfg
         ):
             raise ConfigError("was written by another version or learner of kshare_torch")
-        self.expand()
+        every = self._every_row()
         try:
             for k, v in state["rows"].items():
-                if k not in self.state.keys() or self.state[k].shape != v.shape:
+                if k not in every.keys() or every[k].shape != v.shape:
                     raise ValueError(f"rows.{k}: {tuple(v.shape)}")
-                self.state[k].copy_(v)
+                every[k].copy_(v)
             for k, v in state["tables"].items():
                 current = getattr(self, k)
                 if current.shape != v.shape:
@@ -478,17 +510,27 @@ class Batch:
         except (KeyError, ValueError) as err:
             raise ConfigError(f"does not fit this config ({err})") from None
         self.tick = state["tick"]
+        if self._full is not None:  # the working rows: back to the home rows, as loaded
+            self.state = self._full if self.home is None else self._full[self.home]
+            if self.home is None:
+                self._full = None
+            self._retire()
         self._u_block = None
 
     # --- results ---------------------------------------------------------------------------
 
+    def row_tables(self) -> dict[str, torch.Tensor]:
+        """The tables that hold one entry per batch row in dim 0 (views): what a row's
+        process must hand over for the results (trainers/distributed.py)."""
+        visits = self.visits[:-1].view(self.n_rows, -1)
+        return {"metrics": self.metrics, "visits": visits, **self.learner.row_tables()}
+
     def member_results(self, m: Member) -> tuple[dict[str, torch.Tensor], dict]:
         """The trial table (as columns) and final.pt contents of one config."""
-        self.expand()
         cfg, R, A, S = m.cfg, m.cfg.runs, m.n_agents, self.n_states
         rows = slice(m.start, m.stop)
         rec = self.metrics[rows, : cfg.trials].cpu()  # [R*A, T, F]
-        st = self.state
+        st = self._every_row()
         cols = {
             "run": st["run"][rows].cpu()[:, None].expand(-1, cfg.trials),
             "agent": st["agent"][rows].cpu()[:, None].expand(-1, cfg.trials),

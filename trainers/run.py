@@ -257,8 +257,12 @@ def train(
     force: bool = False,
     every_trials: int = 0,
     minutes: float = 5.0,
+    nprocs: int = 1,
 ) -> Path:
     """Train one config and write its run folder; returns the folder.
+
+    nprocs > 1: the agents run in that many local processes that share their models through
+    torch.distributed (trainers/distributed.py); the folder is the same byte for byte.
 
     The folder gets config.json at once and `checkpoint.pt` while training, so an
     interrupted run continues with `resume(folder)`.
@@ -270,6 +274,10 @@ def train(
     """
     cfg = cfg.resolved()
     out = Path(out) if out is not None else default_out(cfg)
+    if nprocs != 1:
+        from trainers.distributed import check_distributable
+
+        check_distributable(cfg, nprocs)
     check_out(out, force)
     check_world(cfg)  # before anything is written: no half-made folder for a bad map
     if force and out.is_dir():
@@ -277,7 +285,7 @@ def train(
             (out / name).unlink(missing_ok=True)
     make_folder(out)
     (out / "config.json").write_text(json.dumps(config_dict(cfg), indent=2, sort_keys=True))
-    return _train_folder(cfg, out, progress, every_trials, minutes)
+    return _train_folder(cfg, out, progress, every_trials, minutes, nprocs)
 
 
 def resume(
@@ -294,15 +302,30 @@ def resume(
             f"--resume {out}: no readable config.json there ({err}); give the "
             "folder of an interrupted kshare run"
         ) from None
-    if not (out / "checkpoint-0.pt").is_file():
+    from trainers.distributed import INFO, checkpoint_path
+
+    nprocs = 1
+    if (out / INFO).is_file():  # a distributed run: the same number of processes again
+        nprocs = int(json.loads((out / INFO).read_text())["nprocs"])
+    first = out / "checkpoint-0.pt" if nprocs == 1 else checkpoint_path(out, 0, nprocs)
+    if not first.is_file():
         print(f"{out}: no checkpoint yet; starting the run from the beginning")
-    return _train_folder(cfg, out, progress, every_trials, minutes)
+    return _train_folder(cfg, out, progress, every_trials, minutes, nprocs)
 
 
 def _train_folder(
-    cfg: ResolvedConfig, out: Path, progress: bool, every_trials: int, minutes: float
+    cfg: ResolvedConfig,
+    out: Path,
+    progress: bool,
+    every_trials: int,
+    minutes: float,
+    nprocs: int = 1,
 ) -> Path:
     checkpoints = Checkpointing(out, every_trials, minutes)
+    if nprocs != 1:
+        from trainers.distributed import launch
+
+        return launch(cfg, out, nprocs, progress, every_trials, minutes)
     try:
         # One config: the fused engine spreads its groups over every core (no result
         # depends on it); the torch engine runs one batch in this process either way.

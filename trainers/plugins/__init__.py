@@ -29,6 +29,8 @@ from typing import NamedTuple
 
 import torch
 
+from trainers.exchange import Local
+
 
 class Step(NamedTuple):
     """What one tick computed, for the learner's `learn` and `observe` (all [n])."""
@@ -66,6 +68,8 @@ class Learner:
     """Uniforms per row and tick the learner draws beyond the engine's (engine.U_PLAN...)."""
     compacts: bool = True
     """The learner's tables take any subset of rows, so the engine may drop finished rows."""
+    exchange = Local()
+    """Where the model updates of other processes' rows come from (`Batch.restrict`)."""
 
     def __init__(self, batch):
         self.cfg = batch.cfg
@@ -101,6 +105,10 @@ class Learner:
         """Entries of the run's summary.json beyond the engine's."""
         return {}
 
+    def row_tables(self) -> dict[str, torch.Tensor]:
+        """Its tables with one entry per batch row in dim 0 (see Batch.row_tables)."""
+        return {}
+
     def export(self, member, state) -> dict:
         raise NotImplementedError
 
@@ -121,6 +129,9 @@ class QTable(Learner):
 
     def values(self, state, x, rx):
         return self.q.view(-1, 4).index_select(0, rx)
+
+    def row_tables(self) -> dict[str, torch.Tensor]:
+        return {"q": self.q}
 
     def member_q(self, m) -> torch.Tensor:
         """[R, A, S, 4] the Q-tables of one config's rows (a copy)."""

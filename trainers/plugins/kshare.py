@@ -93,14 +93,34 @@ class KShare(QTable):
         if self.model is None:
             return
         sample, pair = step.dream
+        r_common = step.rewards.index_select(1, self._common_idx)
+        r_task = step.rewards.index_select(1, self._task_idx)
+        valid = step.real_act & state["uses_model"]
+        if not self.exchange.distributed:
+            self.model.observe_pairs(
+                pair, step.qi, step.s_real, r_common, r_task, valid, succ=sample.succ
+            )
+            return
+        # Rows in several processes: every process applies every row's transition of this
+        # tick, in batch-row order, to its replica of the models (the same order as one
+        # process), so the replicas agree bit for bit.
+        mine = torch.cat(
+            [
+                torch.stack([pair, step.qi, step.s_real, valid], 1).double(),
+                r_common.double(),
+                r_task.double(),
+            ],
+            1,
+        )
+        every = self.exchange.observed(state["row"], mine)
+        kc = r_common.shape[1]
         self.model.observe_pairs(
-            pair,
-            step.qi,
-            step.s_real,
-            step.rewards.index_select(1, self._common_idx),
-            step.rewards.index_select(1, self._task_idx),
-            step.real_act & state["uses_model"],
-            succ=sample.succ,
+            every[:, 0].long(),
+            every[:, 1].long(),
+            every[:, 2].long(),
+            every[:, 4 : 4 + kc].float(),
+            every[:, 4 + kc :].float(),
+            every[:, 3] != 0,
         )
 
     def coverage(self, state):

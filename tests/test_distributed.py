@@ -1,0 +1,97 @@
+"""Agents in separate processes (issue 14): N local gloo ranks write the one-process run
+folder byte for byte, a dead rank is named, and the run resumes to the same files."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from trainers.cli import main
+from trainers.distributed import INFO, checkpoint_path, shard_rows
+
+MAZE = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8", "--no-progress"]
+
+
+def _run(out, *args):
+    main(["run", *MAZE, *args, "--out", str(out)])
+
+
+def _same_folder(a, b) -> None:
+    assert (a / "trials.csv").read_bytes() == (b / "trials.csv").read_bytes()
+    assert (a / "final.pt").read_bytes() == (b / "final.pt").read_bytes()
+
+
+def test_the_shards_are_round_robin_so_a_groups_agents_sit_on_different_ranks():
+    assert shard_rows(8, 2, 0).tolist() == [0, 2, 4, 6]
+    assert shard_rows(8, 4, 3).tolist() == [3, 7]
+    every = torch.cat([shard_rows(10, 4, r) for r in range(4)]).sort().values
+    assert every.tolist() == list(range(10))
+
+
+@pytest.mark.parametrize(
+    "nprocs, args",
+    [
+        (2, ["--groups", "all", "--runs", "2", "--trials", "3", "--step-cap", "150"]),
+        (4, ["--groups", "1,2;3,4", "--mode", "trial", "--runs", "1", "--trials", "3",
+             "--step-cap", "150"]),
+    ],
+    ids=["2-ranks-groups-all", "4-ranks-two-groups-trial-mode"],
+)  # fmt: skip
+def test_n_processes_write_the_one_process_run_folder_byte_for_byte(tmp_path, nprocs, args):
+    one, many = tmp_path / "one", tmp_path / "many"
+    _run(one, *args)
+    _run(many, *args, "--nprocs", str(nprocs))
+    _same_folder(one, many)
+    summary = json.loads((many / "summary.json").read_text())
+    assert summary["processes"] == nprocs and summary["complete"]
+    assert not list(many.glob("checkpoint-*")) and not (many / INFO).exists()
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--learner", "dyna", "--nprocs", "2"], "--learner dyna"),
+        (["--runs", "1", "--nprocs", "5"], "more processes than agent rows"),
+        (["--nprocs", "0"], "must be at least 1"),
+    ],
+)
+def test_runs_that_cannot_be_distributed_are_refused_with_exit_2(tmp_path, capsys, args, words):
+    with pytest.raises(SystemExit) as exit_info:
+        _run(tmp_path / "r", *args)
+    assert exit_info.value.code == 2 and words in capsys.readouterr().err
+
+
+def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
+    args = ["--groups", "all", "--runs", "2", "--trials", "6", "--step-cap", "300"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    _run(whole, *args)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainers.cli", "run", *MAZE, *args, "--nprocs", "2",
+         "--checkpoint-trials", "1", "--checkpoint-minutes", "0", "--out", str(cut)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )  # fmt: skip
+    files = [checkpoint_path(cut, r, 2) for r in range(2)]
+    deadline = time.monotonic() + 240
+    while True:  # both ranks have checkpointed the same sync
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline
+        if all(f.is_file() for f in files):
+            ticks = {torch.load(f, weights_only=True)["tick"] for f in files}
+            if len(ticks) == 1:
+                break
+        time.sleep(0.05)
+    pids = json.loads((cut / INFO).read_text())["pids"]
+    os.kill(pids[1], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 3
+    assert "rank 1 of 2 died (killed by signal 9)" in err.decode()
+    assert not (cut / "summary.json").exists()
+    main(["run", "--resume", str(cut), "--no-progress"])
+    _same_folder(whole, cut)
+    assert not list(cut.glob("checkpoint-*"))

@@ -1,0 +1,303 @@
+"""Agents in separate processes, sharing their models through torch.distributed (issue 14).
+
+Each rank runs a shard of the batch's rows (`shard_rows`: round robin over (run, agent) rows,
+so the members of one group sit on different ranks) with the torch engine. Once per tick the
+ranks exchange the tick's real transitions (`trainers.exchange.Collective`: one all_gather),
+and every rank applies every row, in batch-row order, to its replica of the group models: the
+replicas agree bit for bit, and the run folder equals the one-process run's byte for byte
+(`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4). Sharing happens every
+tick (the paper's reading); a sharing period K > 1 is not built yet.
+
+Two ways to start it:
+- `kshare run ... --nprocs N`: N local processes, gloo on 127.0.0.1 (`launch`);
+- `torchrun --nproc-per-node N [--nnodes M --rdzv-backend c10d --rdzv-endpoint HOST:PORT]
+  -m trainers.distributed --case 6 ... --out DIR` (`main`: the ranks read torchrun's env).
+
+Faults: collectives time out (`--dist-timeout`, default 120 s); a rank that fails exits
+with a one-line message, and `launch` names the rank that died first and stops the others.
+Checkpoints are per rank (`checkpoint-rank{r}-of{N}.pt`, written atomically at the same
+sync on every rank); `kshare run --resume DIR` relaunches the same N and continues byte for
+byte (the folder's distributed.json records N).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from kshare_torch.runs import trials_frame, write_run
+from trainers import checkpoint, plugins
+from trainers.config import ConfigError, ResolvedConfig, run_config_dict
+from trainers.engine import Batch
+from trainers.exchange import Collective
+from trainers.progress import Progress
+
+INFO = "distributed.json"
+"""The run folder's record of the process count, for --resume."""
+
+DISTRIBUTABLE = ("q", "kshare")
+"""Registry names of the learners that run in several processes (the model-sharing ones)."""
+
+
+def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
+    """[n] the batch rows of `rank`: round robin, so a group's agents are spread over ranks."""
+    return torch.arange(rank, n_rows, world)
+
+
+def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
+    """ConfigError unless `cfg` can run in `nprocs` processes."""
+    name = plugins.plugin_name(cfg)
+    if nprocs < 1:
+        raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
+    if name not in DISTRIBUTABLE:
+        raise ConfigError(
+            f"--nprocs {nprocs} --learner {cfg.learner}: processes share through the group "
+            f"model; run {' or '.join(DISTRIBUTABLE)} (with the sampled backup) or --nprocs 1"
+        )
+    if cfg.n_agents * cfg.runs < nprocs:
+        raise ConfigError(
+            f"--nprocs {nprocs}: more processes than agent rows ({cfg.runs * cfg.n_agents})"
+        )
+
+
+def checkpoint_path(out: Path, rank: int, world: int) -> Path:
+    return Path(out) / f"checkpoint-rank{rank}-of{world}.pt"
+
+
+def torch_engine(cfg: ResolvedConfig) -> ResolvedConfig:
+    """The config the ranks run: the torch engine (the fused one is one process)."""
+    return dataclasses.replace(cfg, engine="torch")
+
+
+# --- one rank -------------------------------------------------------------------------------
+
+
+def run_rank(
+    cfg: ResolvedConfig,
+    out: Path,
+    progress: bool = False,
+    every_trials: int = 0,
+    minutes: float = 5.0,
+) -> None:
+    """Train this rank's shard of `cfg` in an initialised process group; rank 0 writes the
+    run folder. Resumes from this rank's checkpoint when all ranks have one."""
+    rank, world = dist.get_rank(), dist.get_world_size()
+    torch.set_num_threads(1)
+    batch = Batch([cfg])
+    home = shard_rows(batch.n_rows, world, rank)
+    batch.restrict(home, Collective(batch.n_rows, -(-batch.n_rows // world)))
+    path = checkpoint_path(out, rank, world)
+    elapsed = _resume(batch, path, out)
+    bar = Progress(cfg.runs * cfg.n_agents * cfg.trials, f"{cfg.label()} x{world}", progress)
+    t0 = time.perf_counter()
+
+    def extra():
+        return {"outs": [str(out)], "world": world, "elapsed": elapsed + time.perf_counter() - t0}
+
+    saver = checkpoint.Checkpointer(batch, path, bar, every_trials, minutes, extra)
+    try:
+        batch.run(saver)
+    finally:
+        bar.close()
+    wall = elapsed + time.perf_counter() - t0
+    _gather_home_rows(batch, world)
+    if rank == 0:
+        cols, final = batch.member_results(batch.members[0])
+        summary = {
+            "wall_seconds": wall,
+            "batch_rows": batch.n_rows,
+            "ticks": batch.tick,
+            "real_steps": int(cols["steps"].sum()),
+            "imaginary_steps": int(cols["imaginary_steps"].sum()),
+            "processes": world,
+        }
+        write_run(out, run_config_dict(cfg, batch.world), trials_frame(cols), final, summary)
+    dist.barrier()
+    path.unlink(missing_ok=True)
+
+
+def _resume(batch: Batch, path: Path, out: Path) -> float:
+    """Load this rank's checkpoint if every rank has one of the same tick; the elapsed
+    seconds it records (0 when starting afresh)."""
+    have = torch.tensor([int(path.is_file())])
+    dist.all_reduce(have, op=dist.ReduceOp.MIN)
+    if not int(have):
+        return 0.0
+    state = checkpoint.load(path)
+    try:
+        batch.load_state_dict(state)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: the checkpoint {err}; delete it to start again") from None
+    ticks = torch.tensor([batch.tick, -batch.tick])
+    dist.all_reduce(ticks, op=dist.ReduceOp.MAX)
+    if int(ticks[0]) != -int(ticks[1]):
+        raise ConfigError(
+            f"{out}: the ranks' checkpoints are of different ticks; delete the "
+            "checkpoint-rank*.pt files to start the run again"
+        )
+    if dist.get_rank() == 0:
+        print(f"resumed {out} at tick {batch.tick} on {dist.get_world_size()} processes")
+    return float(state.get("extra", {}).get("elapsed", 0.0))
+
+
+def _gather_home_rows(batch: Batch, world: int) -> None:
+    """Make every rank's tables whole: each row's entries from the rank that ran it."""
+    owner = torch.arange(batch.n_rows) % world  # shard_rows' round robin
+    for table in batch.row_tables().values():
+        parts = [torch.empty_like(table) for _ in range(world)]
+        dist.all_gather(parts, table.contiguous())
+        for r, part in enumerate(parts):
+            rows = (owner == r).nonzero()[:, 0]
+            table.index_copy_(0, rows, part.index_select(0, rows))
+
+
+# --- starting the ranks ---------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_main(cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout):
+    """A process started by `launch`: one rank."""
+    try:
+        dist.init_process_group(
+            "gloo",
+            init_method=init_method,
+            rank=rank,
+            world_size=world,
+            timeout=datetime.timedelta(seconds=timeout),
+        )
+        run_rank(cfg, out, progress and rank == 0, every_trials, minutes)
+        dist.destroy_process_group()
+    except ConfigError as err:
+        print(f"error: rank {rank}: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except Exception as err:  # gloo raises several kinds when a peer is gone
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"error: rank {rank}: the exchange with the other ranks failed ({first})",
+              file=sys.stderr)  # fmt: skip
+        sys.exit(3)
+
+
+class RankFailed(RuntimeError):
+    """A rank of a distributed run died; the message names it and says how to resume."""
+
+
+def launch(
+    cfg: ResolvedConfig,
+    out: Path,
+    nprocs: int,
+    progress: bool = True,
+    every_trials: int = 0,
+    minutes: float = 5.0,
+    timeout: float = 120.0,
+) -> Path:
+    """Run `cfg` in `nprocs` local processes (gloo over 127.0.0.1); returns the run folder.
+
+    The folder (with config.json) must exist. If a rank dies, the others are stopped and
+    RankFailed names the first one that died.
+    """
+    import multiprocessing as mp
+
+    check_distributable(cfg, nprocs)
+    cfg = torch_engine(cfg)
+    out = Path(out)
+    init_method = f"tcp://127.0.0.1:{_free_port()}"
+    ctx = mp.get_context("spawn")
+    procs = [
+        ctx.Process(
+            target=_rank_main,
+            args=(cfg, out, r, nprocs, init_method, progress, every_trials, minutes, timeout),
+        )
+        for r in range(nprocs)
+    ]
+    for p in procs:
+        p.start()
+    # The ranks' process ids, for a user (or a test) who needs to find one.
+    (out / INFO).write_text(json.dumps({"nprocs": nprocs, "pids": [p.pid for p in procs]}) + "\n")
+    try:
+        while any(p.exitcode is None for p in procs):
+            dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0)]
+            if dead:
+                time.sleep(0.5)  # let the others report what they saw
+                break
+            time.sleep(0.1)
+        dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0)]
+        if dead:
+            first = min(dead, key=lambda r: _death_order(procs[r]))
+            code = procs[first].exitcode
+            how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+            raise RankFailed(
+                f"rank {first} of {nprocs} died ({how}); the other ranks were stopped. "
+                f"Continue from the last checkpoint: kshare run --resume {out}"
+            )
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+    (out / INFO).unlink(missing_ok=True)
+    return out
+
+
+def _death_order(p) -> int:
+    # A rank killed by a signal died first; the others then failed in their exchange.
+    return 0 if p.exitcode < 0 else 1
+
+
+def main(argv=None) -> None:
+    """`torchrun ... -m trainers.distributed <kshare run flags>`: one rank per process."""
+    import tyro
+
+    from trainers.cli import RunCommand
+    from trainers.run import check_out, check_world, make_folder
+
+    cmd = tyro.cli(RunCommand, args=argv)
+    if cmd.out is None:
+        sys.exit("error: give --out: every rank writes to the same run folder")
+    from trainers.config import TrainConfig
+
+    own = {f.name for f in dataclasses.fields(RunCommand)} - {
+        f.name for f in dataclasses.fields(TrainConfig)
+    }
+    cfg = TrainConfig(**{k: v for k, v in cmd.__dict__.items() if k not in own}).resolved()
+    timeout = float(os.environ.get("KSHARE_DIST_TIMEOUT", "120"))
+    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout))
+    rank, world = dist.get_rank(), dist.get_world_size()
+    try:
+        check_distributable(cfg, world)
+        cfg = torch_engine(cfg)
+        out = Path(cmd.out)
+        if rank == 0 and not any(checkpoint_path(out, 0, world).parent.glob("checkpoint-rank*")):
+            check_out(out, cmd.force)
+            check_world(cfg)
+            make_folder(out)
+        dist.barrier()
+        run_rank(cfg, out, cmd.progress and rank == 0, cmd.checkpoint_trials,
+                 cmd.checkpoint_minutes)  # fmt: skip
+    except ConfigError as err:
+        print(f"error: rank {rank}: {err}", file=sys.stderr)
+        sys.exit(2)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if rank == 0:
+        print(f"run folder: {out}")
+
+
+if __name__ == "__main__":
+    main()
