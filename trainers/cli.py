@@ -12,9 +12,9 @@ import tyro
 from envs.maps import MapError
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
+from trainers.distributed import RankFailed
 from trainers.dqn_experiment import DQNExperimentCommand
 from trainers.reproduce import ReproduceConfig
-from trainers.distributed import RankFailed
 from trainers.run import Interrupted
 from trainers.tracking import Logger
 
