@@ -39,8 +39,10 @@ def test_the_shards_are_round_robin_so_a_groups_agents_sit_on_different_ranks():
         (2, ["--groups", "all", "--runs", "2", "--trials", "3", "--step-cap", "150"]),
         (4, ["--groups", "1,2;3,4", "--mode", "trial", "--runs", "1", "--trials", "3",
              "--step-cap", "150"]),
+        (2, ["--groups", "all", "--runs", "1", "--trials", "3", "--step-cap", "150",
+             "--share-every", "10"]),
     ],
-    ids=["2-ranks-groups-all", "4-ranks-two-groups-trial-mode"],
+    ids=["2-ranks-groups-all", "4-ranks-two-groups-trial-mode", "2-ranks-sharing-every-10"],
 )  # fmt: skip
 def test_n_processes_write_the_one_process_run_folder_byte_for_byte(tmp_path, nprocs, args):
     one, many = tmp_path / "one", tmp_path / "many"

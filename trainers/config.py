@@ -202,6 +202,11 @@ class TrainConfig:
     """Steps after which a trial (real or imaginary) is cut off; it still counts as a trial."""
     planning_steps: int = 10
     """Dyna-Q's planning updates per real step."""
+    share_every: int = 1
+    """K: ticks between the exchanges of a group's model (issue 14). An agent's own real
+    observations enter its view at once, the other members' at the next exchange, every K
+    ticks (kshare_torch/delay.py); 1 is the paper's reading (every tick). K > 1 runs on the
+    torch engine with the slot model."""
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
     paper's wording) or expected (the expectation over P_hat; trainers/plugins/expected.py;
@@ -288,6 +293,28 @@ class ResolvedConfig(TrainConfig):
                 "of the proposed method's imaginary update; use --learner kshare"
             )
         name = plugins.plugin_name(self)
+        if self.share_every != 1:
+            raise_failed(
+                [
+                    (self.share_every >= 1, f"--share-every {self.share_every}: must be >= 1"),
+                    (
+                        self.learner == "kshare",
+                        f"--share-every {self.share_every} --learner {self.learner}: the period "
+                        "applies to the proposed method's shared model (--learner kshare)",
+                    ),
+                    (
+                        self.model == "slot",
+                        f"--share-every {self.share_every}: delayed sharing uses the slot "
+                        "model; use --model slot",
+                    ),
+                    (
+                        self.engine != "fused",
+                        f"--engine fused --share-every {self.share_every}: the fused engine "
+                        "shares every tick; use --engine torch or auto",
+                    ),
+                ]
+            )
+            object.__setattr__(self, "engine", "torch" if self.engine == "auto" else self.engine)
         object.__setattr__(self, "engine", resolve_engine(self.engine, name, self.device))
         if self.mode not in plugins.REGISTRY[name].modes:
             raise ConfigError(

@@ -6,7 +6,9 @@ ranks exchange the tick's real transitions (`trainers.exchange.Collective`: one 
 and every rank applies every row, in batch-row order, to its replica of the group models: the
 replicas agree bit for bit, and the run folder equals the one-process run's byte for byte
 (`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4). Sharing happens every
-tick (the paper's reading); a sharing period K > 1 is not built yet.
+tick (the paper's reading), or every K ticks with `--share-every K` (kshare_torch/delay.py):
+the pending rows of every rank are then gathered at each exchange, and N processes compute
+what one process computes with the same K (a test).
 
 Two ways to start it:
 - `kshare run ... --nprocs N`: N local processes, gloo on 127.0.0.1 (`launch`);
@@ -94,7 +96,7 @@ def run_rank(
     torch.set_num_threads(1)
     batch = Batch([cfg])
     home = shard_rows(batch.n_rows, world, rank)
-    batch.restrict(home, Collective(batch.n_rows, -(-batch.n_rows // world)))
+    batch.restrict(home, Collective(batch.n_rows, home))
     path = checkpoint_path(out, rank, world)
     elapsed = _resume(batch, path, out)
     bar = Progress(cfg.runs * cfg.n_agents * cfg.trials, f"{cfg.label()} x{world}", progress)

@@ -52,6 +52,7 @@ BATCH_FIELDS = (
     "epsilon",
     "step_cap",
     "planning_steps",
+    "share_every",
     "model",
     "model_slots",
     "seed",

@@ -34,16 +34,21 @@ class Collective:
     """Rows spread over the ranks of the default torch.distributed process group.
 
     Args:
-        n_rows: N, the rows of the whole batch.  shard_size: the most rows any rank holds
-        (every rank sends that many, padded, so that all_gather sees equal shapes).
+        n_rows: N, the rows of the whole batch.  home: [n] this rank's rows (every rank sends
+        as many as the largest shard, padded, so that all_gather sees equal shapes).
     """
 
     distributed = True
 
-    def __init__(self, n_rows: int, shard_size: int):
+    def __init__(self, n_rows: int, home: torch.Tensor):
         import torch.distributed as dist
 
         self.dist = dist
+        self.home = home
+        """[n] this rank's rows."""
+        shard_size = torch.tensor([len(home)])
+        dist.all_reduce(shard_size, op=dist.ReduceOp.MAX)
+        shard_size = int(shard_size)
         self.n_rows, self.shard_size = n_rows, shard_size
         self.world = dist.get_world_size()
         self.bytes_sent = 0

@@ -12,8 +12,9 @@ from __future__ import annotations
 import torch
 
 from envs.world import COMMON_KINDS
+from kshare_torch.delay import Pending
 from kshare_torch.learners import q_update_flat
-from kshare_torch.models import DenseModel, SlotModel
+from kshare_torch.models import DenseModel, SlotModel, load_tables
 from trainers.plugins import QTable, Step
 
 
@@ -50,15 +51,28 @@ class KShare(QTable):
                 else DenseModel(*args)
             )
         self.imagines = self.model is not None
+        self.pending = None  # sharing every K > 1 ticks: each agent's rows since the exchange
+        self.cur = 0
+        """Entries each agent has pending (the ticks since the last exchange)."""
+        if self.model is not None and cfg.share_every > 1:
+            self.pending = Pending(
+                cfg.share_every, batch.n_rows, len(self._common_idx), len(self._task_idx),
+                cfg.eta, batch.device,
+            )  # fmt: skip
 
     def row_state(self) -> dict[str, torch.Tensor]:
         if self.model is None:
             return {}
-        return {"pair_base": self.model.pair_base(self.group)}
+        out = {"pair_base": self.model.pair_base(self.group)}
+        if self.pending is not None:  # agents alone in their group share with no one
+            out["alone"] = torch.bincount(self.group).index_select(0, self.group) == 1
+        return out
 
     def imagine(self, state, qi, u):
         # qi - row4 = s * 4 + a; the model's pair index of the row's group.
         pair = state["pair_base"] + (qi - state["row4"])
+        if self.cur:  # the agent's view: the last exchange's model and its own rows since
+            return self.pending.sample(self.model, self.cur, state["row"], pair, qi, u), pair
         return self.model.sample_pairs(pair, qi, u), pair
 
     def learn(self, state, step: Step):
@@ -96,17 +110,33 @@ class KShare(QTable):
         r_common = step.rewards.index_select(1, self._common_idx)
         r_task = step.rewards.index_select(1, self._task_idx)
         valid = step.real_act & state["uses_model"]
+        if self.pending is None:
+            self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid, sample.succ)
+            return
+        # Sharing every K ticks: rows of agents alone in their group enter the model now,
+        # the others' wait in `pending` for the exchange after the K-th tick.
+        alone = state["alone"]
+        self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid & alone, None)
+        self.pending.record(self.cur, state["row"], pair, step.qi, step.s_real, r_common,
+                            r_task, valid & ~alone)  # fmt: skip
+        self.cur += 1
+        if self.cur == self.pending.K:
+            if self.exchange.distributed:
+                self.pending.gather(self.exchange)
+            self.pending.flush(self.model)
+            self.cur = 0
+
+    def _apply(self, state, pair, agent_pair, s_next, r_common, r_task, valid, succ) -> None:
+        """The model update from this tick's rows (succ: the sample's, to save a lookup)."""
         if not self.exchange.distributed:
-            self.model.observe_pairs(
-                pair, step.qi, step.s_real, r_common, r_task, valid, succ=sample.succ
-            )
+            self.model.observe_pairs(pair, agent_pair, s_next, r_common, r_task, valid, succ=succ)
             return
         # Rows in several processes: every process applies every row's transition of this
         # tick, in batch-row order, to its replica of the models (the same order as one
         # process), so the replicas agree bit for bit.
         mine = torch.cat(
             [
-                torch.stack([pair, step.qi, step.s_real, valid], 1).double(),
+                torch.stack([pair, agent_pair, s_next, valid], 1).double(),
                 r_common.double(),
                 r_task.double(),
             ],
@@ -124,7 +154,11 @@ class KShare(QTable):
         )
 
     def coverage(self, state):
-        return self.model.coverage(state["group"]) if self.model is not None else 0.0
+        if self.model is None:
+            return 0.0
+        if self.cur:
+            return self.pending.coverage(self.model, self.cur, state["row"], state["group"])
+        return self.model.coverage(state["group"])
 
     def check(self) -> None:
         if self.model is not None and hasattr(self.model, "check"):
@@ -161,9 +195,14 @@ class KShare(QTable):
         out = {"q": self.q}
         if self.model is not None:
             out["model"] = self.model.state_dict()
+        if self.pending is not None:
+            out["pending"] = {**self.pending.state_dict(), "cur": torch.tensor(self.cur)}
         return out
 
     def load_state_dict(self, state: dict) -> None:
         self.load_q(state)
         if self.model is not None:
             self.model.load_state_dict(state["model"])
+        if self.pending is not None:
+            load_tables(self.pending.state_dict(), state["pending"])
+            self.cur = int(state["pending"]["cur"])

@@ -1,0 +1,97 @@
+"""Sharing every K ticks (`share_every`, kshare_torch/delay.py): an agent's own rows enter its
+view at once, the other members' at the next exchange."""
+
+import copy
+
+import pytest
+import torch
+
+from kshare_torch.delay import Pending
+from kshare_torch.models import SlotModel
+from trainers.config import ConfigError, TrainConfig
+from trainers.engine import Batch
+
+SMALL = dict(case=6, runs=1, trials=4, step_cap=100, seed=1, engine="torch")
+
+
+def _run(**kw) -> Batch:
+    batch = Batch([TrainConfig(**{**SMALL, **kw}).resolved()])
+    batch.run(sync_every=64)
+    return batch
+
+
+def test_k_1_is_the_every_tick_sharing_and_larger_k_changes_what_agents_see():
+    base, one, ten = _run(), _run(share_every=1), _run(share_every=10)
+    assert torch.equal(base.metrics, one.metrics) and torch.equal(base.learner.q, one.learner.q)
+    assert not torch.equal(base.metrics, ten.metrics)
+
+
+def test_agents_alone_in_their_group_are_unaffected_by_k():
+    alone, late = _run(groups="none"), _run(groups="none", share_every=25)
+    assert torch.equal(alone.metrics, late.metrics)
+    assert torch.equal(alone.learner.q, late.learner.q)
+
+
+def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
+    # Two agents of one group; agent 0 has 3 pending rows on one pair (two successors).
+    S, eta = 6, 0.9
+    group = torch.tensor([0, 0])
+    base = SlotModel(group, S, S * 4, eta, 1, 1)
+    both = torch.tensor([True, True])
+    base.observe(torch.tensor([1, 1]), torch.tensor([2, 2]), torch.tensor([2, 3]),
+                 torch.tensor([[-1.0], [-2.0]]), torch.tensor([[0.5], [0.0]]), both)  # fmt: skip
+    pending = Pending(4, 2, 1, 1, eta, "cpu")
+    rows = torch.tensor([0, 1])
+    pair, agent_pair = base.pair_index(torch.tensor([1, 1]), torch.tensor([2, 2])), None
+    agent_pair = base.agent_pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
+    own = [(3, -5.0, 1.0), (4, -3.0, 0.0), (3, -7.0, 2.0)]  # agent 0's successors and rewards
+    view = copy.deepcopy(base)  # agent 0's view applied one row at a time, as reference
+    for j, (s2, rc, rt) in enumerate(own):
+        mask = torch.tensor([True, False])
+        args = (torch.tensor([s2, 0]), torch.tensor([[rc], [0.0]]), torch.tensor([[rt], [0.0]]))
+        pending.record(j, rows, pair, agent_pair, *args, mask)
+        view.observe_pairs(pair, agent_pair, *args, mask)
+    for u in torch.linspace(0.0, 0.99, 23):
+        got = pending.sample(base, 3, rows, pair, agent_pair, u.expand(2))
+        want = view.sample_pairs(pair, agent_pair, u.expand(2))
+        plain = base.sample_pairs(pair, agent_pair, u.expand(2))
+        assert got.s_next[0] == want.s_next[0]  # agent 0 sees its own rows
+        torch.testing.assert_close(got.reward[0], want.reward[0], rtol=1e-6, atol=1e-6)
+        assert got.s_next[1] == plain.s_next[1] and got.reward[1] == plain.reward[1]  # agent 1 not
+    cov = pending.coverage(base, 3, rows, group)
+    assert torch.equal(cov, base.coverage(group))  # the pair was seen already: no new pair
+
+
+def test_a_checkpoint_in_the_middle_of_a_period_resumes_to_the_same_result():
+    whole = _run(share_every=7)
+    part = Batch([TrainConfig(**SMALL, share_every=7).resolved()])
+    for _ in range(600):  # 600 = 85 periods and 5 ticks: rows are pending
+        part.step()
+    assert part.learner.cur == 600 % 7
+    state = copy.deepcopy(part.state_dict())
+    resumed = Batch([TrainConfig(**SMALL, share_every=7).resolved()])
+    resumed.load_state_dict(state)
+    resumed.run(sync_every=64)
+    part.run(sync_every=64)
+    for b in (resumed, part):
+        assert torch.equal(b.metrics[:, :-1], whole.metrics[:, :-1])
+        assert torch.equal(b.learner.q, whole.learner.q)
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        (dict(share_every=0), "must be >= 1"),
+        (dict(share_every=5, learner="q"), "--learner q"),
+        (dict(share_every=5, model="dense"), "--model slot"),
+        (dict(share_every=5, engine="fused"), "--engine fused --share-every 5"),
+    ],
+)
+def test_bad_sharing_periods_are_refused_with_the_reason(kw, words):
+    with pytest.raises(ConfigError, match=words.replace("-", r"\-")):
+        TrainConfig(case=6, **kw).resolved()
+
+
+def test_auto_picks_the_torch_engine_for_k_above_1():
+    assert TrainConfig(case=6, share_every=10).resolved().engine == "torch"
+    assert TrainConfig(case=6).resolved().engine == "fused"
