@@ -620,6 +620,56 @@ def sensitivity_figure(table: Any, field: str, default: float | None = None) -> 
     )
 
 
+READINGS_YMIN = -0.5
+"""Lower end of the readings figure's y axis: the first trials' ratios (down to about -2.6:
+the greedy policy of a nearly empty table walks into the puddle) would squeeze the part near
+the optimum; the table gives every value."""
+
+
+def readings_figure(
+    table: Any, words: Mapping[str, str] | None = None, level: float = 0.95
+) -> Figure | None:
+    """Claim 5 under the open readings (issue 15): V_pi(start) / V*(start) of the greedy
+    policy of each Q snapshot against the trial, one panel per case, one line per reading
+    (mean over agents, then over runs, with its 95% bootstrap band), from the tidy table of
+    `readings.csv` (columns reading, case, run, agent, trial, value_ratio). The dotted line
+    is `level` (claim 5's 0.95 of the optimum)."""
+    from kshare_torch.claims import reading_per_run
+
+    if table is None or len(table) == 0:
+        return None
+    words = words or {}
+    cases = list(dict.fromkeys(table["case"]))
+    readings = list(dict.fromkeys(table["reading"]))
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.6 * len(cases), 4.0), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, case in zip(axes[0], cases, strict=True):
+        for i, reading in enumerate(readings):
+            part = table[(table["case"] == case) & (table["reading"] == reading)]
+            if part.empty:
+                continue
+            trials, ratios = reading_per_run(part)
+            ax.set_prop_cycle(color=[colours[i % len(colours)]])
+            _band(ax, trials, ratios, words.get(reading, reading))
+        ax.axhline(level, color="k", ls=":", lw=1)
+        ax.set_xscale("log")
+        low = float(table["value_ratio"].min())
+        ax.set_ylim(max(READINGS_YMIN, low - 0.02), 1.02)
+        ax.set_xlabel("trial (log scale)")
+        ax.set_ylabel("V_pi(start) / V*(start)")
+        ax.set_title(_label(case), fontsize=10)
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)
+    fig.suptitle(
+        "claim 5 under the open readings: greedy policy of each Q snapshot, exact value "
+        "over the optimum (dotted: 0.95)",
+        fontsize=10,
+    )
+    fig.tight_layout(rect=(0, 0.05 + 0.045 * ((len(labels) + 1) // 2), 1, 1))
+    return fig
+
+
 FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {
     "fig2_map": fig2_map,
     "fig4_gain_cases_1_3": fig4_gain_cases_1_3,

@@ -144,3 +144,49 @@ def optimality_table(
         "gain_ratio",
     ]
     return pd.DataFrame(rows, columns=cols)
+
+
+def snapshot_value_ratios(
+    run: Any, world_loader: Callable[[Mapping], Any] = default_world_loader
+) -> pd.DataFrame:
+    """V_pi(start) / V*(start) of the greedy policy of every Q snapshot of one run folder.
+
+    run: a loaded run whose final.pt has q_at [R, A, K, S, 4] and q_snapshot_trials (K
+    trials; `--q-snapshot-trials`). Each snapshot's greedy policy (ties split evenly) is
+    evaluated exactly on the true MDP, as in `optimality_table`.
+
+    Returns: one row per (run, agent, trial): run, agent, trial, v_pi, v_star, value_ratio.
+    """
+    cfg, final = run.config, run.final
+    if "q_at" not in final:
+        raise ValueError(f"{run.path}: final.pt has no q_at (train with --q-snapshot-trials)")
+    world = world_loader(cfg)
+    width, gamma = int(cfg["width"]), float(_cfg(cfg, ("gamma",), 0.95))
+    q_at = final["q_at"]
+    q_at = q_at.numpy() if hasattr(q_at, "numpy") else np.asarray(q_at)  # [R, A, K, S, 4]
+    trials = [int(t) for t in final["q_snapshot_trials"]]
+    R, _, K = q_at.shape[:3]
+    first = int(cfg.get("first_run", 0))
+    parts = []
+    mdps: dict[int, Any] = {}
+    for a, (sx, sy, gx, gy) in enumerate(cfg["agents"]):
+        start, goal = sy * width + sx, gy * width + gx
+        if goal not in mdps:
+            mdps[goal] = (mdp.build_mdp(world, goal), mdp.optimal_q(world, goal, gamma))
+        m, q_star = mdps[goal]
+        v_star = float(q_star[start].max())
+        q = q_at[:, a].reshape(R * K, *q_at.shape[3:]).astype(np.float64)
+        v = mdp.evaluate_policies(m, mdp.greedy_policy(q), gamma, block=world.width)[:, start]
+        parts.append(
+            pd.DataFrame(
+                {
+                    "run": np.repeat(np.arange(first, first + R), K),
+                    "agent": a,
+                    "trial": np.tile(trials, R),
+                    "v_pi": v,
+                    "v_star": v_star,
+                    "value_ratio": v / v_star if v_star else math.nan,
+                }
+            )
+        )
+    return pd.concat(parts, ignore_index=True)

@@ -39,6 +39,9 @@ TIMINGS_JSON = "timings.json"
 SENSITIVITY_DIR = "sensitivity"
 SENSITIVITY_CSV = "sensitivity.csv"
 SENSITIVITY_JSON = "sensitivity.json"
+READINGS_DIR = "readings"
+READINGS_CSV = "readings.csv"
+READINGS_JSON = "readings.json"
 FIGURE_TITLES = {
     "fig4_gain_cases_1_3": "Fig. 4",
     "fig5_gain_cases_3_6": "Fig. 5",
@@ -877,6 +880,147 @@ def _sensitivity(
     return "\n".join(out)
 
 
+def _trial(t: float) -> str:
+    return "none" if t < 0 else str(int(t))
+
+
+def readings_reading(summary: pd.DataFrame, settings: Mapping, claim5: bool | None) -> list[str]:
+    """The computed sentences of the readings section: which readings reach 0.95 of the
+    optimum (claim 5's rule) and after how many trials, and what that means for claim 5."""
+    level = 1 - paper.OPTIMALITY_TOLERANCE
+    trials = settings.get("trials", "n/a")
+    lines = []
+    reach = summary[summary["reached"] >= 0]
+    for reading in dict.fromkeys(summary["reading"]):
+        part = summary[summary["reading"] == reading]
+        bits = []
+        for _, r in part.iterrows():
+            when = (
+                f"reaches {level:.2f} (lower 95% bound) at trial {r['reached']}"
+                if r["reached"] >= 0
+                else f"below {level:.2f} at every snapshot"
+            )
+            runs = f"{r['runs_reaching']}/{r['runs']} runs stay at or above it" + (
+                " from trial "
+                + _ci(r["trials_to_level"], r["trials_to_level_low"], r["trials_to_level_high"], 0)
+                + " on (mean over those runs)"
+                if r["runs_reaching"]
+                else ""
+            )
+            bits.append(
+                f"{r['case']} {_ci(r['ratio'], r['ratio_low'], r['ratio_high'])} at trial "
+                f"{r['last_trial']}, {when} ({runs})"
+            )
+        lines.append(f"- `{reading}`: " + "; ".join(bits) + ".")
+    best = summary.loc[summary.groupby("case")["ratio"].idxmax()]
+    lines.append(
+        "- Highest at the last snapshot: "
+        + "; ".join(
+            f"{r['case']}: `{r['reading']}` ({_ci(r['ratio'], r['ratio_low'], r['ratio_high'])})"
+            for _, r in best.iterrows()
+        )
+        + "."
+    )
+    paper_verdict = {True: "holds", False: "does not hold", None: "is not evaluated"}[claim5]
+    if reach.empty:
+        verdict = (
+            f"No reading reaches {level:.2f} of the optimum within {trials} trials at this size, "
+            'so "optimal" (claim 5) holds under none of them here'
+        )
+    else:
+        names = ", ".join(
+            f"`{r['reading']}` ({r['case']}, from trial {r['reached']})"
+            for _, r in reach.iterrows()
+        )
+        verdict = (
+            f'"Optimal" (claim 5: at least {level:.2f} of the optimum) holds only under the '
+            f"readings that reach it: {names}; under the others it does not"
+        )
+    lines.append(
+        f"- {verdict}. Claim 5's verdict above is the paper's own setting (Table 3's alpha = "
+        f"0.5, sampled backup, the main experiment's runs) and stays as it is: it "
+        f"{paper_verdict}."
+    )
+    return lines
+
+
+def _readings(
+    table: pd.DataFrame,
+    settings: Mapping,
+    figs: Mapping[str, Path],
+    fig_rel: str,
+    claim5: bool | None,
+) -> str:
+    words = settings.get("readings", {})
+    level = 1 - paper.OPTIMALITY_TOLERANCE
+    summary = paper.reading_summary(table)
+    engines = set(settings.get("engines", {}).values())
+    out = [
+        "## Claim 5 under the open readings of the update",
+        "",
+        "SPEC 3 leaves the step size and the form of the imaginary update (eq. 16) open, and "
+        "with a constant alpha (Table 3: 0.5) a sampled update in this stochastic world leaves "
+        "noise in Q, so whether the learned policy is optimal may depend on the reading. Cases "
+        + ", ".join(c.removeprefix("case") for c in settings.get("cases", []))
+        + " are run under each reading with "
+        f"{settings.get('runs', 'n/a')} runs of {settings.get('trials', 'n/a')} trials (step "
+        f"cap {settings.get('step_cap', 'n/a')}; engine {', '.join(sorted(engines)) or 'n/a'}), "
+        "smaller than the main experiment so `kshare reproduce` stays within minutes. Each "
+        "agent's Q-table is snapshot right after trials "
+        + ", ".join(str(t) for t in settings.get("snapshot_trials", []))
+        + " (final.pt's q_at), and the greedy policy of each snapshot (ties split evenly) is "
+        "evaluated exactly on the true MDP from the agent's start, V_pi(start) / V*(start). "
+        "Curves and intervals: the mean over agents per run, then the mean over runs with its "
+        "95% bootstrap interval. The readings:",
+        "",
+    ]
+    out += [f"- `{k}`: {v}" for k, v in words.items()]
+    out += [
+        "",
+        "The expected backup leaves case 1 out: Q-learning makes no imaginary update, so its "
+        "run would be the alpha = 0.5 one exactly. The visits step size counts every update of "
+        "an agent's Q(s, a), real and imaginary (`--alpha-schedule visits`, "
+        "`--alpha-power`); the expected backup is `--backup expected`. Folders: "
+        "`readings/<reading>/<case>`; the table is `readings/readings.csv`.",
+        "",
+    ]
+    if "readings_value_ratio" in figs:
+        out += [f"![claim 5 under the readings]({fig_rel}/readings_value_ratio.png)", ""]
+    out += readings_reading(summary, settings, claim5)
+    rows = [
+        [
+            f"`{r['reading']}`",
+            r["case"],
+            r["runs"],
+            _ci(r["ratio"], r["ratio_low"], r["ratio_high"]),
+            _verdict(r["holds"]),
+            _trial(r["reached"]),
+            f"{r['runs_reaching']}/{r['runs']}",
+            _ci(r["trials_to_level"], r["trials_to_level_low"], r["trials_to_level_high"], 0)
+            if r["runs_reaching"]
+            else "n/a",
+        ]
+        for _, r in summary.iterrows()
+    ]
+    out += [
+        "",
+        _table(
+            [
+                "reading",
+                "case",
+                "runs",
+                f"V_pi/V* at the last snapshot (trial {settings.get('trials', 'n/a')}) [95% CI]",
+                f"optimal (lower bound >= {level:.2f})",
+                f"first snapshot trial with lower bound >= {level:.2f}",
+                f"runs that stay >= {level:.2f}",
+                "their first trial, mean [95% CI]",
+            ],
+            rows,
+        ),
+    ]
+    return "\n".join(out)
+
+
 def write_report(
     results_dir: str | Path,
     runs: Mapping[str, Any],
@@ -884,6 +1028,7 @@ def write_report(
     optimality: pd.DataFrame | None = None,
     draw_figures: bool = True,
     sensitivity: tuple[pd.DataFrame, Mapping] | None = None,
+    readings: tuple[pd.DataFrame, Mapping] | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -894,6 +1039,8 @@ def write_report(
         sensitivity: the sensitivity study's table (`sensitivity.csv`: case, field, value,
             default, run and `kshare sweep`'s measures) and its settings (`sensitivity.json`),
             or None (no section).
+        readings: claim 5's readings study: its table (`readings.csv`: reading, case, run,
+            agent, trial, value_ratio) and settings (`readings.json`), or None (no section).
     """
     from kshare_torch import figures
 
@@ -903,6 +1050,8 @@ def write_report(
     figs = figures.save_all(runs, results_dir / FIGURE_DIR) if draw_figures else {}
     if sensitivity is not None and draw_figures:
         figs.update(_sensitivity_figures(*sensitivity, results_dir / FIGURE_DIR))
+    if readings is not None and draw_figures:
+        figs.update(_readings_figures(*readings, results_dir / FIGURE_DIR))
     levels = paper.case1_levels(runs)
     measures = {c: stats.run_measures(runs[c], levels) for c in cases}
     claims = paper.evaluate_claims(runs, optimality)
@@ -925,6 +1074,9 @@ def write_report(
     if sensitivity is not None:
         parts += ["", _sensitivity(*sensitivity, figs, FIGURE_DIR)]
     parts += ["", _claims(claims, figs, FIGURE_DIR), "", _optimality(optimality), ""]
+    if readings is not None:
+        claim5 = paper.claim_verdicts(claims).get(5)
+        parts += [_readings(*readings, figs, FIGURE_DIR, claim5), ""]
     path = results_dir / "REPORT.md"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
@@ -972,7 +1124,12 @@ def render_report(
             # Re-read so a fresh table and a cached one format the same floats.
             table = pd.read_csv(csv)
     return write_report(
-        results_dir, runs, timings, table, sensitivity=load_sensitivity(results_dir)
+        results_dir,
+        runs,
+        timings,
+        table,
+        sensitivity=load_sensitivity(results_dir),
+        readings=load_readings(results_dir),
     )
 
 
@@ -983,3 +1140,29 @@ def load_sensitivity(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | Non
     if not (root / SENSITIVITY_CSV).is_file() or not (root / SENSITIVITY_JSON).is_file():
         return None
     return pd.read_csv(root / SENSITIVITY_CSV), json.loads((root / SENSITIVITY_JSON).read_text())
+
+
+def load_readings(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | None:
+    """Claim 5's readings study of a results folder (`readings/readings.csv` and
+    `readings.json`, written by `kshare reproduce`), or None when it has none."""
+    root = Path(results_dir) / READINGS_DIR
+    if not (root / READINGS_CSV).is_file() or not (root / READINGS_JSON).is_file():
+        return None
+    return pd.read_csv(root / READINGS_CSV), json.loads((root / READINGS_JSON).read_text())
+
+
+def _readings_figures(
+    table: pd.DataFrame, settings: Mapping, out_dir: Path, dpi: int = 110
+) -> dict[str, Path]:
+    import matplotlib.pyplot as plt
+
+    from kshare_torch.figures import readings_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig = readings_figure(table, settings.get("readings", {}))
+    if fig is None:
+        return {}
+    path = out_dir / "readings_value_ratio.png"
+    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    plt.close(fig)
+    return {"readings_value_ratio": path}

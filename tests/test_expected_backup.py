@@ -25,8 +25,8 @@ def _pair(world, **kw):
 
 def test_the_expected_backup_is_registered_and_selected_by_the_config():
     cfg = TrainConfig(case=6, backup="expected").resolved()
-    assert plugin_name(cfg) == "kshare-expected" and cfg.engine == "torch"
-    assert REGISTRY["kshare-expected"].engines == ("torch",)
+    assert plugin_name(cfg) == "kshare-expected" and cfg.engine == "fused"
+    assert REGISTRY["kshare-expected"].engines == ("torch", "fused")
     assert type(Batch([cfg]).learner).__name__ == "ExpectedKShare"
 
 
@@ -66,7 +66,7 @@ def test_it_learns_the_optimal_route_on_a_small_map():
     "kw, words",
     [
         (dict(learner="q", backup="expected"), "--backup expected --learner q"),
-        (dict(case=6, backup="expected", engine="fused"), "--engine fused"),
+        (dict(case=6, backup="expected", model="dense", engine="fused"), "--engine fused"),
         (dict(case=6, backup="mean"), "--backup 'mean'"),
     ],
 )

@@ -46,6 +46,23 @@ def _configs() -> dict[str, TrainConfig]:
     cfgs["maze_all"] = TrainConfig(learner="kshare", groups="all", **MAZE)
     cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial", **MAZE)
     cfgs["maze_dyna"] = TrainConfig(learner="dyna", **MAZE)
+    # Claim 5's readings (issue 15): the expected backup, the visits step size, Q snapshots.
+    cfgs["case6_expected"] = TrainConfig(case=6, backup="expected", **SMALL)
+    cfgs["case3_expected_trial"] = TrainConfig(case=3, backup="expected", mode="trial", **SMALL)
+    cfgs["case1_visits_q_at"] = TrainConfig(
+        case=1, alpha_schedule="visits", q_snapshot_trials=(1, 3), **SMALL
+    )
+    cfgs["case6_visits_q_at"] = TrainConfig(
+        case=6, alpha_schedule="visits", alpha_power=0.7, q_snapshot_trials=(2,), **SMALL
+    )
+    cfgs["case3_q_at_trial"] = TrainConfig(
+        case=3, mode="trial", q_snapshot_trials=(1, 2, 3), **SMALL
+    )
+    cfgs["maze_expected_visits"] = TrainConfig(
+        learner="kshare", groups="all", backup="expected", alpha_schedule="visits",
+        q_snapshot_trials=(1, 2), **MAZE,
+    )  # fmt: skip
+    cfgs["maze_dyna_q_at"] = TrainConfig(learner="dyna", q_snapshot_trials=(2, 3), **MAZE)
     return cfgs
 
 
@@ -92,6 +109,44 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
     expected, got = _state(whole), _state(resumed)
     for key, value in expected.items():
         assert torch.equal(got[key], value), key
+
+
+@pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
+def test_a_checkpoint_with_the_readings_resumes_in_the_other_engine(first, then):
+    """Q snapshots, the step-size counts and the expected backup survive a checkpoint."""
+    readings = dict(backup="expected", alpha_schedule="visits", q_snapshot_trials=(1, 3, 4))
+    cfgs = [
+        TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100, seed=1, **readings),
+        TrainConfig(case=3, runs=1, trials=4, step_cap=100, seed=1, **readings),
+    ]
+    cfgs = [c.resolved() for c in cfgs]
+    whole = Batch(cfgs)
+    whole.run()
+    part = Batch(cfgs)
+    if first == "torch":
+        for _ in range(2 * 256):
+            part.step()
+    else:
+        FusedEngine(part).ticks(2 * 256)
+    state = part.state_dict()
+    assert {"q_at", "alpha_count"} <= set(state["learner_state"])
+    resumed = Batch(cfgs)
+    resumed.load_state_dict(state)
+    if then == "torch":
+        resumed.run()
+    else:
+        FusedEngine(resumed).run()
+    for m_whole, m_resumed in zip(whole.members, resumed.members, strict=True):
+        a, b = whole.member_results(m_whole)[1], resumed.member_results(m_resumed)[1]
+        for key in ("q", "q_at", "visits"):
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_auto_runs_the_expected_backup_fused_with_the_slot_model_and_torch_with_dense():
+    assert TrainConfig(case=6, backup="expected").resolved().engine == "fused"
+    assert TrainConfig(case=6, backup="expected", model="dense").resolved().engine == "torch"
+    with pytest.raises(ConfigError, match="--backup expected --model dense"):
+        TrainConfig(case=6, backup="expected", model="dense", engine="fused").resolved()
 
 
 def test_progress_is_called_between_chunks_and_ends_with_every_trial():

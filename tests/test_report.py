@@ -383,3 +383,44 @@ def test_the_step_against_trial_line_is_measured_from_the_runs(tiny_runs, shift,
     assert "not shorter in every case" in line and "plans about as much per real step" in line
     assert ("not bought with more planning" in line) == (shift > 0)
     assert report.mode_reading({"case3": step}) == ""
+
+
+READ_SETTINGS = {
+    "readings": {"alpha0.5": "Table 3", "expected": "the expected backup"},
+    "cases": ["case3"],
+    "runs": 4,
+    "trials": 100,
+    "step_cap": 5000,
+    "snapshot_trials": [1, 10, 100],
+    "engines": {"alpha0.5/case3": "fused"},
+}
+
+
+def _readings_table() -> pd.DataFrame:
+    """readings.csv of case3: alpha0.5 stays at 0.6, expected reaches 0.97-0.99 at trial 10."""
+    rows = []
+    for reading, values in (("alpha0.5", (0.1, 0.5, 0.6)), ("expected", (0.2, 0.97, 0.98))):
+        for run in range(4):
+            for trial, v in zip((1, 10, 100), values, strict=True):
+                v = v + 0.01 * run * (trial > 1)
+                rows.append(dict(reading=reading, case="case3", run=run, agent=0, trial=trial,
+                                 v_pi=v, v_star=1.0, value_ratio=v))  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_write_report_has_the_readings_section_and_says_where_optimal_holds(tiny_runs, tmp_path):
+    text = report.write_report(
+        tmp_path, tiny_runs, None, None, readings=(_readings_table(), READ_SETTINGS)
+    ).read_text()
+    section = text[text.index("## Claim 5 under the open readings of the update") :]
+    assert "![claim 5 under the readings](figures/readings_value_ratio.png)" in section
+    assert (tmp_path / "figures" / "readings_value_ratio.png").stat().st_size > 5_000
+    assert "- `alpha0.5`: case3 0.615 [" in section and "below 0.95 at every snapshot" in section
+    assert "- `expected`: case3 0.995 [" in section
+    assert "reaches 0.95 (lower 95% bound) at trial 10 (4/4 runs stay" in section
+    assert (
+        '"Optimal" (claim 5: at least 0.95 of the optimum) holds only under the readings '
+        "that reach it: `expected` (case3, from trial 10)" in section
+    )
+    assert "| `expected` | case3 | 4 | 0.995 [" in section
+    assert "Claim 5's verdict above is the paper's own setting" in section

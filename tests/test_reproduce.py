@@ -86,6 +86,28 @@ def test_reproduce_runs_the_sensitivity_study_once_per_distinct_config(results):
         assert f"- case6, {field}: early gain " in report  # "highest at ..." or "the same ..."
 
 
+def test_reproduce_runs_claim_5_under_each_reading_with_q_snapshots(results):
+    root = results / "readings"
+    folders = sorted(p.relative_to(root).as_posix() for p in root.glob("*/case*"))
+    readings = trainers.reproduce.READINGS
+    assert folders == sorted(
+        f"{r}/case{c}" for r in readings for c in (1, 3, 6) if (r, c) != ("expected", 1)
+    )
+    run = load_run(root / "visits0.7" / "case6")
+    assert run.config["alpha_schedule"] == "visits" and run.config["alpha_power"] == 0.7
+    assert run.final["q_at"].shape == (2, 8, 4, 625, 4)  # snapshots after trials 1, 2, 5, 6
+    assert run.final["q_snapshot_trials"] == [1, 2, 5, 6]
+    assert load_run(root / "expected" / "case3").config["backup"] == "expected"
+    table = pd.read_csv(root / "readings.csv")
+    assert len(table) == len(folders) * 2 * 8 * 4
+    assert set(table["reading"]) == set(readings)
+    report = (results / "REPORT.md").read_text()
+    assert "## Claim 5 under the open readings of the update" in report
+    assert "![claim 5 under the readings](figures/readings_value_ratio.png)" in report
+    assert "Claim 5's verdict above is the paper's own setting" in report
+    assert (results / "figures" / "readings_value_ratio.png").stat().st_size > 5_000
+
+
 def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     before = (results / "REPORT.md").read_bytes()
     main(["report", str(results)])
@@ -95,7 +117,11 @@ def test_report_on_an_existing_folder_reproduces_the_same_report(results):
 
 def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys, monkeypatch):
     monkeypatch.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
-    kept = [results / "case1", results / "sensitivity" / "case6" / "base"]
+    kept = [
+        results / "case1",
+        results / "sensitivity" / "case6" / "base",
+        results / "readings" / "expected" / "case6",
+    ]
     stamps = [(p / "trials.csv").stat().st_mtime_ns for p in kept]
     main([*SMALL_REPRODUCE, "--out", str(results)])
     assert "already complete" in capsys.readouterr().out

@@ -205,7 +205,24 @@ class TrainConfig:
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
     paper's wording) or expected (the expectation over P_hat; trainers/plugins/expected.py;
-    torch engine only)."""
+    both engines with the slot model, the torch engine with the dense one)."""
+    alpha_schedule: Literal["constant", "visits"] = "constant"
+    """The step size of the Q updates of Q-learning and the proposed method (real and
+    imaginary; SPEC 3 leaves it open, Table 3 gives alpha = 0.5): constant (alpha, the
+    paper's) or visits: alpha_n(s, a) = min(alpha, 1 / n(s, a)^alpha_power), where n(s, a)
+    counts the updates of that agent's Q(s, a) so far, this one included (real and imaginary
+    alike). With alpha_power 1 this is the sample average once 1/n falls below alpha (the
+    Robbins-Monro step sizes under which tabular Q-learning converges); the values come from
+    one float32 table (trainers/plugins/schedule.py), so both engines use the same numbers.
+    Not for Dyna-Q or DQN."""
+    alpha_power: float = 1.0
+    """omega of the visits schedule, alpha_n = min(alpha, n^-omega); in (0.5, 1] the sum of
+    alpha_n diverges and that of its squares converges (Even-Dar and Mansour 2003: omega < 1
+    converges faster than 1/n)."""
+    q_snapshot_trials: tuple[int, ...] = ()
+    """Trials at which each agent's Q-table is copied (final.pt's q_at [R, A, len, S, 4]):
+    right after the record of that trial (the trial count reaching it). Default: none (no
+    q_at). Tabular learners only."""
     model: Literal["slot", "dense"] = "slot"
     """Model storage: slot keeps at most model_slots successors per (s, a); dense the full table."""
     model_slots: int = 4
@@ -287,8 +304,38 @@ class ResolvedConfig(TrainConfig):
                 f"--backup expected --learner {self.learner}: the expected backup is a reading "
                 "of the proposed method's imaginary update; use --learner kshare"
             )
+        if self.alpha_schedule not in ("constant", "visits"):
+            raise ConfigError(
+                f"--alpha-schedule {self.alpha_schedule!r}: choose constant or visits"
+            )
+        if self.alpha_schedule == "visits" and self.learner not in ("q", "kshare"):
+            raise ConfigError(
+                f"--alpha-schedule visits --learner {self.learner}: the decaying step size is "
+                "a reading of Q-learning's and the proposed method's update; use --learner "
+                "q or kshare"
+            )
+        if not 0 < self.alpha_power <= 1:
+            raise ConfigError(f"--alpha-power {self.alpha_power}: must be in (0, 1]")
+        if self.q_snapshot_trials and self.learner == "dqn":
+            raise ConfigError(
+                "--q-snapshot-trials: Q snapshots are of the tabular learners' tables; "
+                "leave it empty with --learner dqn"
+            )
+        if not all(1 <= t <= self.trials for t in self.q_snapshot_trials):
+            raise ConfigError(
+                f"--q-snapshot-trials {self.q_snapshot_trials}: each must be in 1..{self.trials}"
+            )
+        object.__setattr__(self, "q_snapshot_trials", tuple(sorted(set(self.q_snapshot_trials))))
         name = plugins.plugin_name(self)
-        object.__setattr__(self, "engine", resolve_engine(self.engine, name, self.device))
+        engine = self.engine
+        if name == "kshare-expected" and self.model == "dense":
+            if engine == "fused":
+                raise ConfigError(
+                    "--engine fused --backup expected --model dense: the fused engine runs the "
+                    "expected backup with the slot model; use --model slot or --engine torch"
+                )
+            engine = "torch" if engine == "auto" else engine
+        object.__setattr__(self, "engine", resolve_engine(engine, name, self.device))
         if self.mode not in plugins.REGISTRY[name].modes:
             raise ConfigError(
                 f"--mode {self.mode}: the {self.learner} learner runs "
@@ -449,6 +496,7 @@ def config_dict(cfg: TrainConfig) -> dict:
     out = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)}
     out["dqn"] = dataclasses.asdict(cfg.dqn)
     out["snapshot_trials"] = list(cfg.snapshot_trials)
+    out["q_snapshot_trials"] = list(cfg.q_snapshot_trials)
     if cfg.learner == "dqn":
         out["dqn"]["hidden"] = list(cfg.dqn.hidden)
     else:
@@ -460,6 +508,7 @@ def config_from_dict(data: dict) -> TrainConfig:
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     kwargs = {k: v for k, v in data.items() if k in fields}
     kwargs["snapshot_trials"] = tuple(kwargs.get("snapshot_trials", ()))
+    kwargs["q_snapshot_trials"] = tuple(kwargs.get("q_snapshot_trials", ()))
     if isinstance(kwargs.get("dqn"), dict):
         net = {f.name for f in dataclasses.fields(DQNSettings)}
         settings = {k: v for k, v in kwargs["dqn"].items() if k in net}

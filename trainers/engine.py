@@ -46,6 +46,8 @@ BATCH_FIELDS = (
     "map",
     "slip",
     "alpha",
+    "alpha_schedule",  # issue 15: the step-size reading (trainers/plugins/schedule.py)
+    "alpha_power",
     "gamma",
     "eta",
     "epsilon",

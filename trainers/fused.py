@@ -1,7 +1,8 @@
 """The fused CPU engine: many ticks of a `Batch` per call, in compiled code (numba).
 
 `Batch.step` is the reference: this file runs the same tick (its docstring lists the
-seven parts) for Q-learning, Dyna-Q and the proposed method, with no Python and no torch
+seven parts) for Q-learning, Dyna-Q and the proposed method (sampled or expected backup, the
+constant or the visits step size, Q snapshots at chosen trials), with no Python and no torch
 dispatch per tick, in place on the batch's own tensors (numpy views of their storage), and
 bitwise equal to the torch engine (tests/test_fused.py: trials.csv and final.pt byte for
 byte, every case, both modes, resume). To be bitwise equal it keeps the torch engine's
@@ -137,6 +138,41 @@ def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
 
 
 @njit(cache=True, _nrt=False)
+def _step_size(decay, count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha):
+    """(1 - alpha, alpha) of the update of Q entry qi: the constant's, or the visits
+    schedule's alpha_n, n counted here (`trainers.plugins.schedule.Schedule.update`)."""
+    if not decay:
+        return one_minus_alpha, alpha
+    n = count[qi] + 1
+    count[qi] = n
+    k = min(n, alpha_t.shape[0] - 1)
+    return one_minus_t[k], alpha_t[k]
+
+
+@njit(cache=True, _nrt=False)
+def _expected_target(n, pair, agent_pair, successor, count, common, task, q, known_goal, S, gamma):
+    """The expected backup's target of an imaginary step (slot model):
+    `trainers.plugins.expected.ExpectedKShare.learn`, sum_k P_hat_k (R_hat_k + gamma max Q),
+    summed over the slots in slot order as torch's sum does."""
+    width = successor.shape[1]
+    total = 0
+    for k in range(width):
+        total += count[pair * width + k]
+    denominator = np.float32(max(total, 1))
+    out = np.float32(0.0)
+    for k in range(width):
+        sk = max(successor[pair, k], 0)
+        prob = np.float32(count[pair * width + k]) / denominator
+        reward = common[pair * width + k, 0] + task[agent_pair * width + k, 0]
+        best = np.float32(0.0)
+        if not known_goal[n * S + sk]:
+            j = (n * S + sk) * 4
+            best = max(max(q[j], q[j + 1]), max(q[j + 2], q[j + 3]))
+        out = out + prob * (reward + gamma * best)
+    return out
+
+
+@njit(cache=True, _nrt=False)
 def _world_step(
     x,
     a,
@@ -248,7 +284,7 @@ def _plan(
 
 
 @njit(cache=True)
-def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
+def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
     """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
     returns 1 + the last tick in which a row of the block acted (tick0 if none did)."""
     (
@@ -297,6 +333,9 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
     next_state, moved, is_puddle, puddle_values, thresholds, goal_reward = W
     successor, count, used, pair_count, pairs_seen, common, task, eta_powers = M
     d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
+    decay, alpha_count, alpha_t, one_minus_t, expected, q_at, q_slot = E
+    has_q_at = q_slot.shape[0] > 1
+    table = S * 4
     has_model = kind == SLOT or kind == DENSE
     n_rows = rows.shape[0]
     ob_row = np.empty(n_rows, dtype=np.int64)
@@ -353,7 +392,10 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                     goal_reward,
                 )
                 r_real = r_goal + r_puddle
-                _q_update(q, qi, r_real, n * S + s_next, term, one_minus_alpha, alpha, gamma)
+                keep, step = _step_size(
+                    decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
+                )
+                _q_update(q, qi, r_real, n * S + s_next, term, keep, step, gamma)
                 if has_model:
                     im_s[n] = ims
                     if uses_model[n]:
@@ -424,7 +466,16 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                 stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
-                    _q_update(q, qi, r_im, n * S + s_im, stop_im, one_minus_alpha, alpha, gamma)
+                    keep, step = _step_size(
+                        decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
+                    )
+                    if expected:  # the target is the expectation; no further bootstrap
+                        r_e = _expected_target(
+                            n, pair, qi, successor, count, common, task, q, known_goal, S, gamma
+                        )
+                        _q_update(q, qi, r_e, 0, True, keep, step, gamma)
+                    else:
+                        _q_update(q, qi, r_im, n * S + s_im, stop_im, keep, step, gamma)
                     acc[n, 4] += 1.0
                     imag_steps[n] += 1
                     length = im_len[n] + 1
@@ -545,6 +596,11 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
                 metrics[n, trials_done[n], f] = acc[n, f]
                 acc[n, f] = 0.0
             trials_done[n] += 1
+            if has_q_at:  # a snapshot trial: copy the row's table (QTable.after_tick)
+                slot = q_slot[n * T1 + trials_done[n]]
+                if slot >= 0:
+                    for k in range(table):
+                        q_at[slot * table + k] = q[n * table + k]
             s[n] = start[n]
             if has_model and trial_mode[n]:
                 trial_real[n] = new_trial_choice[i]
@@ -553,7 +609,7 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm):
 
 
 @njit(cache=True, parallel=True)
-def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
+def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E):
     """Every block for n_ticks ticks from tick0; block b is the rows
     order[blocks[b]:blocks[b + 1]]. Returns 1 + the last tick any row acted in."""
     last = np.empty(blocks.shape[0] - 1, dtype=np.int64)
@@ -562,7 +618,7 @@ def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm):
         salts[t] = _tick_salt(tick0 + t)
     for b in prange(blocks.shape[0] - 1):
         last[b] = _run_block(
-            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm
+            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm, E
         )
     return last.max()
 
@@ -579,6 +635,8 @@ def supports(batch: Batch) -> str | None:
         return f"the fused engine runs {', '.join(FUSED_PLUGINS)}; use --engine torch"
     if isinstance(model, _ModelBase) and (model.common.shape[1] != 1 or model.task.shape[1] != 1):
         return "the fused engine handles one common and one task reward kind"
+    if plugins.plugin_name(batch.cfg) == "kshare-expected" and isinstance(model, DenseModel):
+        return "the fused engine runs the expected backup with the slot model; use --engine torch"
     return None
 
 
@@ -716,6 +774,18 @@ class FusedEngine:
                 empty_i,
             )
 
+        sched = getattr(learner, "schedule", None)
+        one_f = np.zeros(2, np.float32)
+        self.E = (
+            sched is not None,
+            _np(sched.count) if sched is not None else empty_i,
+            _np(sched.alpha) if sched is not None else one_f,
+            _np(sched.one_minus) if sched is not None else one_f,
+            plugins.plugin_name(cfg) == "kshare-expected",
+            _np(learner.q_at.view(-1)) if learner.q_at is not None else np.zeros(1, np.float32),
+            _np(learner.q_slot) if learner.q_slot is not None else empty_i,
+        )
+
     def ticks(self, n_ticks: int) -> int:
         """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted
         in (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
@@ -737,6 +807,7 @@ class FusedEngine:
                     self.kind,
                     self.M,
                     self.Dm,
+                    self.E,
                 )
         finally:
             numba.set_num_threads(previous)

@@ -1,5 +1,6 @@
 """`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), the sensitivity
-study of p, eta and H (cases 3 and 6), figures, report."""
+study of p, eta and H (cases 3 and 6), claim 5 under the open readings of the update
+(cases 1, 3 and 6), figures, report."""
 
 from __future__ import annotations
 
@@ -16,7 +17,15 @@ from trainers.config import ConfigError, ResolvedConfig, TrainConfig, default_sn
 from trainers.run import Interrupted, make_folder, train_many
 from trainers.tracking import Logger
 
-QUICK = {"runs": 4, "trials": 30, "step_cap": 500, "sensitivity_runs": 2, "sensitivity_trials": 20}
+QUICK = {
+    "runs": 4,
+    "trials": 30,
+    "step_cap": 500,
+    "sensitivity_runs": 2,
+    "sensitivity_trials": 20,
+    "readings_runs": 2,
+    "readings_trials": 20,
+}
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
 CHECKPOINT_MINUTES = 3.0
 
@@ -59,6 +68,15 @@ class ReproduceConfig:
     """Runs per point of the sensitivity study (at most --runs)."""
     sensitivity_trials: int = 300
     """Real trials per agent at each point of the sensitivity study (at most --trials)."""
+    readings: bool = True
+    """Also run claim 5's study of the open readings: cases 1, 3 and 6 under Table 3's alpha =
+    0.5, alpha = 0.1, the visits step size 1/n and n^-0.7, and the expected backup, with Q
+    snapshots, scored by exact policy evaluation (folders under --out/readings; about 2 min
+    at the default size here with the fused engine)."""
+    readings_runs: int = 16
+    """Runs per reading and case of the readings study (at most --runs)."""
+    readings_trials: int = 300
+    """Real trials per agent in the readings study (at most --trials)."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
@@ -219,6 +237,110 @@ def run_sensitivity(cfg: ReproduceConfig, out: Path, workers: int) -> int:
     return len(todo)
 
 
+READINGS: dict[str, tuple[str, dict]] = {
+    "alpha0.5": ("Table 3: alpha = 0.5, sampled backup (the paper's setting)", {}),
+    "alpha0.1": ("alpha = 0.1, sampled backup", {"alpha": 0.1}),
+    "visits": ("alpha_n = min(0.5, 1/n(s,a)), sampled backup", {"alpha_schedule": "visits"}),
+    "visits0.7": (
+        "alpha_n = min(0.5, n(s,a)^-0.7), sampled backup",
+        {"alpha_schedule": "visits", "alpha_power": 0.7},
+    ),
+    "expected": ("alpha = 0.5, expected backup of eq. 16", {"backup": "expected"}),
+}
+"""Claim 5's readings (issue 15): folder name -> (words, the config fields it sets)."""
+READING_CASES = (1, 3, 6)
+READINGS_DIR = "readings"
+READINGS_JSON = "readings.json"
+READING_SNAPSHOTS = (1, 2, 5, 10, 20, 50, 100, 200, 300, 500)
+"""Trials at which the readings study snapshots Q (those within its budget, and its last)."""
+
+
+def reading_snapshots(trials: int) -> tuple[int, ...]:
+    return tuple(sorted({t for t in READING_SNAPSHOTS if t <= trials} | {trials}))
+
+
+def reading_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
+    """Folder (relative to --out/readings) -> resolved config of the readings study. The
+    expected backup leaves case 1 out: Q-learning has no imaginary update, so there it is
+    the sampled reading's run (alpha0.5/case1) exactly."""
+    trials = min(cfg.readings_trials, cfg.trials)
+    base = dict(
+        runs=min(cfg.readings_runs, cfg.runs),
+        trials=trials,
+        seed=cfg.seed,
+        device=cfg.device,
+        step_cap=cfg.step_cap,
+        engine=cfg.engine,
+        q_snapshot_trials=reading_snapshots(trials),
+    )
+    out = {}
+    for name, (_, fields) in READINGS.items():
+        for case in READING_CASES:
+            if fields.get("backup") == "expected" and case == 1:
+                continue
+            out[f"{name}/case{case}"] = TrainConfig(case=case, **base, **fields).resolved()
+    return out
+
+
+def run_readings(cfg: ReproduceConfig, out: Path, workers: int) -> int:
+    """Train the readings study's missing folders under out/readings (one `train_many`
+    call), then write its table (`readings.csv`: V_pi/V* per reading, case, run, agent and
+    snapshot trial, `kshare_torch.optimality.snapshot_value_ratios`) and `readings.json`
+    (sizes and the readings' words). Returns how many folders it trained."""
+    import pandas as pd
+
+    from kshare_torch.optimality import snapshot_value_ratios
+    from kshare_torch.report import READINGS_CSV
+    from kshare_torch.runs import load_run
+    from trainers import sweep
+
+    root = out / READINGS_DIR
+    folders = reading_configs(cfg)
+    todo = [
+        f
+        for f, c in folders.items()
+        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
+    ]
+    if todo:
+        make_folder(root)
+        train_many(
+            [folders[f] for f in todo],
+            [root / f for f in todo],
+            cfg.progress,
+            desc="readings",
+            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
+            workers=workers,
+        )
+    if todo or not (root / READINGS_CSV).is_file():
+        parts = []
+        for f in folders:
+            reading, case = f.split("/")
+            parts.append(
+                snapshot_value_ratios(load_run(root / f)).assign(reading=reading, case=case)
+            )
+        table = pd.concat(parts, ignore_index=True)
+        first = ["reading", "case"]
+        table = table[first + [c for c in table.columns if c not in first]]
+        table.to_csv(root / READINGS_CSV, index=False)
+    any_cfg = next(iter(folders.values()))
+    (root / READINGS_JSON).write_text(
+        json.dumps(
+            {
+                "readings": {k: v[0] for k, v in READINGS.items()},
+                "cases": [f"case{c}" for c in READING_CASES],
+                "runs": any_cfg.runs,
+                "trials": any_cfg.trials,
+                "step_cap": any_cfg.step_cap,
+                "snapshot_trials": list(any_cfg.q_snapshot_trials),
+                "engines": {f: c.engine for f, c in folders.items()},
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return len(todo)
+
+
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
     from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
@@ -272,6 +394,20 @@ def reproduce(cfg: ReproduceConfig) -> Path:
             timings[f"sensitivity study, training {trained} run folders, wall clock"] = round(
                 time.perf_counter() - t_sens, 1
             )
+    if cfg.readings:
+        t_read = time.perf_counter()
+        try:
+            trained = run_readings(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
+        except KeyboardInterrupt:
+            raise Interrupted(
+                "interrupted; finished readings folders and the last checkpoint are kept: "
+                "run the same kshare reproduce command to continue"
+            ) from None
+        if trained:
+            timings[f"readings study (claim 5), training {trained} run folders and "
+                    "scoring their Q snapshots, wall clock"] = round(
+                time.perf_counter() - t_read, 1
+            )  # fmt: skip
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)

@@ -112,24 +112,67 @@ class Learner:
 
 
 class QTable(Learner):
-    """What the tabular learners share: one Q-table [N, S, 4] indexed by batch row."""
+    """What the tabular learners share: one Q-table [N, S, 4] indexed by batch row, and its
+    snapshots at the configs' `q_snapshot_trials` (final.pt's q_at)."""
 
     def __init__(self, batch):
         super().__init__(batch)
         self.n_states = batch.n_states
         self.q = torch.zeros(batch.n_rows, batch.n_states, 4, device=batch.device)
+        self._init_snapshots(batch)
+
+    def _init_snapshots(self, batch) -> None:
+        """q_at [N * K + 1, S, 4] (K: the most snapshots of a config; the last entry a dummy)
+        and q_slot [N * (T + 1)]: the q_at entry of a row whose trial count just reached a
+        snapshot trial, else -1. Both None when no config asks for snapshots."""
+        self.q_at = self.q_slot = None
+        n_snap = max(len(m.cfg.q_snapshot_trials) for m in batch.members)
+        if not n_snap:
+            return
+        T1 = batch.max_trials + 1
+        slot = torch.full((batch.n_rows, T1), -1, dtype=torch.long)
+        for m in batch.members:
+            for j, t in enumerate(m.cfg.q_snapshot_trials):
+                slot[m.start : m.stop, t] = torch.arange(m.start, m.stop) * n_snap + j
+        self.n_q_snap = n_snap
+        self.q_slot = slot.view(-1).to(batch.device)
+        self.q_at = torch.zeros(batch.n_rows * n_snap, batch.n_states, 4, device=batch.device)
 
     def values(self, state, x, rx):
         return self.q.view(-1, 4).index_select(0, rx)
+
+    def after_tick(self, state, step: Step, ended: torch.Tensor, tick: int) -> None:
+        """Copy the tables of the rows whose trial count just reached a snapshot trial (a
+        trial ended this tick: one check per tick, a copy only at a snapshot)."""
+        if self.q_at is None or not bool(ended.any()):
+            return
+        slot = self.q_slot.index_select(0, state["row_trials"] + state["trials_done"])
+        hit = (ended & (slot >= 0)).nonzero()[:, 0]
+        if hit.numel():
+            self.q_at[slot[hit]] = self.q[state["row"][hit]]
 
     def member_q(self, m) -> torch.Tensor:
         """[R, A, S, 4] the Q-tables of one config's rows (a copy)."""
         return self.q[m.start : m.stop].cpu().view(m.cfg.runs, m.n_agents, self.n_states, 4).clone()
 
+    def member_snapshots(self, m) -> dict:
+        """final.pt's q_at [R, A, K, S, 4] and q_snapshot_trials of one config (empty when
+        it asks for none, so other configs' final.pt stay as they were)."""
+        k = len(m.cfg.q_snapshot_trials)
+        if not k:
+            return {}
+        q_at = self.q_at.view(self.q.shape[0], self.n_q_snap, self.n_states, 4)
+        q_at = q_at[m.start : m.stop, :k].cpu().reshape(m.cfg.runs, m.n_agents, k, self.n_states, 4)
+        return {"q_at": q_at.clone(), "q_snapshot_trials": list(m.cfg.q_snapshot_trials)}
+
+    def table_state(self) -> dict:
+        """The tables every tabular learner checkpoints: q, and q_at when snapshots are on."""
+        return {"q": self.q} | ({"q_at": self.q_at} if self.q_at is not None else {})
+
     def load_q(self, state: dict) -> None:
         from kshare_torch.models import load_tables
 
-        load_tables({"q": self.q}, state)
+        load_tables(self.table_state(), state)
 
 
 @dataclass(frozen=True)
@@ -157,7 +200,7 @@ REGISTRY: dict[str, LearnerInfo] = {
     "kshare": LearnerInfo("trainers.plugins.kshare:KShare", "tabular", ("torch", "fused"),
                           ("step", "trial"), lambda cfg: 1 / cfg.p, imagines=True),
     "kshare-expected": LearnerInfo("trainers.plugins.expected:ExpectedKShare", "expected",
-                                   ("torch",), ("step", "trial"), lambda cfg: 2 / cfg.p,
+                                   ("torch", "fused"), ("step", "trial"), lambda cfg: 2 / cfg.p,
                                    imagines=True),
     "dyna": LearnerInfo("trainers.plugins.dyna:DynaQ", "dyna", ("torch", "fused"),
                         ("step", "trial"), lambda cfg: 1.0 + cfg.planning_steps / 4),

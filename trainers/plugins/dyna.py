@@ -58,6 +58,7 @@ class DynaQ(QTable):
         span = slice(m.start * S * 4, m.stop * S * 4)
         return {
             "q": self.member_q(m),
+            **self.member_snapshots(m),
             "model": {
                 "next_state": d.next_state[span].view(R, A, S, 4).cpu().clone(),
                 "reward": d.reward[span].view(R, A, S, 4).cpu().clone(),
@@ -66,7 +67,7 @@ class DynaQ(QTable):
         }
 
     def state_dict(self) -> dict:
-        return {"q": self.q, "model": self.model.state_dict()}
+        return {**self.table_state(), "model": self.model.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.load_q(state)

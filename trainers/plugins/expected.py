@@ -7,7 +7,8 @@ An imaginary step updates Q(s, a) with the expectation over the model instead of
 
 with no bootstrap from a successor that is a known own goal, as in the sampled update. The
 rollout's next state is still sampled, so rollouts, counts and the model are those of the
-sampled reading; real steps update as before. When every observed pair has one successor,
+sampled reading; real steps update as before. The fused engine runs it too, for the slot
+model (trainers/fused.py, bitwise equal). When every observed pair has one successor,
 the expectation is that successor's term and the two readings agree exactly (a test).
 """
 
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import torch
 
-from kshare_torch.learners import q_update_flat
 from trainers.plugins import Step
 from trainers.plugins.kshare import KShare
 
@@ -39,14 +39,11 @@ class ExpectedKShare(KShare):
         # Real rows: the sampled update (eq. 1). Imaginary rows: the expectation, written as
         # an update with target `expected` and no further bootstrap.
         real = step.real
-        q_update_flat(
-            self.q,
+        self._update(
             step.qi,
             torch.where(real, step.r_real, expected),
             row_base + step.s_real,
             real & step.term | ~real,
             step.real_act | step.imag_ok,
-            cfg.alpha,
-            cfg.gamma,
         )
         return None

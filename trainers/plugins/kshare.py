@@ -4,7 +4,8 @@ Q-values: one table [N, S, 4]. Real rows update it with the real reward (eq. 1);
 rows with a sample of their group's model (eq. 16: s' ~ P_hat, reward sum_k R_hat_k). The
 model (kshare_torch.models) is shared by the members of a group and learns from real steps
 only. A batch may mix Q-learning configs in: their rows have p = 1 (always real) and never
-write the model.
+write the model. The step size is alpha, or alpha_n(s, a) under `--alpha-schedule visits`
+(trainers/plugins/schedule.py).
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ import torch
 
 from envs.world import COMMON_KINDS
 from kshare_torch.learners import q_update_flat
-from kshare_torch.models import DenseModel, SlotModel
+from kshare_torch.models import DenseModel, SlotModel, load_tables
 from trainers.plugins import QTable, Step
+from trainers.plugins.schedule import Schedule
 
 
 def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -28,6 +30,18 @@ class KShare(QTable):
     def __init__(self, batch):
         super().__init__(batch)
         self._init_model(batch, batch.any_uses_model)
+        self.schedule = None
+        if batch.cfg.alpha_schedule == "visits":
+            self.schedule = Schedule(batch.cfg, self.q.numel(), batch.device)
+
+    def _update(self, idx, reward, rs_next, stop, valid) -> None:
+        """The Q update of real and imaginary steps: eq. 1 / 16 with the constant alpha, or
+        with the visits schedule's alpha_n (trainers/plugins/schedule.py)."""
+        cfg = self.cfg
+        if self.schedule is None:
+            q_update_flat(self.q, idx, reward, rs_next, stop, valid, cfg.alpha, cfg.gamma)
+        else:
+            self.schedule.update(self.q, idx, reward, rs_next, stop, valid, cfg.gamma)
 
     def _init_model(self, batch, wanted: bool) -> None:
         """The group model (when `wanted`), the reward kinds it splits, and `imagines`."""
@@ -62,30 +76,23 @@ class KShare(QTable):
         return self.model.sample_pairs(pair, qi, u), pair
 
     def learn(self, state, step: Step):
-        cfg = self.cfg
         if step.dream is None:  # no model: every acting row is real
-            q_update_flat(
-                self.q,
+            self._update(
                 step.qi,
                 step.r_real,
                 state["row_base"] + step.s_real,
                 step.term,
                 step.real_act,
-                cfg.alpha,
-                cfg.gamma,
             )
             return None
         sample, _ = step.dream
         real = step.real
-        q_update_flat(
-            self.q,
+        self._update(
             step.qi,
             torch.where(real, step.r_real, sample.reward),
             state["row_base"] + torch.where(real, step.s_real, sample.s_next),
             torch.where(real, step.term, step.stop_im),
             step.real_act | step.imag_ok,
-            cfg.alpha,
-            cfg.gamma,
         )
         return None
 
@@ -112,7 +119,7 @@ class KShare(QTable):
 
     def export(self, m, state) -> dict:
         model = self._member_model(m) if m.cfg.learner == "kshare" else {}
-        return {"q": self.member_q(m), "model": model}
+        return {"q": self.member_q(m), **self.member_snapshots(m), "model": model}
 
     def _member_model(self, m) -> dict[str, torch.Tensor]:
         md = self.model
@@ -138,12 +145,16 @@ class KShare(QTable):
         return out
 
     def state_dict(self) -> dict:
-        out = {"q": self.q}
+        out = self.table_state()
         if self.model is not None:
             out["model"] = self.model.state_dict()
+        if self.schedule is not None:
+            out["alpha_count"] = self.schedule.count
         return out
 
     def load_state_dict(self, state: dict) -> None:
         self.load_q(state)
         if self.model is not None:
             self.model.load_state_dict(state["model"])
+        if self.schedule is not None:
+            load_tables({"alpha_count": self.schedule.count}, state)
