@@ -2,6 +2,8 @@
 
     python benchmarks/dqn_bench.py                      # case 6, 4 runs (the issue's setting)
     python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
+    python benchmarks/dqn_bench.py --tail --runs 2 --trials 6 --step-cap 150
+        # whole runs: finished agents dropped (compaction) against every network to the end
 
 The baseline is the code as it was before issue 17 (`--baseline-rev`, default abdd9f9):
 kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
@@ -87,6 +89,45 @@ def timed(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n * 1e3
 
 
+def tail(cfg, rounds: int) -> None:
+    """The straggler tail: whole runs of `cfg` with finished agents dropped (the engine's
+    compaction and the plug-in's `keep_layout`) against every network trained to the end
+    (no compaction, nothing dropped), alternating; the results must be equal."""
+
+    def whole(drop: bool):
+        b = DQNBatch(cfg)
+        if not drop:
+            b.learner._drop = lambda rows: None
+        t0 = time.perf_counter()
+        b.run(compact=drop)
+        return time.perf_counter() - t0, b
+
+    times = {"every network to the end": [], "finished ones dropped": []}
+    for _ in range(rounds):
+        for name, drop in zip(times, (False, True), strict=True):
+            dt, b = whole(drop)
+            times[name].append(dt)
+            res = b.member_results(b.members[0])
+            if drop:
+                dropped = res
+            else:
+                kept = res
+    same = all(torch.equal(kept[0][k], dropped[0][k]) for k in kept[0]) and all(
+        torch.equal(kept[1][k], dropped[1][k]) for k in ("q", "visits")
+    )
+    base = statistics.median(times["every network to the end"])
+    print(
+        f"\nstraggler tail: case {cfg.case}, {cfg.runs} runs x {cfg.trials} trials, step cap "
+        f"{cfg.step_cap}, hidden {cfg.dqn.hidden}; {b.tick} ticks, {b.n_rows} networks, "
+        f"{b.learner.held.shape[0]} held at the end"
+    )
+    print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    print(f"same trials and final q: {same}")
+    for name, xs in times.items():
+        m = statistics.median(xs)
+        print(f"- {name}: {m:.1f} s (min {min(xs):.1f}), {base / m:.2f}x")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", type=int, default=6)
@@ -98,8 +139,23 @@ def main(argv=None) -> None:
     ap.add_argument("--baseline-rev", default=BASELINE_REV)
     ap.add_argument("--compile", action="store_true", help="also time the compiled loss")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument(
+        "--tail",
+        action="store_true",
+        help="time whole runs with and without dropping finished agents",
+    )
+    ap.add_argument("--step-cap", type=int, default=None)
+    ap.add_argument("--hidden", type=int, nargs="*", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.tail:
+        extra = {} if args.step_cap is None else {"step_cap": args.step_cap}
+        if args.hidden is not None:
+            extra["hidden"] = tuple(args.hidden)
+        cfg = dqn_config(case=args.case, runs=args.runs, trials=args.trials, device=args.device,
+                         **extra)  # fmt: skip
+        tail(cfg, args.rounds)
+        return
     cfg = dqn_config(case=args.case, runs=args.runs, trials=args.trials, device=args.device)
     compiled = dataclasses.replace(cfg.dqn, compile=True)
     old_mod = load_baseline(args.baseline_rev)
@@ -135,7 +191,7 @@ def main(argv=None) -> None:
     same = all(torch.equal(_states(b), _states(batches["today"])) for b in batches.values())
 
     # The update alone, on one sampled minibatch (the same for every path).
-    sample = batches["new"].learner.sample_batch(batches["new"].state["p"])
+    sample = batches["new"].learner.sample_batch()
     updates = {name: [] for name in batches}
     for _ in range(args.rounds):
         for name, b in batches.items():

@@ -21,6 +21,10 @@ State encoding (`encoding`):
 Each network belongs to one agent with one fixed goal, so goal features would be a constant
 input and are left out.
 
+The straggler tail: `DQNLearner.keep` drops networks from the stack (weights, Adam's moments,
+target), laid out by `keep_layout` so that the kept ones train bit for bit as in the whole
+stack; `BatchedQNet.rows` evaluates any subset of networks by indexing the stacked weights.
+
 The bridge to the table (tests/test_dqn_bridge.py): one-hot input, hidden (), no bias, zero
 init, SGD with step size alpha on half_l2, no target network, one step per transition: then
 an update of network n is w0[n, s, a] += alpha * (target - Q(s, a)), tabular Q-learning.
@@ -49,6 +53,37 @@ INITS = ("uniform", "zeros")
 LOSSES = ("smooth_l1", "l2", "half_l2")
 TARGETS = ("soft", "hard", "none")
 OPTIMIZERS = ("adam", "sgd")
+
+
+ADAM_UNIT = 16
+"""Floats per unit of fused Adam's CPU kernel (one 64-byte cache line): it updates each
+parameter in units of 16 floats from its start, the vector path throughout, except the last
+`numel % 16` elements, which take its scalar path, rounded differently (no FMA). See
+`keep_layout`."""
+
+
+def keep_layout(want: torch.Tensor, sizes: list[int]) -> torch.Tensor:
+    """The networks to keep of a stack of M when only `want` [M] bool are still needed, such
+    that fused Adam updates every kept element as it did in the whole stack (bit for bit).
+
+    sizes: each stacked parameter's elements per network. An element takes Adam's scalar path
+    when it is among the last `M * size % ADAM_UNIT` of its parameter, else the vector path;
+    so the kept stack keeps the last networks that hold such elements (wanted or not) last,
+    and pads the wanted ones with unwanted networks to a count K with K = M modulo every
+    ADAM_UNIT / gcd(size, ADAM_UNIT): each parameter then has the same tail, of the same
+    networks' elements. Returns the kept positions, ascending (all M where nothing is saved).
+    """
+    M = want.shape[0]
+    tail = max(
+        (-(-(M * c % ADAM_UNIT) // c) for c in sizes), default=0
+    )  # the last networks with scalar-path elements
+    mod = max((ADAM_UNIT // math.gcd(c, ADAM_UNIT) for c in sizes), default=1)
+    keep = want.clone()
+    keep[M - tail :] = True
+    spare = (~keep).nonzero()[:, 0].flip(0)  # unwanted networks, last first
+    pad = (M - int(keep.sum())) % mod
+    keep[spare[:pad]] = True
+    return keep.nonzero()[:, 0]
 
 
 def _init_generator(seed: int, run: int, agent: int) -> torch.Generator:
@@ -123,40 +158,53 @@ class BatchedQNet(nn.Module):
         self._row_offsets: dict[torch.device, torch.Tensor] = {}
         self._names = [f"{c}{k}" for k in range(self.n_layers) for c in ("wb" if bias else "w")]
 
-    def _rows(self, device: torch.device) -> torch.Tensor:
-        """[N, 1] n * S: network n's first row in w0 viewed as [N * S, hidden]."""
-        off = self._row_offsets.get(device)
+    def _rows(self, n: int, device: torch.device) -> torch.Tensor:
+        """[n, 1] i * S: network i's first row in w0 viewed as [n * S, hidden]."""
+        off = self._row_offsets.get((n, device))
         if off is None:
-            off = torch.arange(self.n_nets, device=device)[:, None] * self.n_states
-            self._row_offsets[device] = off
+            off = torch.arange(n, device=device)[:, None] * self.n_states
+            self._row_offsets[(n, device)] = off
         return off
 
     def forward(self, s: torch.Tensor, params: dict | None = None) -> torch.Tensor:
         # getattr, not self._parameters: TorchRL's loss swaps parameters in as attributes.
         p = params if params is not None else {k: getattr(self, k) for k in self._names}
+        return self._mlp(s, p, None)
+
+    def rows(self, s: torch.Tensor, nets: torch.Tensor) -> torch.Tensor:
+        """s [n, B] long, nets [n] long -> Q [n, B, 4]: row i of s evaluated by network
+        nets[i] only (its weights indexed out of the stack; the same values as `forward`)."""
+        p = {k: getattr(self, k) for k in self._names}
+        return self._mlp(s, p, nets)
+
+    def _mlp(self, s: torch.Tensor, p: dict, nets: torch.Tensor | None) -> torch.Tensor:
+        def take(w: torch.Tensor) -> torch.Tensor:
+            return w if nets is None else w.index_select(0, nets)
+
         w0 = p["w0"]
         n, b = s.shape
         if self.encoding == "onehot":
             # The one-hot matmul is a row lookup: network n's row s of w0.
-            rows = (self._rows(s.device) + s).reshape(-1)
+            first = self._rows(n, s.device) if nets is None else nets[:, None] * self.n_states
+            rows = (first + s).reshape(-1)
             h = w0.reshape(-1, w0.shape[-1]).index_select(0, rows).view(n, b, -1)
             if self.bias:
-                h = h + p["b0"]
+                h = h + take(p["b0"])
         elif self.bias:
-            h = torch.baddbmm(p["b0"], self.xy[s], w0)
+            h = torch.baddbmm(take(p["b0"]), self.xy[s], take(w0))
         else:
-            h = torch.bmm(self.xy[s], w0)
+            h = torch.bmm(self.xy[s], take(w0))
         for k in range(1, self.n_layers):
             if self.bias:
-                h = torch.baddbmm(p[f"b{k}"], torch.relu(h), p[f"w{k}"])
+                h = torch.baddbmm(take(p[f"b{k}"]), torch.relu(h), take(p[f"w{k}"]))
             else:
-                h = torch.bmm(torch.relu(h), p[f"w{k}"])
-        return h  # [N, B, 4]
+                h = torch.bmm(torch.relu(h), take(p[f"w{k}"]))
+        return h  # [n, B, 4]
 
     def all_states(self) -> torch.Tensor:
         """[N, S, 4]: every network evaluated on every state."""
         s = torch.arange(self.n_states, device=self.w0.device)
-        return self(s[None].expand(self.n_nets, -1))
+        return self(s[None].expand(self.w0.shape[0], -1))
 
 
 class AgentRing:
@@ -182,16 +230,27 @@ class AgentRing:
     def size(self) -> torch.Tensor:
         return self.count.clamp(max=self.capacity)
 
-    def add(self, s, a, r, s_next, stop, valid) -> None:
-        idx = torch.where(valid, self.base + self.count % self.capacity, self.s.shape[0] - 1)
+    def add(self, s, a, r, s_next, stop, valid, rows: torch.Tensor | None = None) -> None:
+        """One transition per row (all [n]) where `valid`; rows [n]: the rings they go to
+        (default: row i to ring i, n = N)."""
+        if rows is None or rows.shape[0] == self.n_rows:  # compaction keeps rows in order
+            base, count = self.base, self.count
+        else:
+            base, count = self.base[rows], self.count[rows]
+        idx = torch.where(valid, base + count % self.capacity, self.s.shape[0] - 1)
         self.s[idx], self.a[idx], self.r[idx] = s, a, r
         self.s_next[idx], self.stop[idx] = s_next, stop
-        self.count += valid
+        if base is self.base:
+            self.count += valid
+        else:
+            self.count.index_add_(0, rows, valid.long())
 
-    def index(self, u: torch.Tensor) -> torch.Tensor:
-        """u [N, B] uniforms -> [N, B] flat indices into the storage."""
-        k = (u * self.size[:, None]).long().clamp(max=self.capacity - 1)
-        return self.base[:, None] + k
+    def index(self, u: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """u [n, B] uniforms -> [n, B] flat indices into the storage of the rings `rows`
+        (default: every ring, n = N)."""
+        size, base = (self.size, self.base) if rows is None else (self.size[rows], self.base[rows])
+        k = (u * size[:, None]).long().clamp(max=self.capacity - 1)
+        return base[:, None] + k
 
     def gather(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return self.s[idx], self.a[idx], self.r[idx], self.s_next[idx], self.stop[idx]
@@ -206,6 +265,7 @@ class DQNLearner:
         target: "soft" (Polyak, rate tau per step), "hard" (copy every `target_interval`
         gradient steps) or "none" (the TD target uses the online network, held fixed).
         optimizer: "adam" (fused) or "sgd" (plain, no momentum).
+        double: Double DQN targets (the online network's argmax, the target's value).
         compile: run the loss and its backward through `torch.compile` (same arithmetic up to
         the order inductor fuses it in; see benchmarks/dqn_bench.py for whether it pays).
 
@@ -233,6 +293,7 @@ class DQNLearner:
         target_interval: int = 100,
         optimizer: str = "adam",
         compile: bool = False,
+        double: bool = False,
     ):
         for name, value, allowed in (
             ("loss", loss, LOSSES),
@@ -242,6 +303,7 @@ class DQNLearner:
             if value not in allowed:
                 raise ValueError(f"{name} {value!r}: choose one of {allowed}")
         self.net, self.loss_name, self.target_kind = net, loss, target
+        self.double = double
         self.actor = QValueActor(
             module=net,
             in_keys=["observation"],
@@ -252,6 +314,7 @@ class DQNLearner:
             self.actor,
             loss_function="l2" if loss == "half_l2" else loss,
             delay_value=target != "none",
+            double_dqn=double,
             action_space="categorical",
             reduction="none",
         )
@@ -276,6 +339,27 @@ class DQNLearner:
         self.steps = 0
         self._loss_fn = torch.compile(self._loss_of, dynamic=False) if compile else self._loss_of
 
+    @torch.no_grad()
+    def keep(self, positions: torch.Tensor) -> None:
+        """Keep only the networks at `positions` [K] (ascending) of the stack: their weights,
+        Adam's moments and the target network's weights; the others are gone. With positions
+        from `keep_layout` the kept networks train on exactly as they would in the whole
+        stack (tests/test_dqn.py)."""
+        target = self.target_params() or {}
+        for name, p in self.net.named_parameters():
+            p.data = p.data.index_select(0, positions)
+            state = self.optim.state.get(p, {})
+            for k in ("exp_avg", "exp_avg_sq"):
+                if k in state:
+                    state[k] = state[k].index_select(0, positions)
+            if name in target:
+                target[name].data = target[name].data.index_select(0, positions)
+        self.net.n_nets = int(positions.shape[0])
+
+    def layout_sizes(self) -> list[int]:
+        """Elements per network of each stacked parameter (for `keep_layout`)."""
+        return [p[0].numel() for p in self.net.parameters()]
+
     def target_params(self) -> dict[str, torch.Tensor] | None:
         """The target network's parameters as the tensors TorchRL keeps (name -> [N, ...]),
         updated in place by the updater; None without a target network."""
@@ -289,8 +373,13 @@ class DQNLearner:
         pred = torch.gather(self.net(s), -1, a[..., None]).squeeze(-1)
         with torch.no_grad():
             next_q = self.net(s_next, target_params)
-            # QValueActor's chosen_action_value: the Q of the argmax action, i.e. the max.
-            next_value = next_q.amax(-1, keepdim=True)
+            if self.double:
+                # Double DQN: the online network picks the action, the target values it.
+                pick = self.net(s_next).argmax(-1, keepdim=True)
+                next_value = next_q.gather(-1, pick)
+            else:
+                # QValueActor's chosen_action_value: the Q of the argmax action, the max.
+                next_value = next_q.amax(-1, keepdim=True)
             not_terminated = (~stop[..., None]).int()
             target = (r[..., None] + self.gamma * not_terminated * next_value).squeeze(-1)
         if self.loss_name == "smooth_l1":
@@ -345,9 +434,12 @@ class DQNLearner:
         return loss.detach()
 
     @torch.no_grad()
-    def q_values(self, s: torch.Tensor) -> torch.Tensor:
-        """[N] states -> [N, 4] online Q-values (one state per network: its row only)."""
-        return self.net(s[:, None])[:, 0]
+    def q_values(self, s: torch.Tensor, nets: torch.Tensor | None = None) -> torch.Tensor:
+        """[n] states -> [n, 4] online Q-values (one state per network: its row only);
+        nets [n]: the network of each state (default: state i is network i's)."""
+        if nets is None:
+            return self.net(s[:, None])[:, 0]
+        return self.net.rows(s[:, None], nets)[:, 0]
 
     def target_net(self) -> dict[str, torch.Tensor]:
         """The target network's parameters (name -> [N, ...]); the online network's without

@@ -254,12 +254,18 @@ def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
         ("reward_scale", 0.0, "--dqn.reward-scale"),
         ("mode", "trial", "--mode trial"),
         ("explore_trials", -1, "--dqn.explore-trials"),
+        ("updates", 0, "--dqn.updates"),
         ("model", "dense", "--model dense"),
     ],
 )
 def test_bad_config_values_raise_a_config_error_naming_the_flag(field, value, words):
     with pytest.raises(ConfigError, match=words):
         dqn_config(agents="0,0:4,0", **{field: value})
+
+
+def test_double_dqn_without_a_target_network_is_refused():
+    with pytest.raises(ConfigError, match="--dqn.double needs a target network"):
+        dqn_config(agents="0,0:4,0", double=True, target="none")
 
 
 # --- kshare run --learner dqn -------------------------------------------------------------
@@ -488,8 +494,7 @@ def test_the_sharing_verdicts_follow_the_intervals():
 
 def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(tiny_map):
     # Agent 1 alone, and agent 1 batched with a second agent that needs many more steps:
-    # the batch trains every network until the slow agent is done, yet final.pt's q and
-    # weights of agent 1 are its network at the end of its own last trial.
+    # final.pt's q and weights of agent 1 are its network at the end of its own last trial.
     # Constant epsilon (explore_trials 0) keeps the slow agent slow, so the batch trains on.
     kw = dict(
         map=tiny_map,
@@ -511,8 +516,88 @@ def test_final_q_is_each_agents_network_when_it_finished_whatever_the_others_do(
     assert both.learner.dqn.steps > alone.learner.dqn.steps  # it trained on after agent 1
     torch.testing.assert_close(b[1]["q"][0, 0], a[1]["q"][0, 0])
     torch.testing.assert_close(b[1]["weights"]["w1"][0], a[1]["weights"]["w1"][0])
-    live = both.learner.dqn.net.all_states()[0] / 0.01
-    assert not torch.allclose(live, b[1]["q"][0, 0])  # it did train on after finishing
+    # Agent 1 finished first: it trained no more (two networks: keep_layout keeps both
+    # in the stack, agent 1's as padding; its final q is the frozen one).
+    assert bool(both.learner.done[0])
+
+
+def _train(learner: DQNLearner, n: int, steps: int, gen: torch.Generator, keep=None):
+    """`steps` updates of `learner` on random minibatches for n networks (rows `keep` of
+    each minibatch when the learner holds only those)."""
+    for _ in range(steps):
+        s = torch.randint(0, 15, (n, 8), generator=gen)
+        a = torch.randint(0, 4, (n, 8), generator=gen)
+        r = torch.randn(n, 8, generator=gen)
+        s2 = torch.randint(0, 15, (n, 8), generator=gen)
+        stop = torch.rand(n, 8, generator=gen) < 0.2
+        w = torch.rand(n, 8, generator=gen) < 0.8
+        batch = (s, a, r, s2, stop, w)
+        learner.update(*(batch if keep is None else [x[keep] for x in batch]))
+
+
+@pytest.mark.parametrize("n", [7, 8, 13])
+def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n):
+    # Fused Adam's last numel % 16 elements of a parameter round differently (its scalar
+    # path): b1 [n, 1, 4] of 7 or 13 networks has such a tail. keep_layout keeps it in place.
+    from kshare_torch.dqn import keep_layout
+
+    def learner():
+        torch.manual_seed(0)
+        return DQNLearner(BatchedQNet(n, 15, 5, (16,)), gamma=0.9, lr=1e-2)
+
+    whole, part = learner(), learner()
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    _train(whole, n, 10, g1)
+    _train(part, n, 10, g2)
+    want = torch.ones(n, dtype=torch.bool)
+    want[:4] = False
+    keep = keep_layout(want, part.layout_sizes())
+    assert keep.shape[0] < n and bool(torch.isin(want.nonzero()[:, 0], keep).all())
+    part.keep(keep)
+    _train(whole, n, 30, g1)
+    _train(part, n, 30, g2, keep)
+    full = dict(whole.net.named_parameters())
+    for k, v in part.net.named_parameters():
+        assert torch.equal(v, full[k][keep]), k
+    for k, v in part.target_net().items():
+        if k != "xy":  # the state encoding buffer, not per network
+            assert torch.equal(v, whole.target_net()[k][keep]), k
+
+
+def test_dropping_finished_agents_changes_no_result(tiny_map):
+    # Agents that finish at different times: the engine compacts and the plug-in drops the
+    # finished networks; the trials and final.pt equal training every network to the end.
+    kw = dict(map=tiny_map, slip=0.0, runs=2, trials=5, step_cap=40, p=0.5, hidden=(16,),
+              train_every=1, agents="0,0:1,0;0,2:4,0;4,2:0,0")  # fmt: skip
+
+    def run(drop: bool):
+        batch = DQNBatch(dqn_config(**kw))
+        if not drop:
+            batch.learner._drop = lambda rows: None
+        batch.run(sync_every=16, compact=drop)
+        return batch, batch.member_results(batch.members[0])
+
+    (kept, a), (dropped, b) = run(False), run(True)
+    assert dropped.learner.held.numel() < kept.learner.held.numel()
+    for k in a[0]:
+        assert torch.equal(a[0][k], b[0][k]), k
+    assert torch.equal(a[1]["q"], b[1]["q"])
+    for k in a[1]["weights"]:
+        assert torch.equal(a[1]["weights"][k], b[1]["weights"][k]), k
+    assert kept.learner.dqn.steps == dropped.learner.dqn.steps
+
+    # A checkpoint taken after some networks were dropped resumes to the same results.
+    cut = DQNBatch(dqn_config(**kw))
+    while cut.learner.held.numel() == cut.n_rows:
+        cut.step()
+    resumed = DQNBatch(dqn_config(**kw))
+    resumed.load_state_dict(cut.state_dict())
+    assert resumed.learner.held.tolist() == cut.learner.held.tolist()
+    resumed.run(sync_every=16)
+    c = resumed.member_results(resumed.members[0])
+    for k in a[0]:
+        assert torch.equal(a[0][k], c[0][k]), k
+    assert torch.equal(a[1]["q"], c[1]["q"])
 
 
 def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp_path):

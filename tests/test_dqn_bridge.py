@@ -137,8 +137,9 @@ def test_the_bridge_test_fails_when_the_network_is_not_the_table(small_map, over
         dict(loss="smooth_l1", target="soft"),
         dict(loss="l2", target="hard", target_interval=2),
         dict(loss="half_l2", target="none", optimizer="sgd"),
+        dict(loss="smooth_l1", target="soft", double=True),
     ],
-    ids=["huber-soft-adam", "l2-hard-adam", "half_l2-none-sgd"],
+    ids=["huber-soft-adam", "l2-hard-adam", "half_l2-none-sgd", "double-dqn"],
 )
 @pytest.mark.parametrize("hidden", [(16,), ()])
 def test_the_direct_update_equals_the_update_through_torchrl_bitwise(kw, hidden):

@@ -90,6 +90,12 @@ class DQNSettings:
     nothing measurable (the update's time is Adam's and the target's passes over the
     weights) and costs seconds to compile; its float rounding is inductor's, so results
     differ from uncompiled ones in the last bits. benchmarks/dqn_bench.py --compile."""
+    double: bool = False
+    """Double DQN: the TD target's next action is the online network's argmax, valued by the
+    target network (TorchRL's DQNLoss double_dqn); False: the target network's max."""
+    updates: int = 1
+    """Gradient steps every train_every ticks (the replay ratio is updates / train_every
+    gradient steps per tick), each on its own minibatch."""
     explore_trials: int = 10
     """Real trials over which each agent's epsilon falls linearly from 1 to --epsilon (0: off,
     --epsilon throughout). Without it most agents on puddle25 stay at the step cap (the
@@ -149,6 +155,11 @@ class DQNSettings:
                 (
                     self.reward_scale > 0 and math.isfinite(self.reward_scale),
                     f"--dqn.reward-scale {self.reward_scale}: must be > 0",
+                ),
+                (self.updates >= 1, f"--dqn.updates {self.updates}: must be at least 1"),
+                (
+                    not (self.double and self.target == "none"),
+                    "--dqn.double needs a target network: --dqn.target soft or hard",
                 ),
                 (
                     self.explore_trials >= 0,
