@@ -114,14 +114,7 @@ def run_rank(
     _gather_home_rows(batch, world)
     if rank == 0:
         cols, final = batch.member_results(batch.members[0])
-        summary = {
-            "wall_seconds": wall,
-            "batch_rows": batch.n_rows,
-            "ticks": batch.tick,
-            "real_steps": int(cols["steps"].sum()),
-            "imaginary_steps": int(cols["imaginary_steps"].sum()),
-            "processes": world,
-        }
+        summary = {**batch.summary(cols, wall), "processes": world}
         write_run(out, run_config_dict(cfg, batch.world), trials_frame(cols), final, summary)
     dist.barrier()
     path.unlink(missing_ok=True)

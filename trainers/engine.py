@@ -522,6 +522,17 @@ class Batch:
 
     # --- results ---------------------------------------------------------------------------
 
+    def summary(self, cols: dict[str, torch.Tensor], wall: float) -> dict:
+        """summary.json's entries for one config's trial columns (`member_results`)."""
+        return {
+            "wall_seconds": wall,
+            "batch_rows": self.n_rows,
+            "ticks": self.tick,
+            "real_steps": int(cols["steps"].sum()),
+            "imaginary_steps": int(cols["imaginary_steps"].sum()),
+            **self.learner.summary(),
+        }
+
     def row_tables(self) -> dict[str, torch.Tensor]:
         """The tables that hold one entry per batch row in dim 0 (views): what a row's
         process must hand over for the results (trainers/distributed.py)."""

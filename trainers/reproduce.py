@@ -181,6 +181,29 @@ def sensitivity_points(cfg: ReproduceConfig) -> tuple[dict[str, ResolvedConfig],
     return folders, points
 
 
+def _train_missing(folders: dict, root: Path, cfg, desc: str, workers: int) -> list[str]:
+    """Train the study's folders (name -> config) that are not complete with the same
+    settings (all with --force) in one batched call; returns their names."""
+    from trainers import sweep
+
+    todo = [
+        f
+        for f, c in folders.items()
+        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
+    ]
+    if todo:
+        make_folder(root)
+        train_many(
+            [folders[f] for f in todo],
+            [root / f for f in todo],
+            cfg.progress,
+            desc=desc,
+            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
+            workers=workers,
+        )
+    return todo
+
+
 def run_sensitivity(cfg: ReproduceConfig, out: Path, workers: int) -> int:
     """Train the sensitivity study's missing folders under out/sensitivity (all in one
     `train_many` call, so points batch and share the cores), then write its table
@@ -193,21 +216,7 @@ def run_sensitivity(cfg: ReproduceConfig, out: Path, workers: int) -> int:
 
     root = out / SENSITIVITY_DIR
     folders, points = sensitivity_points(cfg)
-    todo = [
-        f
-        for f, c in folders.items()
-        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
-    ]
-    if todo:
-        make_folder(root)
-        train_many(
-            [folders[f] for f in todo],
-            [root / f for f in todo],
-            cfg.progress,
-            desc="sensitivity",
-            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
-            workers=workers,
-        )
+    todo = _train_missing(folders, root, cfg, "sensitivity", workers)
     measures = {f: sweep.point_measures(root / f) for f in folders}
     rows = [
         measures[pt["folder"]].assign(**{k: pt[k] for k in ("case", "field", "value", "default")})
@@ -292,25 +301,10 @@ def run_readings(cfg: ReproduceConfig, out: Path, workers: int) -> int:
     from kshare_torch.optimality import snapshot_value_ratios
     from kshare_torch.report import READINGS_CSV
     from kshare_torch.runs import load_run
-    from trainers import sweep
 
     root = out / READINGS_DIR
     folders = reading_configs(cfg)
-    todo = [
-        f
-        for f, c in folders.items()
-        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
-    ]
-    if todo:
-        make_folder(root)
-        train_many(
-            [folders[f] for f in todo],
-            [root / f for f in todo],
-            cfg.progress,
-            desc="readings",
-            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
-            workers=workers,
-        )
+    todo = _train_missing(folders, root, cfg, "readings", workers)
     if todo or not (root / READINGS_CSV).is_file():
         parts = []
         for f in folders:

@@ -143,14 +143,7 @@ def _train_lane(
         wall = elapsed + time.perf_counter() - t0
         for i, m in zip(members, batch.members, strict=True):
             cols, final = batch.member_results(m)
-            summary = {
-                "wall_seconds": wall,
-                "batch_rows": batch.n_rows,
-                "ticks": batch.tick,
-                "real_steps": int(cols["steps"].sum()),
-                "imaginary_steps": int(cols["imaginary_steps"].sum()),
-                **batch.learner.summary(),
-            }
+            summary = batch.summary(cols, wall)
             write_run(
                 outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final, summary
             )
