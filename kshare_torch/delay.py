@@ -88,6 +88,14 @@ class Pending:
             )  # fmt: skip
         self.valid.zero_()
 
+    def flush_rows(self, model: SlotModel, j: int, rows: torch.Tensor) -> None:
+        """Apply entry j of `rows` (batch rows in agent order) to the base (the fused
+        engine's exchange for groups that have finished, trainers.fused)."""
+        model.observe_pairs(
+            self.pair[j, rows], self.agent_pair[j, rows], self.s_next[j, rows],
+            self.r_common[j, rows], self.r_task[j, rows], self.valid[j, rows],
+        )  # fmt: skip
+
     # --- the agent's own view: the base and its pending rows -----------------------------
 
     def _mine(self, cur: int, rows: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
@@ -126,9 +134,13 @@ class Pending:
         pc = self.r_common[:cur, rows].transpose(0, 1)  # [n, cur, kinds]
         pt = self.r_task[:cur, rows].transpose(0, 1)
         decay = self.eta_powers[c][:, None]
-        view_c = decay * r_c + (w[:, :, None] * pc).sum(1)
-        view_t = decay * r_t + (w[:, :, None] * pt).sum(1)
-        reward = torch.where(c > 0, view_c.sum(1) + view_t.sum(1), base.reward)
+        # The sum over entries as a cumsum: on the CPU it adds left to right in double and
+        # rounds once, an order the fused engine can repeat exactly (a sum's order is not).
+        view_c = decay * r_c + (w[:, :, None] * pc).cumsum(1)[:, -1]
+        view_t = decay * r_t + (w[:, :, None] * pt).cumsum(1)[:, -1]
+        # The view's s_next may be a base successor other than the base sample's, so the
+        # reward is always the view's (with no matching entries it is R_base exactly).
+        reward = view_c.sum(1) + view_t.sum(1)
         observed = base.observed | match.any(0)
         changed = match.any(0)
         return PairSample(

@@ -10,6 +10,7 @@ from kshare_torch.delay import Pending
 from kshare_torch.models import SlotModel
 from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
+from trainers.fused import FusedEngine
 
 SMALL = dict(case=6, runs=1, trials=4, step_cap=100, seed=1, engine="torch")
 
@@ -21,6 +22,7 @@ def _run(**kw) -> Batch:
 
 
 def test_k_1_is_the_every_tick_sharing_and_larger_k_changes_what_agents_see():
+    # The torch engine here; tests/test_fused.py finds the fused one equal to it for K > 1.
     base, one, ten = _run(), _run(share_every=1), _run(share_every=10)
     assert torch.equal(base.metrics, one.metrics) and torch.equal(base.learner.q, one.learner.q)
     assert not torch.equal(base.metrics, ten.metrics)
@@ -30,6 +32,17 @@ def test_agents_alone_in_their_group_are_unaffected_by_k():
     alone, late = _run(groups="none"), _run(groups="none", share_every=25)
     assert torch.equal(alone.metrics, late.metrics)
     assert torch.equal(alone.learner.q, late.learner.q)
+    # and in the fused engine, over more trials
+    more = dict(groups="none", trials=30, step_cap=1000, engine="fused")
+    alone, late = _run_fused(**more), _run_fused(share_every=25, **more)
+    assert torch.equal(alone.metrics, late.metrics)
+    assert torch.equal(alone.learner.q, late.learner.q)
+
+
+def _run_fused(**kw) -> Batch:
+    batch = Batch([TrainConfig(**{**SMALL, **kw}).resolved()])
+    FusedEngine(batch).run()
+    return batch
 
 
 def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
@@ -62,6 +75,32 @@ def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
     assert torch.equal(cov, base.coverage(group))  # the pair was seen already: no new pair
 
 
+def test_the_views_reward_is_the_one_of_the_views_successor():
+    # Base successors 2 and 3 (one count each); agent 0's two own rows go to a new s' = 5.
+    # At u = 0.3 the view draws s' = 3 (target 1 of 4) where the base alone draws s' = 2.
+    S, eta = 6, 0.9
+    group = torch.tensor([0, 0])
+    base = SlotModel(group, S, S * 4, eta, 1, 1)
+    both = torch.tensor([True, True])
+    base.observe(torch.tensor([1, 1]), torch.tensor([2, 2]), torch.tensor([2, 3]),
+                 torch.tensor([[-1.0], [-2.0]]), torch.tensor([[0.5], [0.25]]), both)  # fmt: skip
+    pending = Pending(4, 2, 1, 1, eta, "cpu")
+    rows = torch.tensor([0, 1])
+    pair = base.pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
+    agent_pair = base.agent_pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
+    mask = torch.tensor([True, False])
+    for j in range(2):
+        pending.record(j, rows, pair, agent_pair, torch.tensor([5, 0]),
+                       torch.tensor([[-4.0], [0.0]]), torch.tensor([[1.0], [0.0]]), mask)  # fmt: skip
+    u = torch.tensor([0.3, 0.3])
+    got = pending.sample(base, 2, rows, pair, agent_pair, u)
+    plain = base.sample_pairs(pair, agent_pair, u)
+    assert int(plain.s_next[0]) == 2 and int(got.s_next[0]) == 3
+    # R_hat(1, 2 -> 3) of agent 0's view: the common average (agent 1's -2.0, eta-weighted
+    # from 0) and agent 0's task average of that cell (0: agent 0 never saw s' = 3).
+    assert float(got.reward[0]) == float(base.common[pair[0] * base.slots + 1, 0])
+
+
 def test_a_checkpoint_in_the_middle_of_a_period_resumes_to_the_same_result():
     whole = _run(share_every=7)
     part = Batch([TrainConfig(**SMALL, share_every=7).resolved()])
@@ -84,7 +123,6 @@ def test_a_checkpoint_in_the_middle_of_a_period_resumes_to_the_same_result():
         (dict(share_every=0), "must be >= 1"),
         (dict(share_every=5, learner="q"), "--learner q"),
         (dict(share_every=5, model="dense"), "--model slot"),
-        (dict(share_every=5, engine="fused"), "--engine fused --share-every 5"),
     ],
 )
 def test_bad_sharing_periods_are_refused_with_the_reason(kw, words):
@@ -92,6 +130,6 @@ def test_bad_sharing_periods_are_refused_with_the_reason(kw, words):
         TrainConfig(case=6, **kw).resolved()
 
 
-def test_auto_picks_the_torch_engine_for_k_above_1():
-    assert TrainConfig(case=6, share_every=10).resolved().engine == "torch"
-    assert TrainConfig(case=6).resolved().engine == "fused"
+def test_auto_picks_the_fused_engine_for_k_above_1_too():
+    assert TrainConfig(case=6, share_every=10).resolved().engine == "fused"
+    assert TrainConfig(case=6, share_every=10, engine="torch").resolved().engine == "torch"

@@ -63,6 +63,13 @@ def _configs() -> dict[str, TrainConfig]:
         q_snapshot_trials=(1, 2), **MAZE,
     )  # fmt: skip
     cfgs["maze_dyna_q_at"] = TrainConfig(learner="dyna", q_snapshot_trials=(2, 3), **MAZE)
+    # Sharing every K ticks (issue 14): views of pending rows, exchanges, groups that finish
+    # in the middle of a period (case 5: two groups per run end at different ticks).
+    cfgs["case6_every7"] = TrainConfig(case=6, share_every=7, **SMALL)
+    cfgs["case5_every10_trial"] = TrainConfig(case=5, share_every=10, mode="trial", **SMALL)
+    cfgs["case4_every300"] = TrainConfig(
+        case=4, share_every=300, runs=1, trials=2, step_cap=100, seed=3
+    )
     return cfgs
 
 
@@ -109,6 +116,33 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
     expected, got = _state(whole), _state(resumed)
     for key, value in expected.items():
         assert torch.equal(got[key], value), key
+
+
+@pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
+def test_a_checkpoint_in_the_middle_of_a_sharing_period_resumes_in_the_other_engine(first, then):
+    """Sharing every K = 10 ticks: 768 ticks leave 8 entries pending per agent; with 2 trials
+    a group of case 5 ends before the other, so the exchange of its last rows is made up."""
+    cfgs = [TrainConfig(case=5, share_every=10, runs=1, trials=3, step_cap=100, seed=5).resolved()]
+    whole = Batch(cfgs)
+    whole.run()
+    part = Batch(cfgs)
+    if first == "torch":
+        for _ in range(3 * 256):
+            part.step()
+    else:
+        FusedEngine(part).ticks(3 * 256)
+    assert part.learner.cur == 3 * 256 % 10
+    state = part.state_dict()
+    resumed = Batch(cfgs)
+    resumed.load_state_dict(state)
+    if then == "torch":
+        resumed.run()
+    else:
+        FusedEngine(resumed).run()
+    expected, got = _state(whole), _state(resumed)
+    for key, value in expected.items():
+        assert torch.equal(got[key], value), key
+    assert resumed.learner.cur == whole.learner.cur
 
 
 @pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])

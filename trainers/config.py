@@ -216,8 +216,8 @@ class TrainConfig:
     share_every: int = 1
     """K: ticks between the exchanges of a group's model (issue 14). An agent's own real
     observations enter its view at once, the other members' at the next exchange, every K
-    ticks (kshare_torch/delay.py); 1 is the paper's reading (every tick). K > 1 runs on the
-    torch engine with the slot model."""
+    ticks (kshare_torch/delay.py); 1 is the paper's reading (every tick). K > 1 needs the
+    slot model; both engines run it, byte-identically."""
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
     paper's wording) or expected (the expectation over P_hat; trainers/plugins/expected.py;
@@ -363,14 +363,8 @@ class ResolvedConfig(TrainConfig):
                         f"--share-every {self.share_every}: delayed sharing uses the slot "
                         "model; use --model slot",
                     ),
-                    (
-                        self.engine != "fused",
-                        f"--engine fused --share-every {self.share_every}: the fused engine "
-                        "shares every tick; use --engine torch or auto",
-                    ),
                 ]
             )
-            engine = "torch" if engine == "auto" else engine
         if name == "kshare-expected" and self.model == "dense":
             if engine == "fused":
                 raise ConfigError(

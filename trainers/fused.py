@@ -13,7 +13,11 @@ float32 operation order everywhere:
   `kshare_torch.sharing.combine_rows` (eta^m old + sum_j (1 - eta) eta^(m-1-j) r_j, the sum
   in agent order), and new successors taking slots in increasing s' within a tick;
 - the world's step from `envs.world.kernel_tables` (next_state, slip and puddle thresholds,
-  puddle values, goal reward), so no rule of the world is written here as a constant.
+  puddle values, goal reward), so no rule of the world is written here as a constant;
+- sharing every K ticks (`kshare_torch.delay`): a group's real rows wait in the pending
+  tables and enter the model after the period's last tick, tick by tick; an agent's view adds
+  its own entries (eq. 4's closed form summed left to right in double, as the torch
+  engine's cumsum), found through a per-(row, pair) chain of entries, not a scan.
 
 Parallelism: the rows of one (config, run) form a block that never touches another block's
 tables (groups never span runs), so blocks run side by side (`prange`) and each block runs
@@ -244,6 +248,126 @@ def _sample(kind, pair, agent_pair, u, successor, count, pair_count, common, tas
 
 
 @njit(cache=True, _nrt=False)
+def _sample_view(n, tick, pair, agent_pair, u, successor, count, pair_count, common, task,
+                 S, P, hits):  # fmt: skip
+    """`kshare_torch.delay.Pending.sample` for one row: the model's imaginary step from the
+    row's view, the base (last exchange) plus its own pending entries of this period.
+    Returns (observed, s_next, reward); hits is scratch space of K entries."""
+    K, p_next, p_common, p_task, p_eta, one_minus_eta = P[0], P[3], P[4], P[5], P[7], P[9]
+    link_head, link_prev = P[10], P[11]
+    # The row's entries on this pair, newest first along the links, then in entry order.
+    period_start = tick - tick % K
+    n_match = 0
+    h = link_head[agent_pair]  # the row's own (s, a) index
+    while h >= period_start:
+        j = h % K
+        hits[n_match] = j
+        n_match += 1
+        h = link_prev[j, n]
+    for i in range(n_match // 2):
+        hits[i], hits[n_match - 1 - i] = hits[n_match - 1 - i], hits[i]
+    if n_match == 0:  # the base's sample exactly
+        if pair_count[pair] == 0:
+            return False, 0, np.float32(0.0)
+        observed, s_next, _, reward = _sample(
+            SLOT, pair, agent_pair, u, successor, count, pair_count, common, task, S
+        )
+        return observed, s_next, reward
+    width = successor.shape[1]
+    total = n_match
+    for k in range(width):
+        total += count[pair * width + k]
+    target = min(int(u * np.float32(total)), max(total - 1, 0))
+    # The candidates (base successors and own pending successors) in increasing s'.
+    cumulative, previous, s_next = 0, -1, 0
+    while True:
+        v = -1
+        for k in range(width):
+            sk = successor[pair, k]
+            if sk > previous and (v < 0 or sk < v):
+                v = sk
+        for i in range(n_match):
+            sj = p_next[hits[i], n]
+            if sj > previous and (v < 0 or sj < v):
+                v = sj
+        if v < 0:  # counts and successors disagree: never with the model's own writes
+            return False, 0, np.float32(0.0)
+        for k in range(width):
+            if successor[pair, k] == v:
+                cumulative += count[pair * width + k]
+        for i in range(n_match):
+            if p_next[hits[i], n] == v:
+                cumulative += 1
+        if cumulative > target:
+            s_next = v
+            break
+        previous = v
+    # The view's averages of (pair, s_next): the base's slot (0 when new to the base) and the
+    # matching entries in their order, eq. 4 in closed form, summed left to right in double
+    # as the torch engine's cumsum does.
+    r_c, r_t = np.float32(0.0), np.float32(0.0)
+    for k in range(width):
+        if successor[pair, k] == s_next:
+            r_c = common[pair * width + k, 0]
+            r_t = task[agent_pair * width + k, 0]
+            break
+    c = 0
+    for i in range(n_match):
+        if p_next[hits[i], n] == s_next:
+            c += 1
+    sum_c, sum_t, pos = 0.0, 0.0, 0
+    for i in range(n_match):
+        j = hits[i]
+        if p_next[j, n] == s_next:
+            weight = one_minus_eta * p_eta[c - 1 - pos]
+            sum_c += np.float64(weight * p_common[j, n, 0])
+            sum_t += np.float64(weight * p_task[j, n, 0])
+            pos += 1
+    view_c = p_eta[c] * r_c + np.float32(sum_c)
+    view_t = p_eta[c] * r_t + np.float32(sum_t)
+    return True, s_next, view_c + view_t
+
+
+@njit(cache=True)
+def _link_pending(tick, S, group, p_pair, p_valid, link_head, link_prev):
+    """The fused engine's index of the pending rows: link_head[n * S * 4 + s * 4 + a] is the
+    tick of row n's newest entry on (s, a) and link_prev[j, n] the tick of the entry before
+    entry j on the same pair (older than the period start: none), so a view reads only its
+    matching entries. Built from the tables at `tick` (the kernel keeps it up to date)."""
+    K = p_pair.shape[0]
+    period_start = tick - tick % K
+    link_head[:] = -1
+    for j in range(tick % K):
+        for n in range(p_pair.shape[1]):
+            if p_valid[j, n]:
+                local = n * S * 4 + p_pair[j, n] - group[n] * S * 4
+                link_prev[j, n] = link_head[local]
+                link_head[local] = period_start + j
+
+
+@njit(cache=True, _nrt=False)
+def _coverage_view(n, cur, g, pair_count, pairs_seen, valid_pairs, P, hits):
+    """`kshare_torch.delay.Pending.coverage` for one row: the base's pairs seen plus the
+    row's own pending pairs new to the base, each counted once."""
+    p_pair, p_valid = P[1], P[6]
+    m = 0
+    for j in range(cur):
+        if p_valid[j, n] and pair_count[p_pair[j, n]] == 0:
+            hits[m] = p_pair[j, n]
+            m += 1
+    extra = 0
+    for i in range(m):
+        first = True
+        for k in range(i):
+            if hits[k] == hits[i]:
+                first = False
+                break
+        if first:
+            extra += 1
+    return np.float32(pairs_seen[g] + extra) / valid_pairs
+
+
+@njit(cache=True, _nrt=False)
 def _plan(
     n,
     x,
@@ -284,9 +408,13 @@ def _plan(
 
 
 @njit(cache=True)
-def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
+def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
     """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
-    returns 1 + the last tick in which a row of the block acted (tick0 if none did)."""
+    returns 1 + the last tick in which a row of the block acted (tick0 if none did).
+
+    P: the pending tables of sharing every K ticks (`kshare_torch.delay.Pending`); a block
+    of more than one agent then records its real rows there and applies every row of the
+    period, tick by tick, after the K-th tick."""
     (
         key,
         start,
@@ -335,6 +463,11 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
     d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
     decay, alpha_count, alpha_t, one_minus_t, expected, q_at, q_slot = E
     has_q_at = q_slot.shape[0] > 1
+    K = P[0]
+    p_pair, p_agent_pair, p_next, p_common, p_task, p_valid = P[1], P[2], P[3], P[4], P[5], P[6]
+    delayed = K > 1 and not P[8][rows[0]]  # P[8]: alone in the group (shares with no one)
+    link_head, link_prev = P[10], P[11]  # each row's entries per pair (see _link_pending)
+    hits = np.empty(K, dtype=np.int64)
     table = S * 4
     has_model = kind == SLOT or kind == DENSE
     n_rows = rows.shape[0]
@@ -353,6 +486,7 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
     for t in range(salts.shape[0]):
         tick = tick0 + t
         salt = salts[t]
+        cur = tick % K  # the tick's place in the sharing period (entries pending before it)
         n_obs = 0
         any_active = False
         for i in range(n_rows):
@@ -398,7 +532,16 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
                 _q_update(q, qi, r_real, n * S + s_next, term, keep, step, gamma)
                 if has_model:
                     im_s[n] = ims
-                    if uses_model[n]:
+                    if uses_model[n] and delayed:  # pending until the exchange
+                        p_pair[cur, n] = (group[n] * S + x) * 4 + a
+                        p_agent_pair[cur, n] = qi
+                        p_next[cur, n] = s_next
+                        p_common[cur, n, 0] = r_puddle if _COMMON_KIND == _PUDDLE else r_goal
+                        p_task[cur, n, 0] = r_goal if _TASK_KIND == _GOAL else r_puddle
+                        p_valid[cur, n] = True
+                        link_prev[cur, n] = link_head[qi]
+                        link_head[qi] = tick
+                    elif uses_model[n]:
                         ob_row[n_obs] = n
                         ob_pair[n_obs] = (group[n] * S + x) * 4 + a
                         ob_agent_pair[n_obs] = qi
@@ -450,7 +593,23 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
                 # An unobserved pair ends the rollout: no draw needed (early in learning more
                 # than half of the imaginary steps end so).
                 observed, s_im, r_im = pair_count[pair] > 0, 0, np.float32(0.0)
-                if observed:
+                if delayed and cur > 0:
+                    observed, s_im, r_im = _sample_view(
+                        n,
+                        tick,
+                        pair,
+                        qi,
+                        _uniform(base, purpose_key[U_MODEL]),
+                        successor,
+                        count,
+                        pair_count,
+                        common,
+                        task,
+                        S,
+                        P,
+                        hits,
+                    )
+                elif observed:
                     observed, s_im, _, r_im = _sample(
                         kind,
                         pair,
@@ -496,7 +655,27 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
         # `SlotModel.observe_pairs` / `DenseModel.observe_pairs` and `_ModelBase._apply` do.
         # Written out here, not called: a numba call with this many array arguments costs
         # ~100 ns (reference counts), more than the work itself.
-        if n_obs:
+        # Sharing every K ticks: after the period's last tick every pending row enters the
+        # model, tick by tick (one pass per tick of the period), then the entries are cleared.
+        passes = 1 if n_obs else 0
+        if delayed:
+            passes = K if (tick + 1) % K == 0 else 0
+        for jj in range(passes):
+            if delayed:
+                n_obs = 0
+                for i in range(n_rows):
+                    n = rows[i]
+                    if p_valid[jj, n]:
+                        ob_row[n_obs] = n
+                        ob_pair[n_obs] = p_pair[jj, n]
+                        ob_agent_pair[n_obs] = p_agent_pair[jj, n]
+                        ob_next[n_obs] = p_next[jj, n]
+                        ob_common[n_obs] = p_common[jj, n, 0]
+                        ob_task[n_obs] = p_task[jj, n, 0]
+                        n_obs += 1
+                        p_valid[jj, n] = False
+                if n_obs == 0:
+                    continue
             width = successor.shape[1] if kind == SLOT else S
             for j in range(n_obs):
                 ob_ok[j] = True
@@ -586,7 +765,11 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
                 continue
             n = rows[i]
             acc[n, 3] = 1.0 if ended_term[i] else 0.0
-            if has_model:
+            if delayed and (tick + 1) % K > 0:  # the row's view (after this tick's entry)
+                acc[n, 5] = _coverage_view(
+                    n, (tick + 1) % K, group[n], pair_count, pairs_seen, valid_pairs, P, hits
+                )
+            elif has_model:
                 acc[n, 5] = np.float32(pairs_seen[group[n]]) / valid_pairs
             elif kind == DYNA:
                 acc[n, 5] = np.float32(n_visited[n]) / valid_pairs
@@ -609,18 +792,19 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E):
 
 
 @njit(cache=True, parallel=True)
-def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E):
+def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E, P):
     """Every block for n_ticks ticks from tick0; block b is the rows
-    order[blocks[b]:blocks[b + 1]]. Returns 1 + the last tick any row acted in."""
+    order[blocks[b]:blocks[b + 1]]. Returns [blocks] 1 + the last tick a row of each block
+    acted in (tick0 if none did)."""
     last = np.empty(blocks.shape[0] - 1, dtype=np.int64)
     salts = np.empty(n_ticks, dtype=np.int64)  # once per call, not once per block
     for t in range(n_ticks):
         salts[t] = _tick_salt(tick0 + t)
     for b in prange(blocks.shape[0] - 1):
         last[b] = _run_block(
-            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm, E
+            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm, E, P
         )
-    return last.max()
+    return last
 
 
 # --- the driver -----------------------------------------------------------------------------
@@ -785,11 +969,54 @@ class FusedEngine:
             _np(learner.q_at.view(-1)) if learner.q_at is not None else np.zeros(1, np.float32),
             _np(learner.q_slot) if learner.q_slot is not None else empty_i,
         )
+        pend = getattr(learner, "pending", None)
+        self.pending = pend
+        if pend is not None:  # sharing every K > 1 ticks (kshare_torch.delay)
+            self.P = (
+                pend.K,
+                _np(pend.pair),
+                _np(pend.agent_pair),
+                _np(pend.s_next),
+                _np(pend.r_common),
+                _np(pend.r_task),
+                _np(pend.valid),
+                _np(pend.eta_powers),
+                _np(st["alone"]),
+                f32(1 - cfg.eta),
+                np.full(batch.n_rows * S * 4, -1, np.int64),
+                np.full((pend.K, batch.n_rows), -1, np.int64),
+            )
+            _link_pending(batch.tick, S, self.R[3], self.P[1], self.P[6], self.P[10], self.P[11])
+            n_blocks = len(self.blocks) - 1
+            self._block_rows = [
+                torch.from_numpy(self.order[self.blocks[i] : self.blocks[i + 1]])
+                for i in range(n_blocks)
+            ]
+            self._block_last = np.full(n_blocks, -1, np.int64)
+            self._block_due = np.zeros(n_blocks, np.int64)
+            self._tick_made = batch.tick
+        else:
+            self.P = (
+                1,
+                np.zeros((1, 1), np.int64),
+                np.zeros((1, 1), np.int64),
+                np.zeros((1, 1), np.int64),
+                np.zeros((1, 1, 1), np.float32),
+                np.zeros((1, 1, 1), np.float32),
+                np.zeros((1, 1), np.bool_),
+                np.ones(2, np.float32),
+                np.ones(1, np.bool_),
+                f32(1 - cfg.eta),
+                np.zeros(1, np.int64),
+                np.zeros((1, 1), np.int64),
+            )
 
-    def ticks(self, n_ticks: int) -> int:
+    def ticks(self, n_ticks: int, catch_up: bool = True) -> int:
         """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted
-        in (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
+        in (the batch's tick moves by n_ticks, as n_ticks torch steps would). catch_up:
+        see `_catch_up` (run() calls it itself, at the tick the torch engine stops at)."""
         b = self.batch
+        tick0 = b.tick
         threads = self.threads or numba.config.NUMBA_NUM_THREADS
         previous = numba.get_num_threads()
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
@@ -808,6 +1035,7 @@ class FusedEngine:
                     self.M,
                     self.Dm,
                     self.E,
+                    self.P,
                 )
         finally:
             numba.set_num_threads(previous)
@@ -815,7 +1043,44 @@ class FusedEngine:
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st = b.state
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
-        return int(last)
+        if self.pending is not None:
+            acted = last > tick0
+            self._block_last[acted] = last[acted]
+            if catch_up:
+                self._catch_up()
+        return int(last.max())
+
+    def _catch_up(self) -> None:
+        """Sharing every K ticks: the exchanges the torch engine makes up to the batch's
+        tick for groups whose agents have all finished (the kernel stops ticking a finished
+        group, but the torch engine still exchanges their last rows when the period ends),
+        and the learner's place in the period. Exact: blocks share no tables, and a group
+        with no active agent only changes its model here."""
+        b, pend = self.batch, self.pending
+        K = pend.K
+        active, valid = b.state["active"], pend.valid
+        due_rows = []
+        for i, rows in enumerate(self._block_rows):
+            if bool(active[rows].any()) or not bool(valid[:, rows].any()):
+                continue
+            if self._block_due[i] == 0:
+                # Its rows wait for the end of the period of its last acting tick; a group
+                # that finished before this engine was made (a resume) is in the period of
+                # that tick, as every earlier period was caught up before the checkpoint.
+                last = self._block_last[i]
+                self._block_due[i] = (
+                    -(-last // K) * K if last >= 0 else (self._tick_made // K + 1) * K
+                )
+            if self._block_due[i] <= b.tick:
+                due_rows.append(rows)
+                self._block_due[i] = 0
+        if due_rows:
+            rows = torch.cat(due_rows)
+            for j in range(K):
+                if bool(valid[j, rows].any()):
+                    pend.flush_rows(b.learner.model, j, rows)
+            valid[:, rows] = False
+        b.learner.cur = b.tick % K
 
     def run(self, progress=None) -> None:
         """Tick until every agent has its trials, as `Batch.run` does (same final
@@ -825,11 +1090,13 @@ class FusedEngine:
         while b.any_active:
             t0 = time.perf_counter()
             start = b.tick
-            last = self.ticks(chunk)
+            last = self.ticks(chunk, catch_up=False)
             b.learner.check()
             if not b.any_active:
                 # The torch engine stops at the first sync after the last row finished.
                 b.tick = start + SYNC_EVERY * math.ceil((last - start) / SYNC_EVERY)
+            if self.pending is not None:
+                self._catch_up()
             if progress is not None:
                 progress(int(b.n_trials), int(b.n_real), int(b.n_imag))
             seconds = time.perf_counter() - t0
