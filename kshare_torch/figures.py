@@ -91,16 +91,23 @@ def _need(
 
 
 def _band(
-    ax, x: np.ndarray, curves: np.ndarray, label: str, seed: int = 0, n_boot: int = N_BOOT
-) -> None:
+    ax,
+    x: np.ndarray,
+    curves: np.ndarray,
+    label: str,
+    seed: int = 0,
+    n_boot: int = N_BOOT,
+    **line_kw: Any,
+) -> str:
     """Mean of curves [R, T] with its bootstrap band (filled, with thin edge lines so a
-    narrow band still shows)."""
+    narrow band still shows); `line_kw` go to the mean's line. Returns the line's colour."""
     mean, low, high = stats.bootstrap_band(curves, n_boot=n_boot, seed=seed)
-    (line,) = ax.plot(x, mean, label=label, lw=1.3)
+    (line,) = ax.plot(x, mean, label=label, lw=1.3, **line_kw)
     colour = line.get_color()
     ax.fill_between(x, low, high, color=colour, alpha=BAND_ALPHA, lw=0)
     for edge in (low, high):
         ax.plot(x, edge, color=colour, lw=0.5, alpha=0.8)
+    return colour
 
 
 def late_start(trials: int) -> int:
@@ -618,6 +625,70 @@ def sensitivity_figure(table: Any, field: str, default: float | None = None) -> 
         name=lambda key: _label(key[0]),
         title=f"sensitivity to {field} (dotted: the default): mean over runs, 95% band",
     )
+
+
+SHARE_DELAY_MEASURES = ("early_gain", "trials_to_plateau", "steps_to_plateau")
+"""The share-delay figure's panels, in order."""
+SHARE_DELAY_LABELS = {
+    **SWEEP_LABELS,
+    "steps_to_plateau": "real steps to plateau (sum over agents)",
+}
+NEVER_FACTOR = 10
+"""The share-delay figure draws the "never" arm at this many times the largest K."""
+
+
+def share_delay_figure(table: Any) -> Figure:
+    """The share-delay study (issue 14): early gain, summed trials to plateau and summed real
+    steps to plateau against the sharing period K on a log x axis, one line per case with a
+    95% bootstrap band over runs (runs resampled jointly: every arm shares run i's streams);
+    the "never" arm (no exchange: each agent alone) is the open marker with its 95% interval
+    at NEVER_FACTOR x the largest K, labelled "never". `table`: the tidy share_delay.csv
+    (columns case, arm, K, run and the measures; K empty for never)."""
+    arm = table["arm"].astype(str)
+    periods = sorted({int(k) for k in table.loc[arm != "never", "K"]})
+    never_x = NEVER_FACTOR * max(periods, default=1)
+    fig, axes = plt.subplots(
+        1, len(SHARE_DELAY_MEASURES), figsize=(4.2 * len(SHARE_DELAY_MEASURES), 3.6)
+    )
+    for case, part in table.groupby("case", sort=False):
+        part_arm = part["arm"].astype(str)
+        delayed = part[part_arm != "never"]
+        never = part[part_arm == "never"]
+        for ax, measure in zip(axes, SHARE_DELAY_MEASURES, strict=True):
+            colour = None
+            if len(delayed):
+                wide = delayed.pivot(index="run", columns="K", values=measure).sort_index(axis=1)
+                colour = _band(
+                    ax,
+                    wide.columns.to_numpy(dtype=np.float64),
+                    wide.to_numpy(dtype=np.float64),
+                    _label(str(case)),
+                    marker="o",
+                    ms=4,
+                )
+            if len(never):
+                est, low, high = stats.bootstrap_ci(never[measure].to_numpy())
+                ax.errorbar(
+                    [never_x],
+                    [est],
+                    yerr=[[est - low], [high - est]],
+                    color=colour,
+                    marker="o",
+                    mfc="white",
+                    capsize=3,
+                    label=None if colour else _label(str(case)),
+                )
+    ticks = [*periods, never_x]
+    for ax, measure in zip(axes, SHARE_DELAY_MEASURES, strict=True):
+        ax.set_xscale("log")
+        ax.set_xticks(ticks, [*(str(k) for k in periods), "never"])
+        ax.minorticks_off()
+        ax.set(xlabel="sharing period K (ticks)", ylabel=SHARE_DELAY_LABELS[measure])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("sharing every K ticks: mean over runs, 95% bootstrap band (open: never)")
+    fig.tight_layout()
+    return fig
 
 
 READINGS_YMIN = -0.5

@@ -1,7 +1,7 @@
 """REPORT.md of a `kshare reproduce` results folder: configuration, timings, the numbers
 behind every figure, the sensitivity study of p, eta and H (when the folder has one), the
-verdict on each claim of SPEC section 6 with the figure that shows it, and the optimality
-check.
+verdict on each claim of SPEC section 6 with the figure that shows it, the optimality
+check, claim 5 under the open readings and the share-delay study (when the folder has them).
 
 `render_report(results_dir)` (what `kshare report DIR` calls) loads every case folder,
 rewrites the figures and the report. The same folder gives a byte-identical REPORT.md: no
@@ -42,6 +42,10 @@ SENSITIVITY_JSON = "sensitivity.json"
 READINGS_DIR = "readings"
 READINGS_CSV = "readings.csv"
 READINGS_JSON = "readings.json"
+SHARE_DELAY_DIR = "share_delay"
+SHARE_DELAY_CSV = "share_delay.csv"
+SHARE_DELAY_JSON = "share_delay.json"
+SHARE_DELAY_MD = "SHARE_DELAY.md"
 FIGURE_TITLES = {
     "fig4_gain_cases_1_3": "Fig. 4",
     "fig5_gain_cases_3_6": "Fig. 5",
@@ -1021,6 +1025,180 @@ def _readings(
     return "\n".join(out)
 
 
+SHARE_DELAY_HEADING = "## Knowledge that arrives late: sharing every K ticks (issue 14)"
+
+
+def _share_delay_arms(part: pd.DataFrame) -> list[str]:
+    """The arms of a share-delay table in order: the periods ascending, then never."""
+    arms = set(part["arm"].astype(str))
+    periods = sorted((a for a in arms if a != "never"), key=float)
+    return periods + (["never"] if "never" in arms else [])
+
+
+def _arm_runs(part: pd.DataFrame, arm: str, measure: str) -> np.ndarray:
+    rows = part.loc[part["arm"].astype(str) == arm].sort_values("run")
+    return rows[measure].to_numpy(dtype=np.float64)
+
+
+def share_delay_stop(part: pd.DataFrame) -> int | None:
+    """The smallest K of one case's rows of share_delay.csv whose early gain is not
+    separated above never's (the lower end of the paired 95% bootstrap interval of
+    K - never is <= 0), or None when every K tried is separated above never."""
+    never = _arm_runs(part, "never", "early_gain")
+    for arm in _share_delay_arms(part):
+        if arm == "never":
+            continue
+        low = stats.bootstrap_diff_ci(_arm_runs(part, arm, "early_gain"), never)[1]
+        if not low > 0:
+            return int(float(arm))
+    return None
+
+
+def share_delay_reading(table: pd.DataFrame) -> list[str]:
+    """The computed verdict lines of the share-delay study, per case of the tidy table
+    (share_delay.csv): each K against never (paired by run) in early gain and summed trials
+    to plateau; whether sharing pays at every K tried or from which K on it stops paying
+    (`share_delay_stop`); and the cost of delay, the largest K's early gain minus K = 1's."""
+    lines = []
+    for case in dict.fromkeys(table["case"]):
+        part = table[table["case"] == case]
+        arms = _share_delay_arms(part)
+        periods = [a for a in arms if a != "never"]
+        if "never" in arms:
+            for arm in periods:
+                bits = []
+                for measure, words, digits in (
+                    ("early_gain", "early gain", 3),
+                    ("trials_to_plateau", "trials to plateau", 1),
+                ):
+                    est, low, high = stats.bootstrap_diff_ci(
+                        _arm_runs(part, arm, measure), _arm_runs(part, "never", measure)
+                    )
+                    apart = "separated" if low > 0 or high < 0 else "not separated"
+                    bits.append(f"{words} {_ci(est, low, high, digits)} ({apart})")
+                lines.append(f"- {case}, K = {arm} minus never: " + "; ".join(bits) + ".")
+            stop = share_delay_stop(part)
+            if stop is None:
+                verdict = f"sharing pays at every K tried (up to {periods[-1]})"
+            elif str(stop) == periods[0]:
+                verdict = (
+                    f"sharing does not pay at any K tried: already at K = {stop} the early "
+                    "gain is not separated above never's"
+                )
+            else:
+                verdict = (
+                    f"sharing stops paying at K = {stop} (the smallest K whose early gain is "
+                    "not separated above never's)"
+                )
+            lines.append(f"- {case}: {verdict}.")
+        if len(periods) > 1:
+            first, last = periods[0], periods[-1]
+            est, low, high = stats.bootstrap_diff_ci(
+                _arm_runs(part, last, "early_gain"), _arm_runs(part, first, "early_gain")
+            )
+            apart = "separated" if low > 0 or high < 0 else "not separated"
+            lines.append(
+                f"- {case}: cost of delay, early gain at K = {last} minus at K = {first}: "
+                f"{_ci(est, low, high)} ({apart})."
+            )
+    return lines
+
+
+def share_delay_section(
+    table: pd.DataFrame, settings: Mapping, figs: Mapping[str, Path], fig_rel: str
+) -> str:
+    """The report's share-delay section (also `kshare share-delay`'s SHARE_DELAY.md)."""
+    cases = list(dict.fromkeys(table["case"]))
+    periods = settings.get("periods", [])
+    out = [
+        SHARE_DELAY_HEADING,
+        "",
+        "The proposed method's group model is exchanged every K ticks (`--share-every K`): an "
+        "agent's own real observations enter its own view at once, the other members' arrive "
+        "at the next exchange, every K ticks; K = 1 is the paper's reading. The arm never is "
+        "the same case with no exchange at all (`--groups none`: each agent alone, its own "
+        "rows only). "
+        + ("Cases " if len(cases) > 1 else "Case ")
+        + " and ".join(c.removeprefix("case") for c in cases)
+        + " at K = "
+        + ", ".join(str(k) for k in periods)
+        + f" and never, {settings.get('runs', 'n/a')} runs of {settings.get('trials', 'n/a')} "
+        f"trials per arm (step cap {settings.get('step_cap', 'n/a')}). Run i of every arm "
+        "uses the same random streams, so differences are paired by run. Early gain over the "
+        f"first {stats.EARLY_TRIALS} trials and final gain over the last "
+        f"{stats.FINAL_FRACTION:.0%} are means over agents; trials and real steps to plateau "
+        "are summed over agents against ONE level per case and agent, the K = 1 arm's (90% "
+        "of its final gain, mean over runs), applied to every arm, so the arms are measured "
+        "against the same bar (an agent that never reaches it counts all its trials and "
+        "steps: censored, a lower bound). Folders: `share_delay/<case>/K<k>` and "
+        "`share_delay/<case>/never`; the table is `share_delay/share_delay.csv` (K empty for "
+        "never).",
+        "",
+    ]
+    rows = []
+    for case in cases:
+        part = table[table["case"] == case]
+        for arm in _share_delay_arms(part):
+            pv = part.loc[part["arm"].astype(str) == arm].sort_values("run")
+            rows.append(
+                [
+                    case,
+                    arm if arm == "never" else f"K = {arm}",
+                    pv["run"].nunique(),
+                    _boot(pv["early_gain"].to_numpy()),
+                    _boot(pv["final_gain"].to_numpy()),
+                    _boot(pv["trials_to_plateau"].to_numpy(), 1),
+                    int(pv["plateau_censored"].sum()),
+                    _boot(pv["steps_to_plateau"].to_numpy(), 0),
+                ]
+            )
+    out.append(
+        _table(
+            [
+                "case",
+                "arm",
+                "runs",
+                f"early gain (first {stats.EARLY_TRIALS} trials) [95% CI]",
+                f"final gain (last {stats.FINAL_FRACTION:.0%})",
+                "trials to plateau (sum over agents)",
+                "censored agent-runs",
+                "real steps to plateau (sum over agents)",
+            ],
+            rows,
+        )
+    )
+    if "share_delay" in figs:
+        out += ["", f"![sharing every K ticks]({fig_rel}/share_delay.png)"]
+    out += ["", *share_delay_reading(table)]
+    return "\n".join(out)
+
+
+def _share_delay_figures(
+    table: pd.DataFrame, settings: Mapping, out_dir: Path, dpi: int = 110
+) -> dict[str, Path]:
+    import matplotlib.pyplot as plt
+
+    from kshare_torch.figures import share_delay_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig = share_delay_figure(table)
+    path = out_dir / "share_delay.png"
+    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    plt.close(fig)
+    return {"share_delay": path}
+
+
+def load_share_delay(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | None:
+    """The share-delay study of a results folder (`share_delay/share_delay.csv` and
+    `share_delay.json`, written by `kshare reproduce` or `kshare share-delay`), or None when
+    it has none. The arm column is read as text ("1", ..., "never")."""
+    root = Path(results_dir) / SHARE_DELAY_DIR
+    if not (root / SHARE_DELAY_CSV).is_file() or not (root / SHARE_DELAY_JSON).is_file():
+        return None
+    table = pd.read_csv(root / SHARE_DELAY_CSV, dtype={"arm": str})
+    return table, json.loads((root / SHARE_DELAY_JSON).read_text())
+
+
 def write_report(
     results_dir: str | Path,
     runs: Mapping[str, Any],
@@ -1029,6 +1207,7 @@ def write_report(
     draw_figures: bool = True,
     sensitivity: tuple[pd.DataFrame, Mapping] | None = None,
     readings: tuple[pd.DataFrame, Mapping] | None = None,
+    share_delay: tuple[pd.DataFrame, Mapping] | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -1041,6 +1220,9 @@ def write_report(
             or None (no section).
         readings: claim 5's readings study: its table (`readings.csv`: reading, case, run,
             agent, trial, value_ratio) and settings (`readings.json`), or None (no section).
+        share_delay: the share-delay study (issue 14): its table (`share_delay.csv`: case,
+            arm, K, run and the measures) and settings (`share_delay.json`), or None (no
+            section).
     """
     from kshare_torch import figures
 
@@ -1052,6 +1234,8 @@ def write_report(
         figs.update(_sensitivity_figures(*sensitivity, results_dir / FIGURE_DIR))
     if readings is not None and draw_figures:
         figs.update(_readings_figures(*readings, results_dir / FIGURE_DIR))
+    if share_delay is not None and draw_figures:
+        figs.update(_share_delay_figures(*share_delay, results_dir / FIGURE_DIR))
     levels = paper.case1_levels(runs)
     measures = {c: stats.run_measures(runs[c], levels) for c in cases}
     claims = paper.evaluate_claims(runs, optimality)
@@ -1077,6 +1261,8 @@ def write_report(
     if readings is not None:
         claim5 = paper.claim_verdicts(claims).get(5)
         parts += [_readings(*readings, figs, FIGURE_DIR, claim5), ""]
+    if share_delay is not None:
+        parts += [share_delay_section(*share_delay, figs, FIGURE_DIR), ""]
     path = results_dir / "REPORT.md"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
@@ -1130,6 +1316,7 @@ def render_report(
         table,
         sensitivity=load_sensitivity(results_dir),
         readings=load_readings(results_dir),
+        share_delay=load_share_delay(results_dir),
     )
 
 

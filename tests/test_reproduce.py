@@ -46,13 +46,23 @@ SMALL_REPRODUCE = [
 
 TINY_SENSITIVITY = {"p": (1 / 11, 0.5), "eta": (0.5, 0.9), "horizon": (10, 50)}
 """Two values per field (the default and one other): 4 run folders per case."""
+TINY_SHARE_DELAY = {"SHARE_DELAY_CASES": (6,), "SHARE_DELAY_PERIODS": (1, 10)}
+"""The share-delay study at case 6, K = 1 and 10 (and never): 3 run folders."""
+
+
+def _tiny_studies(mp) -> None:
+    import trainers.share_delay
+
+    mp.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+    for name, value in TINY_SHARE_DELAY.items():
+        mp.setattr(trainers.share_delay, name, value)
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("results")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+        _tiny_studies(mp)
         main([*SMALL_REPRODUCE, "--out", str(out)])
     return out
 
@@ -108,6 +118,21 @@ def test_reproduce_runs_claim_5_under_each_reading_with_q_snapshots(results):
     assert (results / "figures" / "readings_value_ratio.png").stat().st_size > 5_000
 
 
+def test_reproduce_runs_the_share_delay_study_and_reports_it(results):
+    root = results / "share_delay"
+    folders = sorted(p.relative_to(root).as_posix() for p in root.glob("case*/*"))
+    assert folders == ["case6/K1", "case6/K10", "case6/never"]
+    assert load_run(root / "case6" / "K10").config["share_every"] == 10
+    table = pd.read_csv(root / "share_delay.csv", dtype={"arm": str})
+    assert sorted(set(table["arm"])) == ["1", "10", "never"]
+    assert len(table) == 3 * 2  # 3 arms x 2 runs
+    report = (results / "REPORT.md").read_text()
+    assert "## Knowledge that arrives late: sharing every K ticks (issue 14)" in report
+    assert "![sharing every K ticks](figures/share_delay.png)" in report
+    assert "- case6: cost of delay, early gain at K = 10 minus at K = 1: " in report
+    assert (results / "figures" / "share_delay.png").stat().st_size > 5_000
+
+
 def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     before = (results / "REPORT.md").read_bytes()
     main(["report", str(results)])
@@ -116,11 +141,12 @@ def test_report_on_an_existing_folder_reproduces_the_same_report(results):
 
 
 def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys, monkeypatch):
-    monkeypatch.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+    _tiny_studies(monkeypatch)
     kept = [
         results / "case1",
         results / "sensitivity" / "case6" / "base",
         results / "readings" / "expected" / "case6",
+        results / "share_delay" / "case6" / "K10",
     ]
     stamps = [(p / "trials.csv").stat().st_mtime_ns for p in kept]
     main([*SMALL_REPRODUCE, "--out", str(results)])

@@ -1,4 +1,5 @@
-"""The `kshare` command: run, reproduce, sweep, report, map. Flags come from the dataclasses."""
+"""The `kshare` command: run, reproduce, sweep, share-delay, report, map. Flags come from the
+dataclasses."""
 
 from __future__ import annotations
 
@@ -131,6 +132,60 @@ class ReproduceCommand(ReproduceConfig):
 
 
 @dataclass(frozen=True)
+class ShareDelayCommand:
+    """The share-delay study (issue 14): cases 6 and 5 sharing every K = 1, 10, 100, 1000
+    ticks and never (each agent alone); writes OUT/share_delay/ (run folders,
+    share_delay.csv, share_delay.png, SHARE_DELAY.md) and prints the verdicts
+    (trainers/share_delay.py). `kshare reproduce` runs the same study."""
+
+    out: Path = Path("results")
+    """Results folder; the study goes under OUT/share_delay (as in kshare reproduce, so a
+    later kshare report OUT shows it)."""
+    runs: int = 16
+    """Independent runs per case and arm."""
+    trials: int = 300
+    """Real trials per agent."""
+    step_cap: int = 5000
+    """Steps after which a trial is cut off."""
+    seed: int = 0
+    """Seed of the random streams (run r of every arm shares its streams)."""
+    engine: str = "auto"
+    """auto, torch or fused (see kshare run --help); auto picks the engine that runs K."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    workers: int = 0
+    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
+    force: bool = False
+    """Retrain every folder, even those that are complete."""
+    progress: bool = True
+    """Show a progress bar."""
+    cases: tuple[int, ...] = (6, 5)
+    """The cases to run (each with every period and never)."""
+    periods: tuple[int, ...] = (1, 10, 100, 1000)
+    """The sharing periods K; must include 1 (its arm sets the plateau level)."""
+
+    def execute(self) -> None:
+        from trainers.share_delay import share_delay
+
+        cfg = ReproduceConfig(
+            runs=self.runs,
+            trials=self.trials,
+            share_delay_runs=self.runs,
+            share_delay_trials=self.trials,
+            step_cap=self.step_cap,
+            seed=self.seed,
+            engine=self.engine,
+            device=self.device,
+            workers=self.workers,
+            force=self.force,
+            progress=self.progress,
+        )
+        path, lines = share_delay(cfg, self.out, self.workers, self.cases, self.periods)
+        print("\n".join(lines))
+        print(f"share delay: {path}  (table {path.parent / 'share_delay.csv'})")
+
+
+@dataclass(frozen=True)
 class ReportCommand:
     """Rebuild the figures and REPORT.md of a results folder without training."""
 
@@ -198,6 +253,7 @@ COMMANDS = {
     "run": RunCommand,
     "reproduce": ReproduceCommand,
     "sweep": SweepCommand,
+    "share-delay": ShareDelayCommand,
     "report": ReportCommand,
     "map": MapCommand,
     "bench": BenchCommand,

@@ -1,6 +1,7 @@
 """`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), the sensitivity
 study of p, eta and H (cases 3 and 6), claim 5 under the open readings of the update
-(cases 1, 3 and 6), figures, report."""
+(cases 1, 3 and 6), the share-delay study (cases 6 and 5, trainers/share_delay.py), figures,
+report."""
 
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ QUICK = {
     "sensitivity_trials": 20,
     "readings_runs": 2,
     "readings_trials": 20,
+    "share_delay_runs": 2,
+    "share_delay_trials": 20,
 }
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
 CHECKPOINT_MINUTES = 3.0
@@ -77,6 +80,15 @@ class ReproduceConfig:
     """Runs per reading and case of the readings study (at most --runs)."""
     readings_trials: int = 300
     """Real trials per agent in the readings study (at most --trials)."""
+    share_delay: bool = True
+    """Also run the share-delay study (issue 14): cases 6 and 5 with the group's model
+    exchanged every K = 1, 10, 100, 1000 ticks, and never (each agent alone), against one
+    plateau level per case, the K = 1 arm's (folders under --out/share_delay;
+    trainers/share_delay.py; `kshare share-delay` runs it alone)."""
+    share_delay_runs: int = 16
+    """Runs per case and arm of the share-delay study (at most --runs)."""
+    share_delay_trials: int = 300
+    """Real trials per agent in the share-delay study (at most --trials)."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
@@ -402,6 +414,20 @@ def reproduce(cfg: ReproduceConfig) -> Path:
                     "scoring their Q snapshots, wall clock"] = round(
                 time.perf_counter() - t_read, 1
             )  # fmt: skip
+    if cfg.share_delay:
+        from trainers.share_delay import run_share_delay
+
+        t_delay = time.perf_counter()
+        try:
+            trained = run_share_delay(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
+        except KeyboardInterrupt:
+            raise Interrupted(
+                "interrupted; finished share-delay folders and the last checkpoint are kept: "
+                "run the same kshare reproduce command to continue"
+            ) from None
+        if trained:
+            timings[f"share-delay study (issue 14), training {trained} run folders, "
+                    "wall clock"] = round(time.perf_counter() - t_delay, 1)  # fmt: skip
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)

@@ -191,12 +191,14 @@ def _matches(folder: Path, cfg: ResolvedConfig) -> bool:
     return all(stored.get(k) == v for k, v in _expected(cfg).items())
 
 
-def point_measures(folder: str | Path) -> pd.DataFrame:
+def point_measures(folder: str | Path, levels: np.ndarray | None = None) -> pd.DataFrame:
     """The per-run measures of one point's run folder (the columns of sweep.csv after the
-    swept fields; plateau levels from the point's own final gains, see the module doc)."""
+    swept fields). The plateau levels [agents] are the point's own (90% of its final gains,
+    see the module doc) unless `levels` is given (the share-delay study gives every arm of a
+    case the K = 1 arm's)."""
     run = load_run(folder)
     g = stats.gain_matrix(run.trials)
-    levels = stats.plateau_levels(g)
+    levels = stats.plateau_levels(g) if levels is None else levels
     n, censored = stats.trials_to_plateau(g, levels)
     steps = stats.steps_to_plateau(g, stats.metric_matrix(run.trials, "steps"), levels)[0]
     return pd.DataFrame(
