@@ -61,8 +61,7 @@ def main() -> None:
     rates = {k: fused_rate(args.runs, k, args.ticks) for k in PERIODS}
     for k in PERIODS:
         print(
-            f"fused K = {k:>4}: {rates[k]:9.0f} ticks/s  "
-            f"({rates[k] / rates[1]:.2f}x K = 1's rate)"
+            f"fused K = {k:>4}: {rates[k]:9.0f} ticks/s  ({rates[k] / rates[1]:.2f}x K = 1's rate)"
         )
     t = torch_rate(args.runs, 10, args.torch_ticks)
     print(f"torch K =   10: {t:9.0f} ticks/s  (fused is {rates[10] / t:.0f}x faster)")

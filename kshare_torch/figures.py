@@ -637,6 +637,14 @@ NEVER_FACTOR = 10
 """The share-delay figure draws the "never" arm at this many times the largest K."""
 
 
+def _period_label(k: int) -> str:
+    """A tick label for period k: 1000 as written, 10000 as 1e4 (so long labels do not meet)."""
+    if k < 10_000:
+        return str(k)
+    exponent = round(np.log10(k))
+    return f"1e{exponent}" if 10**exponent == k else f"{k:.0e}"
+
+
 def share_delay_figure(table: Any) -> Figure:
     """The share-delay study (issue 14): early gain, summed trials to plateau and summed real
     steps to plateau against the sharing period K on a log x axis, one line per case with a
@@ -681,7 +689,7 @@ def share_delay_figure(table: Any) -> Figure:
     ticks = [*periods, never_x]
     for ax, measure in zip(axes, SHARE_DELAY_MEASURES, strict=True):
         ax.set_xscale("log")
-        ax.set_xticks(ticks, [*(str(k) for k in periods), "never"])
+        ax.set_xticks(ticks, [*(_period_label(k) for k in periods), "never"])
         ax.minorticks_off()
         ax.set(xlabel="sharing period K (ticks)", ylabel=SHARE_DELAY_LABELS[measure])
         ax.grid(alpha=0.3)

@@ -89,9 +89,9 @@ def test_the_views_reward_is_the_one_of_the_views_successor():
     pair = base.pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
     agent_pair = base.agent_pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
     mask = torch.tensor([True, False])
+    r_common, r_task = torch.tensor([[-4.0], [0.0]]), torch.tensor([[1.0], [0.0]])
     for j in range(2):
-        pending.record(j, rows, pair, agent_pair, torch.tensor([5, 0]),
-                       torch.tensor([[-4.0], [0.0]]), torch.tensor([[1.0], [0.0]]), mask)  # fmt: skip
+        pending.record(j, rows, pair, agent_pair, torch.tensor([5, 0]), r_common, r_task, mask)
     u = torch.tensor([0.3, 0.3])
     got = pending.sample(base, 2, rows, pair, agent_pair, u)
     plain = base.sample_pairs(pair, agent_pair, u)

@@ -19,7 +19,9 @@ def test_the_study_has_one_folder_per_case_and_arm_sized_by_its_own_fields():
     cfg = ReproduceConfig(runs=4, trials=500, share_delay_runs=16, share_delay_trials=30)
     folders = share_delay_configs(cfg)
     assert list(folders) == [
-        f"case{c}/{arm}" for c in (6, 5) for arm in ("K1", "K10", "K100", "K1000", "never")
+        f"case{c}/{arm}"
+        for c in (6, 5)
+        for arm in (*(f"K{k}" for k in SHARE_DELAY_PERIODS), "never")
     ]
     for name, c in folders.items():
         assert (c.runs, c.trials) == (4, 30)  # runs capped by --runs, trials its own
@@ -47,7 +49,7 @@ def _table(lift: dict[str, float], runs: int = 12) -> pd.DataFrame:
     rng = np.random.default_rng(0)
     common = rng.normal(0.0, 1.0, runs)
     rows = []
-    for arm in [*(str(k) for k in SHARE_DELAY_PERIODS), "never"]:
+    for arm in ["1", "10", "100", "1000", "never"]:
         own = rng.normal(0.0, 0.05, runs)
         for r in range(runs):
             early = -5.0 + lift.get(arm, 0.0) + common[r] + own[r]

@@ -133,8 +133,8 @@ class ReproduceCommand(ReproduceConfig):
 
 @dataclass(frozen=True)
 class ShareDelayCommand:
-    """The share-delay study (issue 14): cases 6 and 5 sharing every K = 1, 10, 100, 1000
-    ticks and never (each agent alone); writes OUT/share_delay/ (run folders,
+    """The share-delay study (issue 14): cases 6 and 5 sharing every K = 1, 10, 100, 1000,
+    10^4 and 10^5 ticks and never (each agent alone); writes OUT/share_delay/ (run folders,
     share_delay.csv, share_delay.png, SHARE_DELAY.md) and prints the verdicts
     (trainers/share_delay.py). `kshare reproduce` runs the same study."""
 
@@ -161,7 +161,7 @@ class ShareDelayCommand:
     """Show a progress bar."""
     cases: tuple[int, ...] = (6, 5)
     """The cases to run (each with every period and never)."""
-    periods: tuple[int, ...] = (1, 10, 100, 1000)
+    periods: tuple[int, ...] = (1, 10, 100, 1000, 10_000, 100_000)
     """The sharing periods K; must include 1 (its arm sets the plateau level)."""
 
     def execute(self) -> None:

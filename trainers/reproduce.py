@@ -38,9 +38,9 @@ class ReproduceConfig:
     """The paper's experiments: every case, one folder each, then figures and REPORT.md."""
 
     runs: int = 64
-    """Independent runs per case (64: about 2.5 min here with the fused engine, plus about 2 min
-    for the sensitivity study; twice the 32 the torch engine could afford, for tighter
-    intervals on claims 3 and 4)."""
+    """Independent runs per case (64: about 4.5 min here with the fused engine, before the
+    studies; twice the 32 the torch engine could afford, for tighter intervals on claims 3
+    and 4)."""
     trials: int = 500
     """Real trials per agent."""
     out: Path = Path("results")
@@ -82,9 +82,10 @@ class ReproduceConfig:
     """Real trials per agent in the readings study (at most --trials)."""
     share_delay: bool = True
     """Also run the share-delay study (issue 14): cases 6 and 5 with the group's model
-    exchanged every K = 1, 10, 100, 1000 ticks, and never (each agent alone), against one
-    plateau level per case, the K = 1 arm's (folders under --out/share_delay;
-    trainers/share_delay.py; `kshare share-delay` runs it alone)."""
+    exchanged every K = 1, 10, 100, 1000, 10^4 and 10^5 ticks, and never (each agent alone),
+    against one plateau level per case, the K = 1 arm's (folders under --out/share_delay;
+    trainers/share_delay.py; `kshare share-delay` runs it alone; about 7 min at the default
+    size here, most of it the K = 10^5 arms)."""
     share_delay_runs: int = 16
     """Runs per case and arm of the share-delay study (at most --runs)."""
     share_delay_trials: int = 300

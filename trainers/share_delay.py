@@ -3,8 +3,8 @@
 The proposed method's group model is exchanged every K ticks (`share_every`,
 kshare_torch/delay.py): an agent's own real observations enter its own view at once, the
 other members' arrive at the next exchange. The study runs case 6 (all 8 agents in one
-group) and, for contrast, case 5 (two groups of 4) at K = 1 (the paper's reading), 10, 100
-and 1000, and the arm "never": the same case with `groups="none"`, each agent alone, which is
+group) and, for contrast, case 5 (two groups of 4) at K = 1 (the paper's reading), 10, 100,
+1000, 10^4 and 10^5, and the arm "never": the same case with `groups="none"`, each agent alone, which is
 what an agent sees if no exchange ever comes (its own rows only).
 
     kshare share-delay --runs 16 --trials 300 --out results     # or part of kshare reproduce
@@ -50,9 +50,12 @@ from trainers.sweep import point_measures
 
 SHARE_DELAY_CASES = (6, 5)
 """Case 6 (all 8 agents in one group) and, for contrast, case 5 (two groups of 4)."""
-SHARE_DELAY_PERIODS = (1, 10, 100, 1000)
+SHARE_DELAY_PERIODS = (1, 10, 100, 1000, 10_000, 100_000)
 """The sharing periods K (ticks between exchanges); 1 is the paper's reading. Each case also
-gets the arm "never" (groups none)."""
+gets the arm "never" (groups none). The issue asked for K up to 1000; the first 50 trials of
+case 6 span about 276,000 ticks (mean over agents, 16 runs x 300 trials), so K = 10^4 and
+10^5 are where a delay could start to matter. K = 10^5 holds about 0.5 GB of pending rows
+for 128 agents (and is the slowest arm: a view walks its own entries on the pair)."""
 NEVER = "never"
 PLATEAU_RULE = (
     f"per case and agent, {stats.PLATEAU_FRACTION:.0%} of the K = 1 arm's final gain (mean over "
