@@ -4,8 +4,8 @@ The proposed method's group model is exchanged every K ticks (`share_every`,
 kshare_torch/delay.py): an agent's own real observations enter its own view at once, the
 other members' arrive at the next exchange. The study runs case 6 (all 8 agents in one
 group) and, for contrast, case 5 (two groups of 4) at K = 1 (the paper's reading), 10, 100,
-1000, 10^4 and 10^5, and the arm "never": the same case with `groups="none"`, each agent alone, which is
-what an agent sees if no exchange ever comes (its own rows only).
+1000, 10^4 and 10^5, and the arm "never": the same case with `groups="none"`, each agent
+alone, which is what an agent sees if no exchange ever comes (its own rows only).
 
     kshare share-delay --runs 16 --trials 300 --out results     # or part of kshare reproduce
 
