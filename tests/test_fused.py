@@ -91,6 +91,34 @@ def _state(batch: Batch) -> dict:
     return {**outputs(batch), "tick": torch.tensor(batch.tick)}
 
 
+def _run(batch: Batch, engine: str, ticks: int | None = None) -> None:
+    """Run `batch` on `engine` to the end, or for `ticks` ticks."""
+    if engine == "fused":
+        fused = FusedEngine(batch)
+        fused.run() if ticks is None else fused.ticks(ticks)
+    elif ticks is None:
+        batch.run()
+    else:
+        for _ in range(ticks):
+            batch.step()
+
+
+def _resumed(cfgs, first: str, then: str, ticks: int, check=None) -> tuple[Batch, Batch]:
+    """(the uninterrupted run, the run checkpointed after `ticks` ticks of `first` and
+    finished by `then`); check(state_dict) looks at the checkpoint."""
+    whole = Batch(cfgs)
+    whole.run()
+    part = Batch(cfgs)
+    _run(part, first, ticks)
+    state = part.state_dict()
+    if check is not None:
+        check(part, state)
+    resumed = Batch(cfgs)
+    resumed.load_state_dict(state)
+    _run(resumed, then)
+    return whole, resumed
+
+
 @pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
 def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
     cfgs = [
@@ -98,21 +126,7 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
         TrainConfig(case=4, **SMALL).resolved(),
         TrainConfig(case=1, **SMALL).resolved(),
     ]
-    whole = Batch(cfgs)
-    whole.run()
-    part = Batch(cfgs)
-    if first == "torch":
-        for _ in range(3 * 256):
-            part.step()
-    else:
-        FusedEngine(part).ticks(3 * 256)
-    state = part.state_dict()
-    resumed = Batch(cfgs)
-    resumed.load_state_dict(state)
-    if then == "torch":
-        resumed.run()
-    else:
-        FusedEngine(resumed).run()
+    whole, resumed = _resumed(cfgs, first, then, 3 * 256)
     expected, got = _state(whole), _state(resumed)
     for key, value in expected.items():
         assert torch.equal(got[key], value), key
@@ -123,22 +137,11 @@ def test_a_checkpoint_in_the_middle_of_a_sharing_period_resumes_in_the_other_eng
     """Sharing every K = 10 ticks: 768 ticks leave 8 entries pending per agent; with 2 trials
     a group of case 5 ends before the other, so the exchange of its last rows is made up."""
     cfgs = [TrainConfig(case=5, share_every=10, runs=1, trials=3, step_cap=100, seed=5).resolved()]
-    whole = Batch(cfgs)
-    whole.run()
-    part = Batch(cfgs)
-    if first == "torch":
-        for _ in range(3 * 256):
-            part.step()
-    else:
-        FusedEngine(part).ticks(3 * 256)
-    assert part.learner.cur == 3 * 256 % 10
-    state = part.state_dict()
-    resumed = Batch(cfgs)
-    resumed.load_state_dict(state)
-    if then == "torch":
-        resumed.run()
-    else:
-        FusedEngine(resumed).run()
+
+    def mid_period(part, state):
+        assert part.learner.cur == 3 * 256 % 10 and bool(part.learner.pending.valid.any())
+
+    whole, resumed = _resumed(cfgs, first, then, 3 * 256, mid_period)
     expected, got = _state(whole), _state(resumed)
     for key, value in expected.items():
         assert torch.equal(got[key], value), key
@@ -154,22 +157,11 @@ def test_a_checkpoint_with_the_readings_resumes_in_the_other_engine(first, then)
         TrainConfig(case=3, runs=1, trials=4, step_cap=100, seed=1, **readings),
     ]
     cfgs = [c.resolved() for c in cfgs]
-    whole = Batch(cfgs)
-    whole.run()
-    part = Batch(cfgs)
-    if first == "torch":
-        for _ in range(2 * 256):
-            part.step()
-    else:
-        FusedEngine(part).ticks(2 * 256)
-    state = part.state_dict()
-    assert {"q_at", "alpha_count"} <= set(state["learner_state"])
-    resumed = Batch(cfgs)
-    resumed.load_state_dict(state)
-    if then == "torch":
-        resumed.run()
-    else:
-        FusedEngine(resumed).run()
+
+    def has_readings(part, state):
+        assert {"q_at", "alpha_count"} <= set(state["learner_state"])
+
+    whole, resumed = _resumed(cfgs, first, then, 2 * 256, has_readings)
     for m_whole, m_resumed in zip(whole.members, resumed.members, strict=True):
         a, b = whole.member_results(m_whole)[1], resumed.member_results(m_resumed)[1]
         for key in ("q", "q_at", "visits"):

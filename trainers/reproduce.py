@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -348,6 +349,23 @@ def run_readings(cfg: ReproduceConfig, out: Path, workers: int) -> int:
     return len(todo)
 
 
+def _studies() -> list[tuple[str, Callable, str, str]]:
+    """The studies after the cases, in order: (the ReproduceConfig flag that runs it, its
+    function (cfg, out, workers) -> folders trained, what an interruption keeps, its
+    timings.json label with {n} for the folders trained)."""
+    from trainers.share_delay import run_share_delay
+
+    return [
+        ("sensitivity", run_sensitivity, "sensitivity points",
+         "sensitivity study, training {n} run folders, wall clock"),
+        ("readings", run_readings, "readings folders",
+         "readings study (claim 5), training {n} run folders and scoring their Q snapshots, "
+         "wall clock"),
+        ("share_delay", run_share_delay, "share-delay folders",
+         "share-delay study (issue 14), training {n} run folders, wall clock"),
+    ]  # fmt: skip
+
+
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
     from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
@@ -366,11 +384,11 @@ def reproduce(cfg: ReproduceConfig) -> Path:
         print(f"already complete, kept: {', '.join(skipped)} (pass --force to retrain)")
     timings_path = out / TIMINGS_JSON
     timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+    workers = cfg.workers or min(os.cpu_count() or 1, 4)
     if todo:
         names = list(todo)
         t_train = time.perf_counter()
         try:
-            workers = cfg.workers or min(os.cpu_count() or 1, 4)
             train_many(
                 [todo[n] for n in names],
                 [out / n for n in names],
@@ -388,47 +406,19 @@ def reproduce(cfg: ReproduceConfig) -> Path:
             time.perf_counter() - t_train, 1
         )
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
-    if cfg.sensitivity:
-        t_sens = time.perf_counter()
+    for flag, run_study, kept, label in _studies():
+        if not getattr(cfg, flag):
+            continue
+        t_study = time.perf_counter()
         try:
-            trained = run_sensitivity(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
+            trained = run_study(cfg, out, workers)
         except KeyboardInterrupt:
             raise Interrupted(
-                "interrupted; finished sensitivity points and the last checkpoint are kept: "
+                f"interrupted; finished {kept} and the last checkpoint are kept: "
                 "run the same kshare reproduce command to continue"
             ) from None
         if trained:
-            timings[f"sensitivity study, training {trained} run folders, wall clock"] = round(
-                time.perf_counter() - t_sens, 1
-            )
-    if cfg.readings:
-        t_read = time.perf_counter()
-        try:
-            trained = run_readings(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
-        except KeyboardInterrupt:
-            raise Interrupted(
-                "interrupted; finished readings folders and the last checkpoint are kept: "
-                "run the same kshare reproduce command to continue"
-            ) from None
-        if trained:
-            timings[f"readings study (claim 5), training {trained} run folders and "
-                    "scoring their Q snapshots, wall clock"] = round(
-                time.perf_counter() - t_read, 1
-            )  # fmt: skip
-    if cfg.share_delay:
-        from trainers.share_delay import run_share_delay
-
-        t_delay = time.perf_counter()
-        try:
-            trained = run_share_delay(cfg, out, cfg.workers or min(os.cpu_count() or 1, 4))
-        except KeyboardInterrupt:
-            raise Interrupted(
-                "interrupted; finished share-delay folders and the last checkpoint are kept: "
-                "run the same kshare reproduce command to continue"
-            ) from None
-        if trained:
-            timings[f"share-delay study (issue 14), training {trained} run folders, "
-                    "wall clock"] = round(time.perf_counter() - t_delay, 1)  # fmt: skip
+            timings[label.format(n=trained)] = round(time.perf_counter() - t_study, 1)
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)
