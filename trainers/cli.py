@@ -150,7 +150,8 @@ class ShareDelayCommand:
     seed: int = 0
     """Seed of the random streams (run r of every arm shares its streams)."""
     engine: str = "auto"
-    """auto, torch or fused (see kshare run --help); auto picks the engine that runs K."""
+    """auto, torch or fused (see kshare run --help); auto is the fused engine on the CPU,
+    which runs every K."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
     workers: int = 0
