@@ -86,6 +86,12 @@ def keep_layout(want: torch.Tensor, sizes: list[int]) -> torch.Tensor:
     return keep.nonzero()[:, 0]
 
 
+def acts_in_fixed_order(net: "BatchedQNet") -> bool:
+    """One-hot input and at most one hidden layer: `DQNLearner.q_values` sums in a fixed
+    order, and the fused engine can run the network (trainers/fused.py)."""
+    return net.encoding == "onehot" and net.n_layers <= 2
+
+
 def _init_generator(seed: int, run: int, agent: int) -> torch.Generator:
     # Each network's initial weights depend on (seed, run, agent) only, as the streams do.
     return torch.Generator().manual_seed((seed * 1_000_003 + run) * 1_000_003 + agent)
@@ -436,10 +442,32 @@ class DQNLearner:
     @torch.no_grad()
     def q_values(self, s: torch.Tensor, nets: torch.Tensor | None = None) -> torch.Tensor:
         """[n] states -> [n, 4] online Q-values (one state per network: its row only);
-        nets [n]: the network of each state (default: state i is network i's)."""
-        if nets is None:
-            return self.net(s[:, None])[:, 0]
-        return self.net.rows(s[:, None], nets)[:, 0]
+        nets [n]: the network of each state (default: state i is network i's).
+
+        The values epsilon-greedy acts on. With one-hot input and at most one hidden layer
+        (`acts_in_fixed_order`) they are summed in a fixed order: the hidden layer's products
+        (each rounded to float32) added left to right in double, rounded once, then the bias;
+        the fused engine's kernel (trainers/fused.py) repeats that order, so both engines
+        choose the same actions. A matmul's order of summation is not specified."""
+        net = self.net
+        if not acts_in_fixed_order(net):
+            if nets is None:
+                return net(s[:, None])[:, 0]
+            return net.rows(s[:, None], nets)[:, 0]
+        first = net._rows(s.shape[0], s.device)[:, 0] if nets is None else nets * net.n_states
+        w0 = net.w0
+        h = w0.reshape(-1, w0.shape[-1]).index_select(0, first + s)  # [n, H]: rows of w0
+
+        def take(p: torch.Tensor) -> torch.Tensor:  # [N, 1, k] -> [n, k]
+            return (p if nets is None else p.index_select(0, nets))[:, 0]
+
+        if net.bias:
+            h = h + take(net.b0)
+        if net.n_layers == 1:
+            return h
+        w1 = net.w1 if nets is None else net.w1.index_select(0, nets)  # [n, H, 4]
+        q = (torch.relu(h)[:, :, None] * w1).double().cumsum(1)[:, -1].float()
+        return q + take(net.b1) if net.bias else q
 
     def target_net(self) -> dict[str, torch.Tensor]:
         """The target network's parameters (name -> [N, ...]); the online network's without

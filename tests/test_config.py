@@ -11,6 +11,7 @@ import pytest
 from envs.agents import TABLE1
 from trainers.config import (
     ConfigError,
+    DQNSettings,
     ResolvedConfig,
     TrainConfig,
     config_dict,
@@ -64,7 +65,10 @@ def test_replace_checks_and_parses_again():
         ({"agents": "nowhere"}, "--agents"),
         ({"groups": "1,2"}, "are in no group"),
         ({"case": 2, "learner": "dqn"}, "Dyna-Q has no DQN variant"),
-        ({"learner": "dqn", "engine": "fused"}, "--engine fused --learner dqn"),
+        (
+            {"learner": "dqn", "engine": "fused", "dqn": DQNSettings(encoding="xy")},
+            "--engine fused --learner dqn",
+        ),
     ],
 )
 def test_a_bad_field_fails_when_resolving(fields, message):

@@ -14,6 +14,7 @@ import torch
 from kshare_torch.rng import Streams
 from trainers.cli import main
 from trainers.config import ConfigError, TrainConfig
+from trainers.dqn import dqn_config
 from trainers.engine import Batch
 from trainers.fused import FusedEngine, uniforms_block
 from trainers.run import train_many
@@ -195,31 +196,76 @@ def test_a_model_overflow_is_an_error_in_both_engines():
         FusedEngine(fused_batch).run()
 
 
-def test_auto_picks_fused_on_the_cpu_and_torch_for_dqn():
+def test_auto_picks_fused_on_the_cpu_for_dqn_networks_the_kernel_runs():
     assert TrainConfig(case=3).resolved().engine == "fused"
     assert TrainConfig(case=3, engine="torch").resolved().engine == "torch"
-    assert TrainConfig(case=6, learner="dqn").resolved().engine == "torch"
+    assert TrainConfig(case=6, learner="dqn").resolved().engine == "fused"
+    assert dqn_config(case=6, encoding="xy").engine == "torch"
+    assert dqn_config(case=6, hidden=(8, 8)).engine == "torch"
+    assert dqn_config(case=6, hidden=()).engine == "fused"
     with pytest.raises(ConfigError, match="--engine fused --learner dqn"):
-        TrainConfig(case=6, learner="dqn", engine="fused").resolved()
+        dqn_config(case=6, hidden=(8, 8), engine="fused")
 
 
-def test_the_cli_refuses_the_fused_engine_for_dqn_with_exit_2(tmp_path, capsys):
+def test_the_cli_refuses_the_fused_engine_for_a_dqn_it_cannot_run_with_exit_2(tmp_path, capsys):
+    args = ["run", "--case", "6", "--learner", "dqn", "--dqn.encoding", "xy", "--engine", "fused"]
     with pytest.raises(SystemExit) as exit_info:
-        main(
-            [
-                "run",
-                "--case",
-                "6",
-                "--learner",
-                "dqn",
-                "--engine",
-                "fused",
-                "--out",
-                str(tmp_path / "r"),
-                "--no-progress",
-            ]
-        )
+        main([*args, "--out", str(tmp_path / "r"), "--no-progress"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert "the fused engine runs the tabular learners" in err and "Traceback" not in err
+    assert "one-hot DQN networks" in err and "Traceback" not in err
     assert not (tmp_path / "r").exists()
+
+
+DQN_MAZE = dict(MAZE, trials=4, step_cap=120, hidden=(16,))
+
+
+def _dqn_configs() -> dict:
+    """The DQN learner's paths through the kernel: the shared model, no model (p = 1), the
+    network as a table (hidden (), no bias), Double DQN with several gradient steps every 3
+    ticks and a hard target, the exploration schedule off; agents finish at different
+    ticks, so networks leave the stack."""
+    return {
+        "dqn_shared": dict(DQN_MAZE, groups="all", explore_trials=2),
+        "dqn_q": dict(DQN_MAZE, p=1.0),
+        "dqn_table": dict(DQN_MAZE, groups="all", hidden=(), bias=False, lr=0.05),
+        "dqn_double": dict(
+            DQN_MAZE, groups="1,2;3,4", double=True, updates=2, train_every=3, target="hard",
+            target_interval=5, explore_trials=0,
+        ),
+    }  # fmt: skip
+
+
+def test_the_dqn_learner_writes_byte_identical_files_on_both_engines(tmp_path):
+    cfgs = _dqn_configs()
+    for engine in ("torch", "fused"):
+        resolved = [dqn_config(engine=engine, **c) for c in cfgs.values()]
+        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False, workers=2)
+    for name in cfgs:
+        torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
+        for file in ("trials.csv", "final.pt"):
+            assert (torch_run / file).read_bytes() == (fused_run / file).read_bytes(), (
+                f"{name}/{file}"
+            )
+        assert '"engine": "fused"' in (fused_run / "config.json").read_text()
+
+
+@pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
+def test_a_dqn_checkpoint_after_networks_left_the_stack_resumes_in_the_other_engine(first, then):
+    # One agent of four finishes at tick 767, the last at 1040.
+    cfg = dict(DQN_MAZE, runs=1, trials=2, step_cap=40, seed=0, groups="all", explore_trials=1)
+    cfgs = [dqn_config(**cfg)]
+
+    def after_a_drop(part, state):
+        assert bool(part.learner.done.any()) and bool(part.state["active"].any())
+
+    whole, resumed = _resumed(cfgs, first, then, 3 * 256, after_a_drop)
+    assert whole.tick == resumed.tick
+    assert torch.equal(whole.metrics[:, :-1], resumed.metrics[:, :-1])  # not the dummy column
+    a, b = whole.member_results(whole.members[0]), resumed.member_results(resumed.members[0])
+    for key, value in a[0].items():
+        assert torch.equal(b[0][key], value), key
+    for key in ("q", "visits"):
+        assert torch.equal(a[1][key], b[1][key]), key
+    for key, value in a[1]["weights"].items():
+        assert torch.equal(b[1]["weights"][key], value), key

@@ -372,6 +372,11 @@ class ResolvedConfig(TrainConfig):
                     "expected backup with the slot model; use --model slot or --engine torch"
                 )
             engine = "torch" if engine == "auto" else engine
+        why = dqn_fused_reason(self.dqn) if name == "dqn" else None
+        if why:
+            if engine == "fused":
+                raise ConfigError(f"--engine fused --learner dqn: {why}; use --engine torch")
+            engine = "torch" if engine == "auto" else engine
         object.__setattr__(self, "engine", resolve_engine(engine, name, self.device))
         if self.mode not in plugins.REGISTRY[name].modes:
             raise ConfigError(
@@ -415,6 +420,16 @@ class ResolvedConfig(TrainConfig):
     def group_index(self) -> list[int]:
         """The parsed groups as a new list (`group_ids` is the tuple)."""
         return list(self.group_ids)
+
+
+def dqn_fused_reason(d: "DQNSettings") -> str | None:
+    """Why the fused engine cannot run these DQN settings, or None: it runs one-hot networks
+    with at most one hidden layer, trained from replay."""
+    if d.encoding != "onehot" or len(d.hidden) > 1:
+        return "the fused engine runs one-hot DQN networks with at most one hidden layer"
+    if d.train != "replay":
+        return "the fused engine runs DQN trained from replay (--dqn.train replay)"
+    return None
 
 
 def resolve_engine(engine: str, learner: str, device: str) -> str:

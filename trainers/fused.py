@@ -41,6 +41,7 @@ from kshare_torch.learners import LastObservationModel
 from kshare_torch.models import DenseModel, SlotModel, _ModelBase
 from kshare_torch.rng import _MASK, _MULT, _TICK_SALT
 from trainers import plugins
+from trainers.config import dqn_fused_reason
 from trainers.engine import (
     SYNC_EVERY,
     U_ACTION,
@@ -128,6 +129,44 @@ def _epsilon_greedy(q, i, base, purpose_key, epsilon):
         if seen <= k:
             greedy += 1
     return greedy
+
+
+@njit(cache=True, _nrt=False)
+def _dqn_values(out, w0, b0, w1, b1, net, x, S, H, hidden, bias):
+    """`DQNLearner.q_values` of network `net` at state x into out[0:4]: the one-hot layer's
+    row (plus bias); with a hidden layer, its ReLU times w1 summed left to right in double
+    (each product rounded to float32), rounded once, plus the bias."""
+    if not hidden:
+        r0 = (net * S + x) * 4
+        for a in range(4):
+            out[a] = w0[r0 + a] + b0[net * 4 + a] if bias else w0[r0 + a]
+        return
+    r0 = (net * S + x) * H
+    acc0 = acc1 = acc2 = acc3 = 0.0
+    for j in range(H):
+        h = w0[r0 + j] + b0[net * H + j] if bias else w0[r0 + j]
+        if not h > 0:
+            h = np.float32(0.0)
+        k = (net * H + j) * 4
+        acc0 += np.float64(h * w1[k])
+        acc1 += np.float64(h * w1[k + 1])
+        acc2 += np.float64(h * w1[k + 2])
+        acc3 += np.float64(h * w1[k + 3])
+    out[0], out[1], out[2], out[3] = (
+        np.float32(acc0), np.float32(acc1), np.float32(acc2), np.float32(acc3)
+    )
+    if bias:
+        for a in range(4):
+            out[a] = out[a] + b1[net * 4 + a]
+
+
+@njit(cache=True, _nrt=False)
+def _ring_add(ring, n, s, a, r, s_next, stop):
+    """`AgentRing.add` of one transition to row n's ring."""
+    r_s, r_a, r_r, r_next, r_stop, r_count, r_base, cap = ring
+    i = r_base[n] + r_count[n] % cap
+    r_s[i], r_a[i], r_r[i], r_next[i], r_stop[i] = s, a, r, s_next, stop
+    r_count[n] += 1
 
 
 @njit(cache=True, _nrt=False)
@@ -408,13 +447,18 @@ def _plan(
 
 
 @njit(cache=True)
-def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
+def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P, Q):
     """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
     returns 1 + the last tick in which a row of the block acted (tick0 if none did).
 
     P: the pending tables of sharing every K ticks (`kshare_torch.delay.Pending`); a block
     of more than one agent then records its real rows there and applies every row of the
-    period, tick by tick, after the K-th tick."""
+    period, tick by tick, after the K-th tick.
+
+    Q: the DQN learner's networks and replay rings (`FusedEngine._dqn_tables`): its rows act
+    on their network's Q-values (epsilon falling over the first trials) and write their
+    transitions to the rings instead of updating a table; the gradient steps are the
+    driver's, between calls."""
     (
         key,
         start,
@@ -463,6 +507,11 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
     d_next, d_reward, d_term, d_seen, visited, n_visited = Dm
     decay, alpha_count, alpha_t, one_minus_t, expected, q_at, q_slot = E
     has_q_at = q_slot.shape[0] > 1
+    dqn, w0, b0, w1, b1, net_slot, H, hidden = Q[0], Q[1], Q[2], Q[3], Q[4], Q[5], Q[6], Q[7]
+    bias, eps_fall, explore, scale = Q[8], Q[9], Q[10], Q[11]
+    real_ring = (Q[12], Q[13], Q[14], Q[15], Q[16], Q[17], Q[18], Q[19])
+    imag_ring = (Q[20], Q[21], Q[22], Q[23], Q[24], Q[25], Q[26], Q[27])
+    q4 = np.empty(4, dtype=np.float32)
     K = P[0]
     p_pair, p_agent_pair, p_next, p_common, p_task, p_valid = P[1], P[2], P[3], P[4], P[5], P[6]
     delayed = K > 1 and not P[8][rows[0]]  # P[8]: alone in the group (shares with no one)
@@ -509,7 +558,15 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
                     ims = im_s[n]
             x = s[n] if real else ims
             qrow = (n * S + x) * 4
-            a = _epsilon_greedy(q, qrow, base, purpose_key, epsilon)
+            if dqn:
+                eps = epsilon
+                if explore > 0:  # DQN.epsilon: from 1 down to epsilon over the first trials
+                    eps = max(np.float32(1.0) - eps_fall * np.float32(trials_done[n]) / explore,
+                              epsilon)  # fmt: skip
+                _dqn_values(q4, w0, b0, w1, b1, net_slot[n], x, S, H, hidden, bias)
+                a = _epsilon_greedy(q4, 0, base, purpose_key, eps)
+            else:
+                a = _epsilon_greedy(q, qrow, base, purpose_key, epsilon)
             qi = qrow + a
             if real:
                 s_next, r_goal, r_puddle, term = _world_step(
@@ -526,10 +583,13 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
                     goal_reward,
                 )
                 r_real = r_goal + r_puddle
-                keep, step = _step_size(
-                    decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
-                )
-                _q_update(q, qi, r_real, n * S + s_next, term, keep, step, gamma)
+                if dqn:
+                    _ring_add(real_ring, n, x, a, r_real * scale, s_next, term)
+                else:
+                    keep, step = _step_size(
+                        decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
+                    )
+                    _q_update(q, qi, r_real, n * S + s_next, term, keep, step, gamma)
                 if has_model:
                     im_s[n] = ims
                     if uses_model[n] and delayed:  # pending until the exchange
@@ -625,10 +685,14 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
                 stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
-                    keep, step = _step_size(
-                        decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
-                    )
-                    if expected:  # the target is the expectation; no further bootstrap
+                    keep, step = np.float32(0.0), np.float32(0.0)
+                    if not dqn:
+                        keep, step = _step_size(
+                            decay, alpha_count, qi, alpha_t, one_minus_t, one_minus_alpha, alpha
+                        )
+                    if dqn:
+                        _ring_add(imag_ring, n, x, a, r_im * scale, s_im, stop_im)
+                    elif expected:  # the target is the expectation; no further bootstrap
                         r_e = _expected_target(
                             n, pair, qi, successor, count, common, task, q, known_goal, S, gamma
                         )
@@ -792,7 +856,7 @@ def _run_block(rows, tick0, salts, R, X, C, W, kind, M, Dm, E, P):
 
 
 @njit(cache=True, parallel=True)
-def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E, P):
+def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E, P, Q):
     """Every block for n_ticks ticks from tick0; block b is the rows
     order[blocks[b]:blocks[b + 1]]. Returns [blocks] 1 + the last tick a row of each block
     acted in (tick0 if none did)."""
@@ -802,9 +866,38 @@ def _run_ticks(order, blocks, tick0, n_ticks, R, X, C, W, kind, M, Dm, E, P):
         salts[t] = _tick_salt(tick0 + t)
     for b in prange(blocks.shape[0] - 1):
         last[b] = _run_block(
-            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm, E, P
+            order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, kind, M, Dm, E, P, Q
         )
     return last
+
+
+@njit(cache=True)
+def _run_dqn_ticks(order, blocks, tick0, n_ticks, train_every, R, X, C, W, kind, M, Dm, E, P, Q):
+    """Ticks of the DQN learner from tick0, every block in each tick, up to the first tick
+    after which the driver has work: a gradient step (the tick count is a multiple of
+    train_every), a row that finished its last trial, or no row acting. Returns (ticks
+    done, whether a row acted in the last one, whether a row finished in it)."""
+    active = X[6]
+    salts = np.empty(n_ticks, dtype=np.int64)
+    for t in range(n_ticks):
+        salts[t] = _tick_salt(tick0 + t)
+    acted = False
+    for t in range(n_ticks):
+        tick = tick0 + t
+        before = 0
+        for n in range(active.shape[0]):
+            before += active[n]
+        acted = False
+        for b in range(blocks.shape[0] - 1):
+            rows = order[blocks[b] : blocks[b + 1]]
+            last = _run_block(rows, tick, salts[t : t + 1], R, X, C, W, kind, M, Dm, E, P, Q)
+            acted = acted or last > tick
+        after = 0
+        for n in range(active.shape[0]):
+            after += active[n]
+        if after < before or (tick + 1) % train_every == 0 or not acted:
+            return t + 1, acted, after < before
+    return n_ticks, acted, False
 
 
 # --- the driver -----------------------------------------------------------------------------
@@ -819,6 +912,10 @@ def supports(batch: Batch) -> str | None:
         return f"the fused engine runs {', '.join(FUSED_PLUGINS)}; use --engine torch"
     if isinstance(model, _ModelBase) and (model.common.shape[1] != 1 or model.task.shape[1] != 1):
         return "the fused engine handles one common and one task reward kind"
+    if plugins.plugin_name(batch.cfg) == "dqn":
+        why = dqn_fused_reason(batch.cfg.dqn)
+        if why:
+            return why
     if plugins.plugin_name(batch.cfg) == "kshare-expected" and isinstance(model, DenseModel):
         return "the fused engine runs the expected backup with the slot model; use --engine torch"
     return None
@@ -844,6 +941,7 @@ class FusedEngine:
             raise ValueError(why)
         batch.expand()  # the kernel skips finished rows itself; it needs every row
         self.batch, self.threads = batch, threads
+        self.dqn = batch.learner if plugins.plugin_name(batch.cfg) == "dqn" else None
         cfg, S = batch.cfg, batch.n_states
         # Blocks are groups: rows of different groups never touch each other's tables (a
         # Dyna-Q or Q-learning row is a group of its own). In agent order inside a group.
@@ -880,7 +978,7 @@ class FusedEngine:
             _np(st["active"]),
             _np(st["real_steps"]),
             _np(st["imag_steps"]),
-            _np(learner.q.view(-1)),
+            _np(learner.q.view(-1)) if self.dqn is None else np.zeros(1, np.float32),
             _np(b.known_goal),
             _np(b.metrics),
             _np(b.visits),
@@ -959,6 +1057,7 @@ class FusedEngine:
             )
 
         sched = getattr(learner, "schedule", None)
+        q_at, q_slot = getattr(learner, "q_at", None), getattr(learner, "q_slot", None)
         one_f = np.zeros(2, np.float32)
         self.E = (
             sched is not None,
@@ -966,8 +1065,8 @@ class FusedEngine:
             _np(sched.alpha) if sched is not None else one_f,
             _np(sched.one_minus) if sched is not None else one_f,
             plugins.plugin_name(cfg) == "kshare-expected",
-            _np(learner.q_at.view(-1)) if learner.q_at is not None else np.zeros(1, np.float32),
-            _np(learner.q_slot) if learner.q_slot is not None else empty_i,
+            _np(q_at.view(-1)) if q_at is not None else np.zeros(1, np.float32),
+            _np(q_slot) if q_slot is not None else empty_i,
         )
         pend = getattr(learner, "pending", None)
         self.pending = pend
@@ -1011,12 +1110,63 @@ class FusedEngine:
                 np.zeros((1, 1), np.int64),
             )
 
+        self.Q = self._dqn_tables()
+
+    def _dqn_tables(self) -> tuple:
+        """The kernel's view of the DQN learner (numpy views of its tensors, so the torch
+        gradient steps between calls are what the kernel reads); dummies for the tabular
+        learners. Made again after networks leave the stack (`DQNLearner.keep` copies)."""
+        f32, i64 = np.float32, np.int64
+        if self.dqn is None:
+            z_f, z_i, z_b = np.zeros(1, f32), np.zeros(1, i64), np.zeros(1, np.bool_)
+            ring = (z_i, z_i, z_f, z_i, z_b, z_i, z_i, 1)
+            net = (False, z_f, z_f, z_f, z_f, z_i, 1, False, False, f32(0), f32(0), f32(1))
+            return net + ring + ring
+        learner, cfg = self.dqn, self.batch.cfg
+        qnet = learner.dqn.net
+        p = {k: v.detach().view(-1).numpy() for k, v in qnet.named_parameters()}
+        hidden = qnet.n_layers == 2
+        none = np.zeros(1, f32)
+        net = (
+            True,
+            p["w0"],
+            p.get("b0", none),
+            p.get("w1", none),
+            p.get("b1", none),
+            _np(learner.slot),
+            int(qnet.w0.shape[-1]) if hidden else 4,
+            hidden,
+            bool(qnet.bias),
+            f32(1 - cfg.epsilon),
+            f32(cfg.dqn.explore_trials),
+            f32(cfg.dqn.reward_scale),
+        )
+
+        def ring(r):
+            return (
+                _np(r.s),
+                _np(r.a),
+                _np(r.r),
+                _np(r.s_next),
+                _np(r.stop),
+                _np(r.count),
+                _np(r.base),
+                int(r.capacity),
+            )
+
+        # One flat tuple: numba's parallel wrapper takes no nested tuples of arrays.
+        return net + ring(learner.real_ring) + ring(learner.imag_ring)
+
     def ticks(self, n_ticks: int, catch_up: bool = True) -> int:
         """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted
-        in (the batch's tick moves by n_ticks, as n_ticks torch steps would). catch_up:
-        see `_catch_up` (run() calls it itself, at the tick the torch engine stops at)."""
+        in (the batch's tick moves by n_ticks, as n_ticks torch steps would; the DQN learner:
+        the batch's tick). catch_up: see `_catch_up` (run() calls it itself, at the tick the
+        torch engine stops at)."""
         b = self.batch
         tick0 = b.tick
+        if self.dqn is not None:  # the gradient steps run between kernel calls
+            self._dqn_ticks(n_ticks)
+            return b.tick
         threads = self.threads or numba.config.NUMBA_NUM_THREADS
         previous = numba.get_num_threads()
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
@@ -1036,6 +1186,7 @@ class FusedEngine:
                     self.Dm,
                     self.E,
                     self.P,
+                    self.Q,
                 )
         finally:
             numba.set_num_threads(previous)
@@ -1085,6 +1236,9 @@ class FusedEngine:
     def run(self, progress=None) -> None:
         """Tick until every agent has its trials, as `Batch.run` does (same final
         tick); `progress(done, real, imag)` runs between chunks."""
+        if self.dqn is not None:
+            self._run_dqn(progress)
+            return
         b = self.batch
         chunk = SYNC_EVERY
         while b.any_active:
@@ -1105,6 +1259,48 @@ class FusedEngine:
             chunk = SYNC_EVERY * max(
                 1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
             )
+
+
+    def _run_dqn(self, progress) -> None:
+        """`Batch.run` of the DQN learner: progress (and checkpoints) at the same syncs, the
+        same final tick."""
+        b = self.batch
+        while b.any_active:
+            self._dqn_ticks(SYNC_EVERY)
+            b.learner.check()
+            if progress is not None:
+                progress(int(b.n_trials), int(b.n_real), int(b.n_imag))
+
+    def _dqn_ticks(self, n_ticks: int) -> None:
+        """n_ticks ticks of the DQN learner, as n_ticks `Batch.step` calls: the kernel ticks
+        up to the next tick after which `DQN.after_tick` has work (the finished agents'
+        networks frozen and dropped, the gradient steps), which then runs here in torch,
+        the same code as the torch engine's."""
+        b, learner, cfg = self.batch, self.dqn, self.batch.cfg
+        st = b.state
+        active = st["active"]
+        end = b.tick + n_ticks
+        while b.tick < end:
+            was = active.clone()
+            k, acted, finished = _run_dqn_ticks(
+                self.order, self.blocks, b.tick, end - b.tick, cfg.dqn.train_every,
+                self.R, self.X, self.C, self.W, self.kind, self.M, self.Dm, self.E,
+                self.P, self.Q,
+            )  # fmt: skip
+            b.tick += k
+            if not acted:  # every row is done: the other ticks are idle
+                b.tick = end
+                break
+            if finished:
+                rows = (was & ~active).nonzero()[:, 0]
+                learner._freeze(rows)
+                learner._drop(rows)
+                self.Q = self._dqn_tables()
+            if b.tick % cfg.dqn.train_every == 0:
+                for _ in range(cfg.dqn.updates):
+                    learner.train_step()
+        # The next torch step reads visit_base (the visit band of each row's trial count).
+        st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
 
 
 def warm_up() -> float:

@@ -218,7 +218,7 @@ REGISTRY: dict[str, LearnerInfo] = {
                                    imagines=True),
     "dyna": LearnerInfo("trainers.plugins.dyna:DynaQ", "dyna", ("torch", "fused"),
                         ("step", "trial"), lambda cfg: 1.0 + cfg.planning_steps / 4),
-    "dqn": LearnerInfo("trainers.plugins.dqn:DQN", "dqn", ("torch",), ("step",),
+    "dqn": LearnerInfo("trainers.plugins.dqn:DQN", "dqn", ("torch", "fused"), ("step",),
                        lambda cfg: 50.0 / cfg.p, imagines=True),
 }  # fmt: skip
 """Every learner, by the name `plugin_name(cfg)` gives it."""
