@@ -4,6 +4,9 @@
     python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
     python benchmarks/dqn_bench.py --tail --runs 2 --trials 6 --step-cap 150
         # whole runs: finished agents dropped (compaction) against every network to the end
+    python benchmarks/dqn_bench.py --update-variants --warmup 2000
+        # the gradient step of adam / lazy-adam x soft / hard target, and the tick of
+        # the defaults against lazy-adam (--dqn.optimizer lazy-adam)
 
 The baseline is the code as it was before issue 17 (`--baseline-rev`, default abdd9f9):
 kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
@@ -89,6 +92,140 @@ def timed(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n * 1e3
 
 
+def update_parts(learner, sample, rounds: int, sync, calls: int = 50) -> dict[str, list]:
+    """Where an update's time goes (ms per call, one entry per round): the loss, its
+    backward, the optimiser step, the target update."""
+    parts = {"loss (forward)": [], "backward": [], "optimiser step": [], "target update": []}
+    for _ in range(rounds):
+        acc = dict.fromkeys(parts, 0.0)
+        for _ in range(calls):
+            t = time.perf_counter()
+            loss = learner._loss_fn(*sample[:6], learner.target_params())
+            sync()
+            t1 = time.perf_counter()
+            learner.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            sync()
+            t2 = time.perf_counter()
+            learner.optim.step()
+            sync()
+            t3 = time.perf_counter()
+            learner.update_target()
+            sync()
+            t4 = time.perf_counter()
+            for k, d in zip(parts, (t1 - t, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                acc[k] += d / calls * 1e3
+        for k in parts:
+            parts[k].append(acc[k])
+    return parts
+
+
+UPDATE_VARIANTS = {
+    "adam, soft target (default)": dict(),
+    "lazy-adam, soft target": dict(optimizer="lazy-adam"),
+    "adam, hard target": dict(target="hard"),
+    "lazy-adam, hard target": dict(optimizer="lazy-adam", target="hard"),
+    "adam, soft target by SoftUpdate.step": dict(),
+    "lazy-adam by torch.optim.SparseAdam, soft target": dict(optimizer="lazy-adam"),
+}
+"""--update-variants: the DQNSettings of each variant (the rest: the defaults). The last two
+are references: the default with the target moved by TorchRL's `SoftUpdate.step` (as before
+`DQNLearner.update_target`'s one `_foreach_lerp_`; the same values), and lazy-adam with w0
+stepped by `torch.optim.SparseAdam` instead of `RowSparseAdam` (the same values)."""
+
+
+def update_variants(args, sync) -> None:
+    """The gradient step (`DQNLearner.update` on one sampled minibatch, the same for every
+    variant) of each of UPDATE_VARIANTS, alternating, as ms and as ratios to the default;
+    each variant's update by part; then the tick (Batch.step, `--ticks` per block, after
+    `--warmup` ticks) of the defaults against lazy-adam, alternating. One process."""
+
+    def config(**net):
+        return dqn_config(case=args.case, runs=args.runs, trials=args.trials,
+                          device=args.device, **net)  # fmt: skip
+
+    batches = {name: DQNBatch(config(**net)) for name, net in UPDATE_VARIANTS.items()}
+    first = next(iter(batches.values()))
+    cfg = first.cfg
+    torchrl = _net_learner(batches["adam, soft target by SoftUpdate.step"])
+    torchrl.update_target = torchrl.updater.step
+    sparse = _net_learner(batches["lazy-adam by torch.optim.SparseAdam, soft target"]).optim
+    sparse.sparse = torch.optim.SparseAdam(sparse.sparse.param_groups[0]["params"], lr=cfg.dqn.lr)
+    sparse._optims[0] = sparse.sparse
+    print(
+        f"case {args.case}, {args.runs} runs: {first.n_rows} networks, {first.n_states} "
+        f"states, hidden {cfg.dqn.hidden}, batch {cfg.dqn.batch_size}, train_every "
+        f"{cfg.dqn.train_every}, tau {cfg.dqn.tau}, target_interval {cfg.dqn.target_interval}"
+        f"; torch {torch.__version__}, {args.device}, 1 thread"
+    )
+    ticked = list(batches)[:2]  # the defaults and lazy-adam (soft target)
+    t0 = time.perf_counter()
+    for name in ticked:
+        for _ in range(args.warmup):
+            batches[name].step()
+        sync()
+        print(f"warm-up {name}: {args.warmup} ticks, {time.perf_counter() - t0:.1f} s")
+        t0 = time.perf_counter()
+
+    def tick_block(b):
+        def run():
+            for _ in range(args.ticks):
+                b.step()
+            sync()
+
+        return run
+
+    ticks = {name: [] for name in ticked}
+    for _ in range(args.rounds):
+        for name in ticked:
+            ticks[name].append(timed(tick_block(batches[name]), 1) / args.ticks)
+
+    # One minibatch of the warmed-up default batch, for every variant's update.
+    sample = first.learner.sample_batch()
+    for b in batches.values():  # each optimiser's state made (the first step's cost)
+        _net_learner(b).update(*sample[:6])
+    updates = {name: [] for name in batches}
+    for _ in range(args.rounds):
+        for name, b in batches.items():
+
+            def upd(b=b):
+                _net_learner(b).update(*sample[:6])
+                sync()
+
+            updates[name].append(timed(upd, 50))
+    parts = {
+        name: update_parts(_net_learner(b), sample, args.rounds, sync)
+        for name, b in batches.items()
+    }
+
+    def stat(xs):
+        return statistics.median(xs), min(xs)
+
+    print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    base, base_min = stat(updates[ticked[0]])
+    print(f"\nthe gradient step (ms, median (min) of {args.rounds} x 50 calls):")
+    print("| variant | ms/update | ratio to the default | loss | backward | optimiser | target |")
+    print("|---|---|---|---|---|---|---|")
+    for name in batches:
+        up, up_min = stat(updates[name])
+        cells = " | ".join(f"{stat(xs)[0]:.3f}" for xs in parts[name].values())
+        print(
+            f"| {name} | {up:.3f} ({up_min:.3f}) | {up / base:.2f}x ({up_min / base_min:.2f}x) "
+            f"| {cells} |"
+        )
+    base, base_min = stat(ticks[ticked[0]])
+    print(
+        f"\nthe tick (ms, median (min) of {args.rounds} blocks of {args.ticks} ticks after "
+        f"{args.warmup}; a gradient step every {cfg.dqn.train_every} ticks):"
+    )
+    print("| variant | ms/tick | ratio to the default |")
+    print("|---|---|---|")
+    for name in ticked:
+        tk, tk_min = stat(ticks[name])
+        print(f"| {name} | {tk:.3f} ({tk_min:.3f}) | {tk / base:.2f}x ({tk_min / base_min:.2f}x) |")
+    print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+
+
 def tail(cfg, rounds: int) -> None:
     """The straggler tail: whole runs of `cfg` with finished agents dropped (the engine's
     compaction and the plug-in's `keep_layout`) against every network trained to the end
@@ -144,10 +281,20 @@ def main(argv=None) -> None:
         action="store_true",
         help="time whole runs with and without dropping finished agents",
     )
+    ap.add_argument(
+        "--update-variants",
+        action="store_true",
+        help="time the gradient step of adam / lazy-adam x soft / hard target, and the tick "
+        "of the defaults against lazy-adam",
+    )
     ap.add_argument("--step-cap", type=int, default=None)
     ap.add_argument("--hidden", type=int, nargs="*", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
+    if args.update_variants:
+        update_variants(args, sync)
+        return
     if args.tail:
         extra = {} if args.step_cap is None else {"step_cap": args.step_cap}
         if args.hidden is not None:
@@ -159,7 +306,6 @@ def main(argv=None) -> None:
     cfg = dqn_config(case=args.case, runs=args.runs, trials=args.trials, device=args.device)
     compiled = dataclasses.replace(cfg.dqn, compile=True)
     old_mod = load_baseline(args.baseline_rev)
-    sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
 
     batches = {"today": old_mod.DQNBatch(cfg), "new": DQNBatch(cfg)}
     if args.compile:  # --dqn.compile: the same trajectory here, the last bits may differ
@@ -203,30 +349,7 @@ def main(argv=None) -> None:
             updates[name].append(timed(upd, 50))
 
     # Where the new update's time goes: the loss, its backward, the optimiser, the target.
-    learner = _net_learner(batches["new"])
-    parts = {"loss (forward)": [], "backward": [], "optimiser step": [], "target update": []}
-    for _ in range(args.rounds):
-        acc = dict.fromkeys(parts, 0.0)
-        for _ in range(50):
-            t = time.perf_counter()
-            loss = learner._loss_fn(*sample[:6], learner.target_params())
-            sync()
-            t1 = time.perf_counter()
-            learner.optim.zero_grad(set_to_none=True)
-            loss.backward()
-            sync()
-            t2 = time.perf_counter()
-            learner.optim.step()
-            sync()
-            t3 = time.perf_counter()
-            if learner.updater is not None:
-                learner.updater.step()
-            sync()
-            t4 = time.perf_counter()
-            for k, d in zip(parts, (t1 - t, t2 - t1, t3 - t2, t4 - t3), strict=True):
-                acc[k] += d / 50 * 1e3
-        for k in parts:
-            parts[k].append(acc[k])
+    parts = update_parts(_net_learner(batches["new"]), sample, args.rounds, sync)
 
     def stat(xs):
         return statistics.median(xs), min(xs)

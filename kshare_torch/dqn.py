@@ -47,12 +47,14 @@ from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
+from kshare_torch.lazy_adam import LazyAdam, online_q
+
 N_ACTIONS = 4
 ENCODINGS = ("onehot", "xy")
 INITS = ("uniform", "zeros")
 LOSSES = ("smooth_l1", "l2", "half_l2")
 TARGETS = ("soft", "hard", "none")
-OPTIMIZERS = ("adam", "sgd")
+OPTIMIZERS = ("adam", "sgd", "lazy-adam")
 
 
 ADAM_UNIT = 16
@@ -264,7 +266,11 @@ class DQNLearner:
         loss: "smooth_l1" (Huber), "l2" (squared TD error) or "half_l2" (half of it).
         target: "soft" (Polyak, rate tau per step), "hard" (copy every `target_interval`
         gradient steps) or "none" (the TD target uses the online network, held fixed).
-        optimizer: "adam" (fused) or "sgd" (plain, no momentum).
+        optimizer: "adam" (fused), "sgd" (plain, no momentum) or "lazy-adam" (one-hot
+            encoding only: the one-hot layer w0 by lazy Adam, only the rows looked up this
+            step move, their moments too: `torch.optim.SparseAdam` bit for bit, by index
+            ops; the other parameters by fused Adam; kshare_torch/lazy_adam.py.
+            `update_torchrl` needs adam or sgd: its w0 gradient is dense).
         double: Double DQN targets (the online network's argmax, the target's value).
         compile: run the loss and its backward through `torch.compile` (same arithmetic up to
         the order inductor fuses it in; see benchmarks/dqn_bench.py for whether it pays).
@@ -302,6 +308,9 @@ class DQNLearner:
         ):
             if value not in allowed:
                 raise ValueError(f"{name} {value!r}: choose one of {allowed}")
+        if optimizer == "lazy-adam" and net.encoding != "onehot":
+            raise ValueError("optimizer 'lazy-adam' needs the onehot encoding (a row lookup)")
+        self.lazy = optimizer == "lazy-adam"
         self.net, self.loss_name, self.target_kind = net, loss, target
         self.double = double
         self.actor = QValueActor(
@@ -326,16 +335,29 @@ class DQNLearner:
             if target == "soft"
             else HardUpdate(self.loss, value_network_update_interval=target_interval)
         )
+        # The soft update as one `_foreach_lerp_` over the tensors SoftUpdate lerps, with its
+        # weight: its result bit for bit without its per-call TensorDict path (~0.35 ms of
+        # ~1.15 ms at case 6, 4 runs); the tensors are looked up again after a load or `keep`.
+        self._soft: tuple[list, list] | None = None
+        if target == "soft":
+            self._soft_tensors()
+            self.loss.register_load_state_dict_post_hook(lambda *_: self._soft_tensors())
         # The TD(0) estimator's own gamma (a float32 tensor), so targets round as TorchRL's.
         self.gamma = self.loss._value_estimator.gamma
         # fused: one kernel over each parameter instead of ~10 elementwise passes; the same
         # Adam update (measured 0.9 ms against 8.4 ms per step for 32 networks on puddle25,
         # where the one-hot layer holds 625 x 64 weights per network).
-        self.optim = (
-            torch.optim.Adam(net.parameters(), lr=lr, fused=True)
-            if optimizer == "adam"
-            else torch.optim.SGD(net.parameters(), lr=lr)
-        )
+        if self.lazy:
+            # w0's gradient is sparse (lazy_adam.RowLookup): (Row)SparseAdam moves only its
+            # rows looked up this step; the other parameters take fused Adam as with "adam".
+            dense = [p for name, p in net.named_parameters() if name != "w0"]
+            self.optim = LazyAdam([net.w0], dense, lr=lr)
+        else:
+            self.optim = (
+                torch.optim.Adam(net.parameters(), lr=lr, fused=True)
+                if optimizer == "adam"
+                else torch.optim.SGD(net.parameters(), lr=lr)
+            )
         self.steps = 0
         self._loss_fn = torch.compile(self._loss_of, dynamic=False) if compile else self._loss_of
 
@@ -355,10 +377,35 @@ class DQNLearner:
             if name in target:
                 target[name].data = target[name].data.index_select(0, positions)
         self.net.n_nets = int(positions.shape[0])
+        if self._soft is not None:
+            self._soft_tensors()
+
+    def _soft_tensors(self) -> None:
+        """The (targets, sources) SoftUpdate.step lerps, as two lists of tensors."""
+        targets, sources = [], []
+        for key, source in self.updater._sources.items(True, True):
+            key = key if isinstance(key, tuple) else (key,)
+            targets.append(self.updater._targets[("target_" + key[0], *key[1:])])
+            sources.append(source)
+        self._soft = targets, sources
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """The target network's update of one gradient step (none without a target)."""
+        if self._soft is not None:
+            # SoftUpdate._step: target.data.lerp_(source.data, 1 - eps), by _foreach_lerp_.
+            torch._foreach_lerp_(*self._soft, 1 - self.updater.eps)
+        elif self.updater is not None:
+            self.updater.step()
 
     def layout_sizes(self) -> list[int]:
-        """Elements per network of each stacked parameter (for `keep_layout`)."""
-        return [p[0].numel() for p in self.net.parameters()]
+        """Elements per network of each stacked parameter that fused Adam updates (for
+        `keep_layout`; lazy Adam's w0 updates do not depend on the layout)."""
+        return [
+            p[0].numel()
+            for name, p in self.net.named_parameters()
+            if not (self.lazy and name == "w0")
+        ]
 
     def target_params(self) -> dict[str, torch.Tensor] | None:
         """The target network's parameters as the tensors TorchRL keeps (name -> [N, ...]),
@@ -370,7 +417,8 @@ class DQNLearner:
 
     def _loss_of(self, s, a, r, s_next, stop, weight, target_params):
         """The summed per-network loss: TorchRL's DQNLoss term by term (see `update`)."""
-        pred = torch.gather(self.net(s), -1, a[..., None]).squeeze(-1)
+        q = online_q(self.net, s) if self.lazy else self.net(s)  # lazy: w0's grad sparse
+        pred = torch.gather(q, -1, a[..., None]).squeeze(-1)
         with torch.no_grad():
             next_q = self.net(s_next, target_params)
             if self.double:
@@ -428,8 +476,7 @@ class DQNLearner:
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
-        if self.updater is not None:
-            self.updater.step()
+        self.update_target()
         self.steps += 1
         return loss.detach()
 

@@ -1,5 +1,6 @@
 """The DQN learner (issue #7): batched networks, the shared model, the run folder."""
 
+import copy
 import json
 from pathlib import Path
 
@@ -242,6 +243,7 @@ def test_the_same_seed_gives_the_same_trials(tiny_map, tmp_path):
         ("hidden", (0,), "--dqn.hidden"),
         ("hidden", (8, 0), "--dqn.hidden"),
         ("target", "lazy", "--dqn.target"),
+        ("optimizer", "lazy", "--dqn.optimizer"),
         ("groups", "1;1", "--groups"),
         ("batch_size", 0, "--dqn.batch-size"),
         ("tau", 0.0, "--dqn.tau"),
@@ -370,7 +372,8 @@ def test_case_2_with_the_dqn_learner_is_refused_with_the_fix(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
+@pytest.mark.parametrize("optimizer", ["adam", "lazy-adam"])
+def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path, optimizer):
     # An interruption is simulated by the state a checkpoint at tick 256 would hold: the
     # folder of `kshare run` (config.json) plus checkpoint-0.pt, then kshare run --resume.
     cfg = dqn_config(
@@ -382,6 +385,7 @@ def test_an_interrupted_dqn_run_resumes_to_the_same_files(tmp_path):
         step_cap=60,
         p=0.5,
         hidden=(8,),
+        optimizer=optimizer,
     )
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     train_dqn(cfg, whole)
@@ -535,15 +539,16 @@ def _train(learner: DQNLearner, n: int, steps: int, gen: torch.Generator, keep=N
         learner.update(*(batch if keep is None else [x[keep] for x in batch]))
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "lazy-adam"])
 @pytest.mark.parametrize("n", [7, 8, 13])
-def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n):
+def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n, optimizer):
     # Fused Adam's last numel % 16 elements of a parameter round differently (its scalar
     # path): b1 [n, 1, 4] of 7 or 13 networks has such a tail. keep_layout keeps it in place.
     from kshare_torch.dqn import keep_layout
 
     def learner():
         torch.manual_seed(0)
-        return DQNLearner(BatchedQNet(n, 15, 5, (16,)), gamma=0.9, lr=1e-2)
+        return DQNLearner(BatchedQNet(n, 15, 5, (16,)), gamma=0.9, lr=1e-2, optimizer=optimizer)
 
     whole, part = learner(), learner()
     g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
@@ -562,6 +567,10 @@ def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n)
     for k, v in part.target_net().items():
         if k != "xy":  # the state encoding buffer, not per network
             assert torch.equal(v, whole.target_net()[k][keep]), k
+    whole_state = [whole.optim.state[p] for p in whole.net.parameters()]
+    for (k, p), ws in zip(part.net.named_parameters(), whole_state, strict=True):
+        for m in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(part.optim.state[p][m], ws[m][keep]), (k, m)
 
 
 def test_dropping_finished_agents_changes_no_result(tiny_map):
@@ -656,3 +665,180 @@ def test_the_experiment_runs_on_puddle25_with_table1_or_refuses_an_unknown_world
     assert not (tmp_path / "small11.txt").exists()
     with pytest.raises(ConfigError, match="--world 'maze9'"):
         experiment_configs(out=tmp_path, world="maze9")
+
+
+# --- lazy Adam (--dqn.optimizer lazy-adam) ------------------------------------------------
+
+
+def test_lazy_adam_is_refused_without_the_onehot_encoding():
+    with pytest.raises(ConfigError, match="--dqn.optimizer lazy-adam needs --dqn.encoding"):
+        dqn_config(agents="0,0:4,0", optimizer="lazy-adam", encoding="xy")
+    with pytest.raises(ValueError, match="lazy-adam"):
+        DQNLearner(BatchedQNet(2, 9, 3, (8,), encoding="xy"), gamma=0.9, optimizer="lazy-adam")
+
+
+def test_the_sparse_row_lookup_gives_the_same_q_and_the_dense_gradient_on_its_rows():
+    from kshare_torch.lazy_adam import online_q
+
+    torch.manual_seed(0)
+    net = BatchedQNet(5, 15, 5, (16,))
+    s = torch.randint(0, 15, (5, 40))  # repeated states: rows summed over their samples
+    g = torch.randn(5, 40, 4)
+    assert torch.equal(online_q(net, s), net(s))
+    (net(s) * g).sum().backward()
+    dense = net.w0.grad.clone()
+    net.zero_grad(set_to_none=True)
+    (online_q(net, s) * g).sum().backward()
+    sparse = net.w0.grad
+    assert sparse.is_sparse and sparse.sparse_dim() == 2
+    assert torch.equal(sparse.coalesce().indices(), sparse._indices())  # unique, ascending
+    assert torch.equal(sparse.to_dense(), dense)
+    hit = torch.zeros(5, 15, dtype=torch.bool)
+    hit[torch.arange(5)[:, None], s] = True
+    assert sparse._nnz() == int(hit.sum())
+
+
+def test_a_lazy_adam_step_is_a_hand_written_lazy_adam_and_rows_not_sampled_stay():
+    # The reference: plain torch.optim.Adam on every parameter but w0, and on w0 Adam's
+    # update applied to the rows looked up in the step only (moments and weights), with the
+    # global step count for the bias correction (TensorFlow's LazyAdam, SparseAdam).
+    n, S, lr, b1, b2, eps = 4, 15, 1e-2, 0.9, 0.999, 1e-8
+
+    def learner(optimizer):
+        torch.manual_seed(0)
+        net = BatchedQNet(n, S, 5, (16,))
+        return DQNLearner(net, gamma=0.9, lr=lr, target="none", optimizer=optimizer)
+
+    lazy, ref = learner("lazy-adam"), learner("sgd")  # ref: its optimiser is not used
+    w0 = ref.net.w0
+    others = [p for k, p in ref.net.named_parameters() if k != "w0"]
+    adam = torch.optim.Adam(others, lr=lr, foreach=False)
+    m, v = torch.zeros_like(w0), torch.zeros_like(w0)
+    start = w0.detach().clone()
+    gen = torch.Generator().manual_seed(3)
+    ever = torch.zeros(n, S, dtype=torch.bool)
+    for t in range(1, 6):
+        s = torch.randint(0, S // 2, (n, 6), generator=gen)  # states >= 7 never sampled
+        batch = (
+            s,
+            torch.randint(0, 4, (n, 6), generator=gen),
+            torch.randn(n, 6, generator=gen),
+            torch.randint(0, S, (n, 6), generator=gen),
+            torch.rand(n, 6, generator=gen) < 0.2,
+            torch.rand(n, 6, generator=gen) < 0.8,
+        )
+        lazy.update(*batch)
+        adam.zero_grad(set_to_none=True)
+        w0.grad = None
+        ref._loss_fn(*batch, None).backward()
+        adam.step()
+        hit = torch.zeros(n, S, dtype=torch.bool)
+        hit[torch.arange(n)[:, None], s] = True
+        ever |= hit
+        with torch.no_grad():
+            g = w0.grad[hit]
+            m[hit] = b1 * m[hit] + (1 - b1) * g
+            v[hit] = b2 * v[hit] + (1 - b2) * g * g
+            step = lr * (1 - b2**t) ** 0.5 / (1 - b1**t)
+            w0[hit] -= step * m[hit] / (v[hit].sqrt() + eps)
+        for (k, p), q in zip(lazy.net.named_parameters(), ref.net.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=k)
+        state = lazy.optim.state[lazy.net.w0]
+        torch.testing.assert_close(state["exp_avg"], m, rtol=1e-5, atol=1e-8)
+        torch.testing.assert_close(state["exp_avg_sq"], v, rtol=1e-5, atol=1e-10)
+    assert not bool(ever[:, S // 2 :].any())
+    assert torch.equal(lazy.net.w0[~ever], start[~ever])  # never sampled: never moved
+    assert bool((lazy.net.w0[ever] != start[ever]).any())
+
+
+def test_a_lazy_adam_run_drops_finished_agents_without_changing_a_result(tiny_map):
+    kw = dict(map=tiny_map, slip=0.0, runs=2, trials=5, step_cap=40, p=0.5, hidden=(16,),
+              train_every=1, agents="0,0:1,0;0,2:4,0;4,2:0,0", optimizer="lazy-adam")  # fmt: skip
+
+    def run(drop: bool):
+        batch = DQNBatch(dqn_config(**kw))
+        if not drop:
+            batch.learner._drop = lambda rows: None
+        batch.run(sync_every=16, compact=drop)
+        return batch, batch.member_results(batch.members[0])
+
+    (kept, a), (dropped, b) = run(False), run(True)
+    assert dropped.learner.held.numel() < kept.learner.held.numel()
+    for k in a[0]:
+        assert torch.equal(a[0][k], b[0][k]), k
+    assert torch.equal(a[1]["q"], b[1]["q"])
+    for k in a[1]["weights"]:
+        assert torch.equal(a[1]["weights"][k], b[1]["weights"][k]), k
+
+
+def test_the_row_step_is_torchs_sparse_adam_bit_for_bit():
+    from kshare_torch.lazy_adam import RowLookup, RowSparseAdam
+
+    torch.manual_seed(0)
+    n, S, H = 6, 20, 8
+    start = torch.randn(n, S, H) * 0.1
+    params = [torch.nn.Parameter(start.clone()) for _ in range(2)]
+    ours = RowSparseAdam([params[0]], lr=3e-2)
+    torchs = torch.optim.SparseAdam([params[1]], lr=3e-2)
+    gen = torch.Generator().manual_seed(5)
+    for _ in range(8):
+        rows = torch.arange(n)[:, None] * S + torch.randint(0, 12, (n, 10), generator=gen)
+        g = torch.randn(n * 10, H, generator=gen)
+        for p in params:
+            p.grad = None
+            (RowLookup.apply(p, rows.reshape(-1)) * g).sum().backward()
+        ours.step()
+        torchs.step()
+        assert torch.equal(params[0], params[1])
+        for k in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(ours.state[params[0]][k], torchs.state[params[1]][k]), k
+    # A gradient not coalesced (repeated, unordered rows) is coalesced first, as SparseAdam's.
+    idx = torch.tensor([[3, 0, 3, 5], [7, 2, 7, 1]])
+    g = torch.sparse_coo_tensor(
+        idx, torch.randn(4, H, generator=gen), (n, S, H), check_invariants=True
+    )
+    for p in params:
+        p.grad = g.clone()
+    ours.step()
+    torchs.step()
+    assert torch.equal(params[0], params[1])
+    assert ours.state[params[0]]["step"] == torchs.state[params[1]]["step"] == 9
+    assert torch.equal(params[0][:, 12:], start[:, 12:])  # rows never looked up
+    torchs.load_state_dict(ours.state_dict())  # the same state format
+
+
+# --- the soft target update ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lazy-adam"])
+def test_the_soft_update_is_torchrls_soft_update_bit_for_bit(optimizer):
+    # DQNLearner.update_target lerps the tensors SoftUpdate does, by one _foreach_lerp_:
+    # against SoftUpdate.step itself, through steps, a `keep` and a load of the loss.
+    from kshare_torch.dqn import keep_layout
+
+    def learner():
+        torch.manual_seed(0)
+        net = BatchedQNet(7, 15, 5, (16,))
+        return DQNLearner(net, gamma=0.9, lr=1e-2, tau=0.05, optimizer=optimizer)
+
+    ours, torchrl = learner(), learner()
+    torchrl.update_target = torchrl.updater.step  # TorchRL's own soft update
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    _train(ours, 7, 6, g1)
+    _train(torchrl, 7, 6, g2)
+    want = torch.ones(7, dtype=torch.bool)
+    want[:3] = False
+    keep = keep_layout(want, ours.layout_sizes())
+    for x in (ours, torchrl):
+        x.keep(keep)
+    _train(ours, 7, 6, g1, keep)
+    _train(torchrl, 7, 6, g2, keep)
+    saved = copy.deepcopy((ours.loss.state_dict(), ours.optim.state_dict()))
+    _train(ours, 7, 3, torch.Generator().manual_seed(9), keep)  # undone by the load
+    ours.loss.load_state_dict(saved[0])  # as the plug-in's load_state_dict
+    ours.optim.load_state_dict(saved[1])
+    _train(ours, 7, 6, g1, keep)
+    _train(torchrl, 7, 6, g2, keep)
+    for k, v in ours.target_net().items():
+        assert torch.equal(v, torchrl.target_net()[k]), k
+    assert not torch.equal(ours.target_net()["w0"], ours.net.w0)

@@ -53,8 +53,12 @@ class DQNSettings:
     """Initial weights: uniform (nn.Linear's, one draw per network) or zeros (every Q = 0,
     as the tabular learners start; meant for hidden (): hidden units started equal stay
     equal)."""
-    optimizer: Literal["adam", "sgd"] = "adam"
-    """adam: fused Adam; sgd: plain SGD (no momentum), w <- w - lr * grad."""
+    optimizer: Literal["adam", "sgd", "lazy-adam"] = "adam"
+    """adam: fused Adam; sgd: plain SGD (no momentum), w <- w - lr * grad; lazy-adam (onehot
+    encoding only): the one-hot layer by lazy Adam, only the rows (states) sampled this step
+    move and only their moments decay (torch.optim.SparseAdam, bias correction by the global
+    step count), the other layers by fused Adam; a cheaper step, not the same results as
+    adam (kshare_torch/lazy_adam.py, benchmarks/dqn_bench.py --update-variants)."""
     lr: float = 3e-3
     """Step size of the optimiser."""
     train: Literal["replay", "online"] = "replay"
@@ -117,8 +121,12 @@ class DQNSettings:
                     f"--dqn.init {self.init!r}: choose uniform or zeros",
                 ),
                 (
-                    self.optimizer in ("adam", "sgd"),
-                    f"--dqn.optimizer {self.optimizer!r}: choose adam or sgd",
+                    self.optimizer in ("adam", "sgd", "lazy-adam"),
+                    f"--dqn.optimizer {self.optimizer!r}: choose adam, sgd or lazy-adam",
+                ),
+                (
+                    not (self.optimizer == "lazy-adam" and self.encoding != "onehot"),
+                    "--dqn.optimizer lazy-adam needs --dqn.encoding onehot (a row lookup)",
                 ),
                 (
                     self.train in ("replay", "online"),
