@@ -1,4 +1,8 @@
-"""The DQN tick, today's code path against the new one, in the same process (issue 17).
+"""The DQN tick, today's code path against the new ones, in the same process (issue 17).
+
+Paths: today (the code before issue 17), new (the torch engine now), fused (the fused engine
+on the same config: the kernel ticks, the gradient steps run in torch) and fused with the
+lean gradient step (--dqn.optimizer lazy-adam --dqn.target hard).
 
     python benchmarks/dqn_bench.py                      # case 6, 4 runs (the issue's setting)
     python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
@@ -10,9 +14,10 @@
 
 The baseline is the code as it was before issue 17 (`--baseline-rev`, default abdd9f9):
 kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
-as modules of their own, so both paths run side by side on one config. Both batches start
-from the same config, so (the new path's results being byte-identical) they walk the same
-trajectory: after `--warmup` ticks each, they are timed in alternating blocks of `--ticks`
+as modules of their own, so every path runs side by side on one config. The batches start
+from the same config and walk nearly the same trajectory (the fused engine's exactly the
+torch engine's; today's acts on Q-values rounded in another order, so it drifts apart):
+after `--warmup` ticks each, they are timed in alternating blocks of `--ticks`
 ticks; the ratios of the medians (and of the minima, steadier on a loaded machine) are
 printed, with the update alone (one gradient step on one sampled minibatch, the same for
 both) and the new update's time by part (loss, backward, optimiser, target update).
@@ -38,6 +43,7 @@ import torch  # noqa: E402
 
 from trainers.dqn import dqn_config  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
+from trainers.fused import FusedEngine  # noqa: E402
 
 BASELINE_REV = "abdd9f9"
 """The last commit before issue 17's DQN changes."""
@@ -310,31 +316,46 @@ def main(argv=None) -> None:
     batches = {"today": old_mod.DQNBatch(cfg), "new": DQNBatch(cfg)}
     if args.compile:  # --dqn.compile: the same trajectory here, the last bits may differ
         batches["new+compile"] = DQNBatch(dataclasses.replace(cfg, dqn=compiled))
+    # The fused engine on the same config (the same trajectory as "new", byte for byte), and
+    # with the cheaper gradient step (lazy Adam, hard target: other results).
+    batches["fused"] = DQNBatch(cfg)
+    lean = dataclasses.replace(cfg.dqn, optimizer="lazy-adam", target="hard")
+    batches["fused, lazy-adam + hard target"] = DQNBatch(dataclasses.replace(cfg, dqn=lean))
+    fused = {name: FusedEngine(b) for name, b in batches.items() if name.startswith("fused")}
+
+    def advance(name: str, n: int) -> None:
+        """n ticks of path `name` (its engine)."""
+        if name in fused:
+            fused[name].ticks(n)
+        else:
+            for _ in range(n):
+                batches[name].step()
+
     print(
         f"case {args.case}, {args.runs} runs: {batches['new'].n_rows} networks, "
         f"{batches['new'].n_states} states, hidden {cfg.dqn.hidden}, batch {cfg.dqn.batch_size}, "
         f"train_every {cfg.dqn.train_every}; torch {torch.__version__}, {args.device}, 1 thread"
     )
     t0 = time.perf_counter()
-    for name, b in batches.items():
-        for _ in range(args.warmup):
-            b.step()
+    for name in batches:
+        advance(name, args.warmup)
         print(f"warm-up {name}: {time.perf_counter() - t0:.1f} s")
         t0 = time.perf_counter()
 
-    def tick_block(b):
+    def tick_block(name):
         def run():
-            for _ in range(args.ticks):
-                b.step()
+            advance(name, args.ticks)
             sync()
 
         return run
 
     ticks = {name: [] for name in batches}
     for _ in range(args.rounds):
-        for name, b in batches.items():
-            ticks[name].append(timed(tick_block(b), 1) / args.ticks)
-    same = all(torch.equal(_states(b), _states(batches["today"])) for b in batches.values())
+        for name in batches:
+            ticks[name].append(timed(tick_block(name), 1) / args.ticks)
+    same = torch.equal(_states(batches["new"]), _states(batches["fused"])) and torch.equal(
+        batches["new"].learner.dqn.net.w0, batches["fused"].learner.dqn.net.w0
+    )
 
     # The update alone, on one sampled minibatch (the same for every path).
     sample = batches["new"].learner.sample_batch()
@@ -357,7 +378,11 @@ def main(argv=None) -> None:
     base_tick, base_tick_min = stat(ticks["today"])
     base_upd, base_upd_min = stat(updates["today"])
     print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
-    print(f"same trajectory in every path: {same}")
+    print(f"the torch and the fused engine in the same state after every block: {same}")
+    print(
+        "(today's path acts on Q-values summed in a matmul's order, the new ones in a fixed "
+        "order, and the lean path trains differently: their trajectories differ)"
+    )
     print(
         "| path | ms/tick median (min) | tick ratio median (min) | ms/update median (min) "
         "| update ratio median (min) |"

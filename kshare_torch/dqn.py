@@ -88,7 +88,7 @@ def keep_layout(want: torch.Tensor, sizes: list[int]) -> torch.Tensor:
     return keep.nonzero()[:, 0]
 
 
-def acts_in_fixed_order(net: "BatchedQNet") -> bool:
+def acts_in_fixed_order(net: BatchedQNet) -> bool:
     """One-hot input and at most one hidden layer: `DQNLearner.q_values` sums in a fixed
     order, and the fused engine can run the network (trainers/fused.py)."""
     return net.encoding == "onehot" and net.n_layers <= 2
@@ -263,6 +263,38 @@ class AgentRing:
     def gather(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return self.s[idx], self.a[idx], self.r[idx], self.s_next[idx], self.stop[idx]
 
+    def n_step(
+        self, idx: torch.Tensor, n: int, gamma: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, ...]:
+        """n-step transitions from the entries idx [m, B] of the rings `rows` (default all):
+        s, a of the entry, r = sum_j gamma^j r_j over the entry and the ones after it in its
+        ring while they continue it (the next entry starts where the last ended, the last is
+        not a stop, and is not the ring's newest), s_next and stop of the last one taken, and
+        the discount gamma^m of its successor's value (m: entries taken). n = 1: `gather`
+        and gamma."""
+        s, a, r, s_next, stop = self.gather(idx)
+        disc = gamma.expand_as(r)
+        if n == 1:
+            return s, a, r, s_next, stop, disc
+        base, count = (
+            (self.base, self.count) if rows is None else (self.base[rows], self.count[rows])
+        )
+        base, newest = base[:, None], ((count - 1) % self.capacity)[:, None]
+        k = idx - base
+        alive = ~stop & (k != newest)
+        weight = gamma
+        for _ in range(n - 1):
+            k = (k + 1) % self.capacity
+            s_j, _, r_j, next_j, stop_j = self.gather(base + k)
+            go = alive & (s_j == s_next)
+            r = torch.where(go, r + weight * r_j, r)
+            s_next = torch.where(go, next_j, s_next)
+            stop = torch.where(go, stop_j, stop)
+            disc = torch.where(go, disc * gamma, disc)
+            weight = weight * gamma
+            alive = go & ~stop_j & (k != newest)
+        return s, a, r, s_next, stop, disc
+
 
 class DQNLearner:
     """The networks, TorchRL's DQNLoss with a target network, the target updater and Adam.
@@ -421,7 +453,7 @@ class DQNLearner:
         params = self.loss.target_value_network_params
         return {k.split(".")[-1]: v for k, v in params.flatten_keys(".").items()}
 
-    def _loss_of(self, s, a, r, s_next, stop, weight, target_params):
+    def _loss_of(self, s, a, r, s_next, stop, weight, target_params, discount=None):
         """The summed per-network loss: TorchRL's DQNLoss term by term (see `update`)."""
         q = online_q(self.net, s) if self.lazy else self.net(s)  # lazy: w0's grad sparse
         pred = torch.gather(q, -1, a[..., None]).squeeze(-1)
@@ -435,7 +467,9 @@ class DQNLearner:
                 # QValueActor's chosen_action_value: the Q of the argmax action, the max.
                 next_value = next_q.amax(-1, keepdim=True)
             not_terminated = (~stop[..., None]).int()
-            target = (r[..., None] + self.gamma * not_terminated * next_value).squeeze(-1)
+            # discount [N, B]: each sample's (n-step targets, `AgentRing.n_step`); None: gamma.
+            gamma = self.gamma if discount is None else discount[..., None]
+            target = (r[..., None] + gamma * not_terminated * next_value).squeeze(-1)
         if self.loss_name == "smooth_l1":
             per_sample = F.smooth_l1_loss(pred, target, reduction="none")
         else:
@@ -445,13 +479,13 @@ class DQNLearner:
         w = weight.float()
         return ((per_sample * w).sum(1) / w.sum(1).clamp(min=1)).sum()
 
-    def update(self, s, a, r, s_next, stop, weight) -> torch.Tensor:
+    def update(self, s, a, r, s_next, stop, weight, discount=None) -> torch.Tensor:
         """One gradient step on every network at once. All [N, B]; weight masks samples.
 
         The loss of network n is the weighted mean over its own B samples; the total is their
         sum over n, so each network's gradient is that of its own loss alone, whatever N is.
         """
-        loss = self._loss_fn(s, a, r, s_next, stop, weight, self.target_params())
+        loss = self._loss_fn(s, a, r, s_next, stop, weight, self.target_params(), discount)
         return self._step(loss)
 
     def update_torchrl(self, s, a, r, s_next, stop, weight) -> torch.Tensor:

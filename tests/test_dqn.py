@@ -842,3 +842,35 @@ def test_the_soft_update_is_torchrls_soft_update_bit_for_bit(optimizer):
     for k, v in ours.target_net().items():
         assert torch.equal(v, torchrl.target_net()[k]), k
     assert not torch.equal(ours.target_net()["w0"], ours.net.w0)
+
+
+def test_n_step_transitions_sum_the_rewards_of_the_entries_that_continue_each_other():
+    from kshare_torch.dqn import AgentRing
+
+    ring = AgentRing(2, 4, "cpu")
+    one = torch.ones(2, dtype=torch.bool)
+    # row 0: five steps that continue each other (the fifth overwrites the first, slot 0);
+    # row 1: a goal at its second step, then a trial from another state.
+    steps = [
+        ((0, 10), (1, 11), False, False, 1.0),
+        ((1, 11), (2, 12), False, True, 2.0),
+        ((2, 20), (3, 21), False, False, 3.0),
+        ((3, 21), (4, 22), False, False, 4.0),
+        ((4, 22), (5, 23), False, False, 5.0),
+    ]
+    for (s0, s1), (n0, n1), stop0, stop1, r in steps:
+        ring.add(torch.tensor([s0, s1]), torch.zeros(2, dtype=torch.long),
+                 torch.tensor([r, 10 * r]), torch.tensor([n0, n1]),
+                 torch.tensor([stop0, stop1]), one)  # fmt: skip
+    gamma = torch.tensor(0.5)
+    idx = ring.base[:, None] + torch.tensor([[1, 3, 0], [0, 1, 2]])
+    s, a, r, s_next, stop, disc = ring.n_step(idx, 3, gamma)
+    # row 0, slots 1, 3, 0 hold steps 2, 4, 5 (5 is the newest: nothing follows it)
+    assert r[0].tolist() == [2 + 0.5 * 3 + 0.25 * 4, 4 + 0.5 * 5, 5.0]
+    assert s_next[0].tolist() == [4, 5, 5] and disc[0].tolist() == [0.125, 0.25, 0.5]
+    # row 1, slot 0 is step 5 (newest); slot 1 is the goal step; slot 2 starts a new trial
+    assert r[1].tolist() == [50.0, 20.0, 30 + 0.5 * 40 + 0.25 * 50]
+    assert stop[1].tolist() == [False, True, False] and disc[1].tolist() == [0.5, 0.5, 0.125]
+    assert s[1].tolist() == [22, 11, 20]
+    one_step = ring.n_step(idx, 1, gamma)
+    assert torch.equal(one_step[2], ring.r[idx]) and bool((one_step[5] == 0.5).all())

@@ -223,15 +223,15 @@ DQN_MAZE = dict(MAZE, trials=4, step_cap=120, hidden=(16,))
 def _dqn_configs() -> dict:
     """The DQN learner's paths through the kernel: the shared model, no model (p = 1), the
     network as a table (hidden (), no bias), Double DQN with several gradient steps every 3
-    ticks and a hard target, the exploration schedule off; agents finish at different
-    ticks, so networks leave the stack."""
+    ticks, 3-step targets and a hard target, the exploration schedule off; agents finish
+    at different ticks, so networks leave the stack."""
     return {
         "dqn_shared": dict(DQN_MAZE, groups="all", explore_trials=2),
         "dqn_q": dict(DQN_MAZE, p=1.0),
         "dqn_table": dict(DQN_MAZE, groups="all", hidden=(), bias=False, lr=0.05),
         "dqn_double": dict(
             DQN_MAZE, groups="1,2;3,4", double=True, updates=2, train_every=3, target="hard",
-            target_interval=5, explore_trials=0,
+            target_interval=5, explore_trials=0, n_step=3,
         ),
     }  # fmt: skip
 

@@ -100,6 +100,10 @@ class DQNSettings:
     updates: int = 1
     """Gradient steps every train_every ticks (the replay ratio is updates / train_every
     gradient steps per tick), each on its own minibatch."""
+    n_step: int = 1
+    """Steps of the TD target: the discounted rewards of up to n_step consecutive transitions
+    of the agent's ring (stopping at a goal, a trial's or a rollout's end, or the newest
+    entry) and the target network's value after them; 1: TD(0), TorchRL's DQNLoss."""
     explore_trials: int = 10
     """Real trials over which each agent's epsilon falls linearly from 1 to --epsilon (0: off,
     --epsilon throughout). Without it most agents on puddle25 stay at the step cap (the
@@ -165,6 +169,7 @@ class DQNSettings:
                     f"--dqn.reward-scale {self.reward_scale}: must be > 0",
                 ),
                 (self.updates >= 1, f"--dqn.updates {self.updates}: must be at least 1"),
+                (self.n_step >= 1, f"--dqn.n-step {self.n_step}: must be at least 1"),
                 (
                     not (self.double and self.target == "none"),
                     "--dqn.double needs a target network: --dqn.target soft or hard",
@@ -430,7 +435,7 @@ class ResolvedConfig(TrainConfig):
         return list(self.group_ids)
 
 
-def dqn_fused_reason(d: "DQNSettings") -> str | None:
+def dqn_fused_reason(d: DQNSettings) -> str | None:
     """Why the fused engine cannot run these DQN settings, or None: it runs one-hot networks
     with at most one hidden layer, trained from replay."""
     if d.encoding != "onehot" or len(d.hidden) > 1:

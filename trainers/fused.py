@@ -153,7 +153,10 @@ def _dqn_values(out, w0, b0, w1, b1, net, x, S, H, hidden, bias):
         acc2 += np.float64(h * w1[k + 2])
         acc3 += np.float64(h * w1[k + 3])
     out[0], out[1], out[2], out[3] = (
-        np.float32(acc0), np.float32(acc1), np.float32(acc2), np.float32(acc3)
+        np.float32(acc0),
+        np.float32(acc1),
+        np.float32(acc2),
+        np.float32(acc3),
     )
     if bias:
         for a in range(4):
@@ -1259,7 +1262,6 @@ class FusedEngine:
             chunk = SYNC_EVERY * max(
                 1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
             )
-
 
     def _run_dqn(self, progress) -> None:
         """`Batch.run` of the DQN learner: progress (and checkpoints) at the same syncs, the

@@ -180,9 +180,10 @@ class DQN(KShare):
         """B transitions per held network: imaginary w.p. 1 - p (when it holds any), else
         real.
 
-        Returns s, a, r, s_next, stop, weight, imaginary: all [M, B] (M: the held networks);
-        weight is False for samples of an agent that holds fewer than `warmup` transitions
-        (or none of the kind).
+        Returns s, a, r, s_next, stop, weight, imaginary, discount: all [M, B] (M: the held
+        networks); weight is False for samples of an agent that holds fewer than `warmup`
+        transitions (or none of the kind); with `--dqn.n-step` n > 1 the transitions are
+        n-step ones (`AgentRing.n_step`) and discount the factor of each one's bootstrap.
         """
         B, rows = self.cfg.dqn.batch_size, self.held
         full = rows.shape[0] == self.n_rows
@@ -194,14 +195,19 @@ class DQN(KShare):
             real_size, imag_size = real_size[rows], imag_size[rows]
         use_imag = (u[:, B:] >= p[:, None]) & (imag_size[:, None] > 0)
         ring_rows = None if full else rows
-        real_t = self.real_ring.gather(self.real_ring.index(u[:, :B], ring_rows))
-        imag_t = self.imag_ring.gather(self.imag_ring.index(u[:, :B], ring_rows))
-        s, a, r, s_next, stop = (
+        n, gamma = self.cfg.dqn.n_step, self.dqn.gamma
+        real_t = self.real_ring.n_step(
+            self.real_ring.index(u[:, :B], ring_rows), n, gamma, ring_rows
+        )
+        imag_t = self.imag_ring.n_step(
+            self.imag_ring.index(u[:, :B], ring_rows), n, gamma, ring_rows
+        )
+        s, a, r, s_next, stop, discount = (
             torch.where(use_imag, i, r_) for i, r_ in zip(imag_t, real_t, strict=True)
         )
         enough = (real_size + imag_size >= max(self.cfg.dqn.warmup, 1))[:, None]
         weight = enough & (use_imag | (real_size[:, None] > 0))
-        return s, a, r, s_next, stop, weight, use_imag
+        return s, a, r, s_next, stop, weight, use_imag, discount
 
     @property
     def n_rows(self) -> int:
@@ -211,12 +217,14 @@ class DQN(KShare):
         if not self.held.shape[0]:
             self.dqn.steps += 1
             return
-        s, a, r, s_next, stop, weight, _ = self.sample_batch()
+        s, a, r, s_next, stop, weight, _, discount = self.sample_batch()
         # A dropped network would have had samples (it had held warmup transitions): the
         # whole stack's Adam step would have run, zero gradients for the kept networks
         # without samples included; so it runs here too.
         if self.dropped_warm or bool(weight.any()):
-            self.dqn.update(s, a, r, s_next, stop, weight)
+            self.dqn.update(
+                s, a, r, s_next, stop, weight, None if self.cfg.dqn.n_step == 1 else discount
+            )
         else:
             self.dqn.steps += 1
 
