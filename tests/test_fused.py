@@ -269,3 +269,22 @@ def test_a_dqn_checkpoint_after_networks_left_the_stack_resumes_in_the_other_eng
         assert torch.equal(a[1][key], b[1][key]), key
     for key, value in a[1]["weights"].items():
         assert torch.equal(b[1]["weights"][key], value), key
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_the_kernels_minibatches_equal_the_torch_engines(n_step):
+    rings = dict(buffer_size=30, imag_buffer_size=200)
+    cfg = dqn_config(**dict(DQN_MAZE, runs=1, groups="all", n_step=n_step, **rings))
+    batch = Batch([cfg])
+    engine = FusedEngine(batch)
+    learner = batch.learner
+    for ticks in (1, 40, 600):  # empty rings (warm-up), then filling, then wrapped around
+        engine.ticks(ticks)
+        got = learner.sample_batch()
+        learner.sampler = None
+        expected = learner.sample_batch()
+        learner.sampler = engine._dqn_sample_batch
+        for name, a, b in zip("s a r s_next stop weight imaginary discount".split(), got,
+                              expected, strict=True):  # fmt: skip
+            assert torch.equal(a, b.expand_as(a)), (ticks, name)
+    assert int(learner.real_ring.count.min()) > 30 and int(learner.imag_ring.count.min()) > 200

@@ -173,6 +173,51 @@ def _ring_add(ring, n, s, a, r, s_next, stop):
 
 
 @njit(cache=True, _nrt=False)
+def _ring_take(ring, n, k, steps, gamma, out, i, b):
+    """`AgentRing.n_step` of entry k of row n's ring into out[...][i, b]."""
+    r_s, r_a, r_r, r_next, r_stop, r_count, r_base, cap = ring
+    base = r_base[n]
+    newest = (r_count[n] - 1) % cap
+    j = base + k
+    s_next, stop, r, disc = r_next[j], r_stop[j], r_r[j], gamma
+    out[0][i, b], out[1][i, b] = r_s[j], r_a[j]
+    alive = not stop and k != newest
+    weight = gamma
+    for _ in range(steps - 1):
+        k = (k + 1) % cap
+        j = base + k
+        go = alive and r_s[j] == s_next
+        if go:
+            r = r + weight * r_r[j]
+            s_next, stop, disc = r_next[j], r_stop[j], disc * gamma
+        weight = weight * gamma
+        alive = go and not r_stop[j] and k != newest
+    out[2][i, b], out[3][i, b], out[4][i, b], out[7][i, b] = r, s_next, stop, disc
+
+
+@njit(cache=True)
+def _dqn_sample(held, u, p_row, batch, warmup, steps, gamma, real_ring, imag_ring, out):
+    """`DQN.sample_batch` of the held networks (rows `held`) from this step's uniforms
+    u [M, 2B] (`Streams.uniforms_block`): the ring entries, imaginary w.p. 1 - p."""
+    real_cap, imag_cap = real_ring[7], imag_ring[7]
+    for i in range(held.shape[0]):
+        n = held[i]
+        real_size = min(real_ring[5][n], real_cap)
+        imag_size = min(imag_ring[5][n], imag_cap)
+        enough = real_size + imag_size >= max(warmup, 1)
+        for b in range(batch):
+            imag = u[i, batch + b] >= p_row[n] and imag_size > 0
+            if imag:
+                k = min(int(u[i, b] * np.float32(imag_size)), imag_cap - 1)
+                _ring_take(imag_ring, n, k, steps, gamma, out, i, b)
+            else:
+                k = min(int(u[i, b] * np.float32(real_size)), real_cap - 1)
+                _ring_take(real_ring, n, k, steps, gamma, out, i, b)
+            out[5][i, b] = enough and (imag or real_size > 0)
+            out[6][i, b] = imag
+
+
+@njit(cache=True, _nrt=False)
 def _q_update(q, qi, reward, rs_next, stop, one_minus_alpha, alpha, gamma):
     """`kshare_torch.learners.q_update_flat` for one row."""
     j = rs_next * 4
@@ -1114,6 +1159,8 @@ class FusedEngine:
             )
 
         self.Q = self._dqn_tables()
+        if self.dqn is not None:
+            self.dqn.sampler = self._dqn_sample_batch
 
     def _dqn_tables(self) -> tuple:
         """The kernel's view of the DQN learner (numpy views of its tensors, so the torch
@@ -1157,8 +1204,33 @@ class FusedEngine:
                 int(r.capacity),
             )
 
+        self._rings = ring(learner.real_ring), ring(learner.imag_ring)
         # One flat tuple: numba's parallel wrapper takes no nested tuples of arrays.
-        return net + ring(learner.real_ring) + ring(learner.imag_ring)
+        return net + self._rings[0] + self._rings[1]
+
+    def _dqn_sample_batch(self) -> tuple[torch.Tensor, ...]:
+        """`DQN.sample_batch` computed in the kernel (the same values; tests/test_fused.py):
+        the uniforms by `uniforms_block`, the ring entries and n-step sums by `_dqn_sample`."""
+        learner, d = self.dqn, self.batch.cfg.dqn
+        held = learner.held.numpy()
+        streams = learner.batch_streams
+        u = uniforms_block(
+            streams.key.numpy()[held], streams.purpose_key.numpy(), learner.dqn.steps, 1
+        )[0]
+        M, B = held.shape[0], d.batch_size
+        out = (
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.float32),
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.float32),
+        )
+        gamma = np.float32(learner.dqn.gamma.item())
+        _dqn_sample(held, u, _np(learner.p_row), B, d.warmup, d.n_step, gamma, *self._rings, out)
+        return tuple(torch.from_numpy(x) for x in out)
 
     def ticks(self, n_ticks: int, catch_up: bool = True) -> int:
         """Advance the batch by up to n_ticks ticks; returns 1 + the last tick any row acted

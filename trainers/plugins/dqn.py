@@ -80,6 +80,8 @@ class DQN(KShare):
         self.p_row = torch.full((N,), float(cfg.p), device=dev)  # every DQN row's p (one config)
         self.dropped_warm = False  # a dropped network held `warmup` transitions (see train_step)
         self.done = torch.zeros(N, dtype=torch.bool, device=dev)  # rows that finished
+        # The fused engine draws the minibatches in its kernel (the same values).
+        self.sampler = None
 
     def _all_rows(self, state) -> bool:
         """Every row acts and every network is held: row i is network i (no indexing)."""
@@ -185,6 +187,8 @@ class DQN(KShare):
         transitions (or none of the kind); with `--dqn.n-step` n > 1 the transitions are
         n-step ones (`AgentRing.n_step`) and discount the factor of each one's bootstrap.
         """
+        if self.sampler is not None:
+            return self.sampler()
         B, rows = self.cfg.dqn.batch_size, self.held
         full = rows.shape[0] == self.n_rows
         key = self.batch_streams.key if full else self.batch_streams.key[rows]
