@@ -1,8 +1,9 @@
 """The DQN tick, today's code path against the new ones, in the same process (issue 17).
 
-Paths: today (the code before issue 17), new (the torch engine now), fused (the fused engine
-on the same config: the kernel ticks, the gradient steps run in torch) and fused with the
-lean gradient step (--dqn.optimizer lazy-adam --dqn.target hard).
+Paths: today (the code before issue 17, its settings), new (the torch engine now, today's
+defaults), the fused engine with the settings before issue 17 (--dqn.optimizer adam
+--dqn.target soft --dqn.n-step 1) and fused (today's defaults: the kernel ticks, the
+gradient steps run in torch).
 
     python benchmarks/dqn_bench.py                      # case 6, 4 runs (the issue's setting)
     python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
@@ -127,15 +128,15 @@ def update_parts(learner, sample, rounds: int, sync, calls: int = 50) -> dict[st
 
 
 UPDATE_VARIANTS = {
-    "adam, soft target (default)": dict(),
-    "lazy-adam, soft target": dict(optimizer="lazy-adam"),
-    "adam, hard target": dict(target="hard"),
-    "lazy-adam, hard target": dict(optimizer="lazy-adam", target="hard"),
-    "adam, soft target by SoftUpdate.step": dict(),
-    "lazy-adam by torch.optim.SparseAdam, soft target": dict(optimizer="lazy-adam"),
+    "adam, soft target (before issue 17)": dict(optimizer="adam", target="soft"),
+    "lazy-adam, soft target": dict(optimizer="lazy-adam", target="soft"),
+    "adam, hard target": dict(optimizer="adam", target="hard"),
+    "lazy-adam, hard target (the default)": dict(optimizer="lazy-adam", target="hard"),
+    "adam, soft target by SoftUpdate.step": dict(optimizer="adam", target="soft"),
+    "lazy-adam by torch.optim.SparseAdam, soft target": dict(optimizer="lazy-adam", target="soft"),
 }
 """--update-variants: the DQNSettings of each variant (the rest: the defaults). The last two
-are references: the default with the target moved by TorchRL's `SoftUpdate.step` (as before
+are references: adam with a soft target moved by TorchRL's `SoftUpdate.step` (as before
 `DQNLearner.update_target`'s one `_foreach_lerp_`; the same values), and lazy-adam with w0
 stepped by `torch.optim.SparseAdam` instead of `RowSparseAdam` (the same values)."""
 
@@ -164,7 +165,7 @@ def update_variants(args, sync) -> None:
         f"{cfg.dqn.train_every}, tau {cfg.dqn.tau}, target_interval {cfg.dqn.target_interval}"
         f"; torch {torch.__version__}, {args.device}, 1 thread"
     )
-    ticked = list(batches)[:2]  # the defaults and lazy-adam (soft target)
+    ticked = list(batches)[:2]  # adam and lazy-adam (soft target)
     t0 = time.perf_counter()
     for name in ticked:
         for _ in range(args.warmup):
@@ -210,7 +211,7 @@ def update_variants(args, sync) -> None:
     print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
     base, base_min = stat(updates[ticked[0]])
     print(f"\nthe gradient step (ms, median (min) of {args.rounds} x 50 calls):")
-    print("| variant | ms/update | ratio to the default | loss | backward | optimiser | target |")
+    print("| variant | ms/update | ratio to adam + soft | loss | backward | optimiser | target |")
     print("|---|---|---|---|---|---|---|")
     for name in batches:
         up, up_min = stat(updates[name])
@@ -224,7 +225,7 @@ def update_variants(args, sync) -> None:
         f"\nthe tick (ms, median (min) of {args.rounds} blocks of {args.ticks} ticks after "
         f"{args.warmup}; a gradient step every {cfg.dqn.train_every} ticks):"
     )
-    print("| variant | ms/tick | ratio to the default |")
+    print("| variant | ms/tick | ratio to adam + soft |")
     print("|---|---|---|")
     for name in ticked:
         tk, tk_min = stat(ticks[name])
@@ -313,14 +314,16 @@ def main(argv=None) -> None:
     compiled = dataclasses.replace(cfg.dqn, compile=True)
     old_mod = load_baseline(args.baseline_rev)
 
-    batches = {"today": old_mod.DQNBatch(cfg), "new": DQNBatch(cfg)}
+    # The settings before issue 17 (Adam, soft target, TD(0)): today's path knows no others.
+    before = dataclasses.replace(cfg.dqn, optimizer="adam", target="soft", n_step=1)
+    cfg_before = dataclasses.replace(cfg, dqn=before)
+    batches = {"today": old_mod.DQNBatch(cfg_before), "new": DQNBatch(cfg)}
     if args.compile:  # --dqn.compile: the same trajectory here, the last bits may differ
         batches["new+compile"] = DQNBatch(dataclasses.replace(cfg, dqn=compiled))
-    # The fused engine on the same config (the same trajectory as "new", byte for byte), and
-    # with the cheaper gradient step (lazy Adam, hard target: other results).
+    # The fused engine with the settings before issue 17's (Adam, soft target, TD(0)), and
+    # on the same config as "new" (the same trajectory, byte for byte).
+    batches["fused, adam + soft + TD(0)"] = DQNBatch(cfg_before)
     batches["fused"] = DQNBatch(cfg)
-    lean = dataclasses.replace(cfg.dqn, optimizer="lazy-adam", target="hard")
-    batches["fused, lazy-adam + hard target"] = DQNBatch(dataclasses.replace(cfg, dqn=lean))
     fused = {name: FusedEngine(b) for name, b in batches.items() if name.startswith("fused")}
 
     def advance(name: str, n: int) -> None:
@@ -381,7 +384,7 @@ def main(argv=None) -> None:
     print(f"the torch and the fused engine in the same state after every block: {same}")
     print(
         "(today's path acts on Q-values summed in a matmul's order, the new ones in a fixed "
-        "order, and the lean path trains differently: their trajectories differ)"
+        "order, and today's defaults train differently: their trajectories differ)"
     )
     print(
         "| path | ms/tick median (min) | tick ratio median (min) | ms/update median (min) "

@@ -304,11 +304,11 @@ class DQNLearner:
         loss: "smooth_l1" (Huber), "l2" (squared TD error) or "half_l2" (half of it).
         target: "soft" (Polyak, rate tau per step), "hard" (copy every `target_interval`
         gradient steps) or "none" (the TD target uses the online network, held fixed).
-        optimizer: "adam" (fused), "sgd" (plain, no momentum) or "lazy-adam" (one-hot
-            encoding only: the one-hot layer w0 by lazy Adam, only the rows looked up this
-            step move, their moments too: `torch.optim.SparseAdam` bit for bit, by index
-            ops; the other parameters by fused Adam; kshare_torch/lazy_adam.py.
-            `update_torchrl` needs adam or sgd: its w0 gradient is dense).
+        optimizer: "adam" (fused), "sgd" (plain, no momentum) or "lazy-adam" (the one-hot
+            layer w0 by lazy Adam, only the rows looked up this step move, their moments
+            too: `torch.optim.SparseAdam` bit for bit, by index ops; the other parameters by
+            fused Adam; kshare_torch/lazy_adam.py; xy input has no one-hot layer: adam.
+            `update_torchrl` needs a dense w0 gradient: adam or sgd).
         double: Double DQN targets (the online network's argmax, the target's value).
         compile: run the loss and its backward through `torch.compile` (same arithmetic up to
         the order inductor fuses it in; see benchmarks/dqn_bench.py for whether it pays).
@@ -346,9 +346,8 @@ class DQNLearner:
         ):
             if value not in allowed:
                 raise ValueError(f"{name} {value!r}: choose one of {allowed}")
-        if optimizer == "lazy-adam" and net.encoding != "onehot":
-            raise ValueError("optimizer 'lazy-adam' needs the onehot encoding (a row lookup)")
-        self.lazy = optimizer == "lazy-adam"
+        # Lazy Adam is Adam on a one-hot layer's rows; xy input has no such layer: Adam.
+        self.lazy = optimizer == "lazy-adam" and net.encoding == "onehot"
         self.net, self.loss_name, self.target_kind = net, loss, target
         self.double = double
         self.actor = QValueActor(
@@ -392,9 +391,9 @@ class DQNLearner:
             self.optim = LazyAdam([net.w0], dense, lr=lr)
         else:
             self.optim = (
-                torch.optim.Adam(net.parameters(), lr=lr, fused=True)
-                if optimizer == "adam"
-                else torch.optim.SGD(net.parameters(), lr=lr)
+                torch.optim.SGD(net.parameters(), lr=lr)
+                if optimizer == "sgd"
+                else torch.optim.Adam(net.parameters(), lr=lr, fused=True)
             )
         self.steps = 0
         self._loss_fn = torch.compile(self._loss_of, dynamic=False) if compile else self._loss_of

@@ -670,11 +670,12 @@ def test_the_experiment_runs_on_puddle25_with_table1_or_refuses_an_unknown_world
 # --- lazy Adam (--dqn.optimizer lazy-adam) ------------------------------------------------
 
 
-def test_lazy_adam_is_refused_without_the_onehot_encoding():
-    with pytest.raises(ConfigError, match="--dqn.optimizer lazy-adam needs --dqn.encoding"):
-        dqn_config(agents="0,0:4,0", optimizer="lazy-adam", encoding="xy")
-    with pytest.raises(ValueError, match="lazy-adam"):
-        DQNLearner(BatchedQNet(2, 9, 3, (8,), encoding="xy"), gamma=0.9, optimizer="lazy-adam")
+def test_lazy_adam_without_a_one_hot_layer_is_adam():
+    learner = DQNLearner(
+        BatchedQNet(2, 9, 3, (8,), encoding="xy"), gamma=0.9, optimizer="lazy-adam"
+    )
+    assert isinstance(learner.optim, torch.optim.Adam) and not learner.lazy
+    assert dqn_config(agents="0,0:4,0", encoding="xy").dqn.optimizer == "lazy-adam"
 
 
 def test_the_sparse_row_lookup_gives_the_same_q_and_the_dense_gradient_on_its_rows():

@@ -53,12 +53,13 @@ class DQNSettings:
     """Initial weights: uniform (nn.Linear's, one draw per network) or zeros (every Q = 0,
     as the tabular learners start; meant for hidden (): hidden units started equal stay
     equal)."""
-    optimizer: Literal["adam", "sgd", "lazy-adam"] = "adam"
-    """adam: fused Adam; sgd: plain SGD (no momentum), w <- w - lr * grad; lazy-adam (onehot
-    encoding only): the one-hot layer by lazy Adam, only the rows (states) sampled this step
+    optimizer: Literal["adam", "sgd", "lazy-adam"] = "lazy-adam"
+    """lazy-adam: the one-hot layer by lazy Adam, only the rows (states) sampled this step
     move and only their moments decay (torch.optim.SparseAdam, bias correction by the global
-    step count), the other layers by fused Adam; a cheaper step, not the same results as
-    adam (kshare_torch/lazy_adam.py, benchmarks/dqn_bench.py --update-variants)."""
+    step count), the other layers by fused Adam (with xy input, which has no one-hot layer,
+    it is adam); adam: fused Adam on every layer; sgd: plain SGD (no momentum),
+    w <- w - lr * grad. lazy-adam is the cheaper step and learned better policies at case 6's
+    200 trials (docs/dqn.md; kshare_torch/lazy_adam.py)."""
     lr: float = 3e-3
     """Step size of the optimiser."""
     train: Literal["replay", "online"] = "replay"
@@ -77,9 +78,10 @@ class DQNSettings:
     """Ticks between gradient steps (4: as good as 1 and 3.7x faster; docs/dqn.md)."""
     warmup: int = 32
     """Transitions an agent must hold (real plus imaginary) before its samples count."""
-    target: Literal["soft", "hard", "none"] = "soft"
-    """Target network update: soft (Polyak averaging, rate tau) or hard (copy); none: no
-    target network, the TD target uses the online network (held fixed in the step)."""
+    target: Literal["soft", "hard", "none"] = "hard"
+    """Target network update: hard (a copy every target_interval gradient steps) or soft
+    (Polyak averaging, rate tau per step: a pass over every weight); none: no target
+    network, the TD target uses the online network (held fixed in the step)."""
     tau: float = 0.01
     """Soft target update rate per gradient step."""
     target_interval: int = 200
@@ -100,7 +102,7 @@ class DQNSettings:
     updates: int = 1
     """Gradient steps every train_every ticks (the replay ratio is updates / train_every
     gradient steps per tick), each on its own minibatch."""
-    n_step: int = 1
+    n_step: int = 3
     """Steps of the TD target: the discounted rewards of up to n_step consecutive transitions
     of the agent's ring (stopping at a goal, a trial's or a rollout's end, or the newest
     entry) and the target network's value after them; 1: TD(0), TorchRL's DQNLoss."""
@@ -127,10 +129,6 @@ class DQNSettings:
                 (
                     self.optimizer in ("adam", "sgd", "lazy-adam"),
                     f"--dqn.optimizer {self.optimizer!r}: choose adam, sgd or lazy-adam",
-                ),
-                (
-                    not (self.optimizer == "lazy-adam" and self.encoding != "onehot"),
-                    "--dqn.optimizer lazy-adam needs --dqn.encoding onehot (a row lookup)",
                 ),
                 (
                     self.train in ("replay", "online"),
