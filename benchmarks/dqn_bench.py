@@ -141,6 +141,21 @@ are references: adam with a soft target moved by TorchRL's `SoftUpdate.step` (as
 stepped by `torch.optim.SparseAdam` instead of `RowSparseAdam` (the same values)."""
 
 
+def time_updates(batches: dict, sample, rounds: int, sync) -> dict[str, list[float]]:
+    """Seconds per update (50 calls, `rounds` alternating rounds) of each batch's learner on
+    the one minibatch `sample`."""
+    updates = {name: [] for name in batches}
+    for _ in range(rounds):
+        for name, b in batches.items():
+
+            def upd(b=b):
+                _net_learner(b).update(*sample[:6])
+                sync()
+
+            updates[name].append(timed(upd, 50))
+    return updates
+
+
 def update_variants(args, sync) -> None:
     """The gradient step (`DQNLearner.update` on one sampled minibatch, the same for every
     variant) of each of UPDATE_VARIANTS, alternating, as ms and as ratios to the default;
@@ -191,15 +206,7 @@ def update_variants(args, sync) -> None:
     sample = first.learner.sample_batch()
     for b in batches.values():  # each optimiser's state made (the first step's cost)
         _net_learner(b).update(*sample[:6])
-    updates = {name: [] for name in batches}
-    for _ in range(args.rounds):
-        for name, b in batches.items():
-
-            def upd(b=b):
-                _net_learner(b).update(*sample[:6])
-                sync()
-
-            updates[name].append(timed(upd, 50))
+    updates = time_updates(batches, sample, args.rounds, sync)
     parts = {
         name: update_parts(_net_learner(b), sample, args.rounds, sync)
         for name, b in batches.items()
@@ -362,15 +369,7 @@ def main(argv=None) -> None:
 
     # The update alone, on one sampled minibatch (the same for every path).
     sample = batches["new"].learner.sample_batch()
-    updates = {name: [] for name in batches}
-    for _ in range(args.rounds):
-        for name, b in batches.items():
-
-            def upd(b=b):
-                _net_learner(b).update(*sample[:6])
-                sync()
-
-            updates[name].append(timed(upd, 50))
+    updates = time_updates(batches, sample, args.rounds, sync)
 
     # Where the new update's time goes: the loss, its backward, the optimiser, the target.
     parts = update_parts(_net_learner(batches["new"]), sample, args.rounds, sync)

@@ -573,11 +573,12 @@ def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n,
             assert torch.equal(part.optim.state[p][m], ws[m][keep]), (k, m)
 
 
-def test_dropping_finished_agents_changes_no_result(tiny_map):
+@pytest.mark.parametrize("optimizer", ["adam", "lazy-adam"])
+def test_dropping_finished_agents_changes_no_result(tiny_map, optimizer):
     # Agents that finish at different times: the engine compacts and the plug-in drops the
     # finished networks; the trials and final.pt equal training every network to the end.
     kw = dict(map=tiny_map, slip=0.0, runs=2, trials=5, step_cap=40, p=0.5, hidden=(16,),
-              train_every=1, agents="0,0:1,0;0,2:4,0;4,2:0,0")  # fmt: skip
+              train_every=1, agents="0,0:1,0;0,2:4,0;4,2:0,0", optimizer=optimizer)  # fmt: skip
 
     def run(drop: bool):
         batch = DQNBatch(dqn_config(**kw))
@@ -750,26 +751,6 @@ def test_a_lazy_adam_step_is_a_hand_written_lazy_adam_and_rows_not_sampled_stay(
     assert not bool(ever[:, S // 2 :].any())
     assert torch.equal(lazy.net.w0[~ever], start[~ever])  # never sampled: never moved
     assert bool((lazy.net.w0[ever] != start[ever]).any())
-
-
-def test_a_lazy_adam_run_drops_finished_agents_without_changing_a_result(tiny_map):
-    kw = dict(map=tiny_map, slip=0.0, runs=2, trials=5, step_cap=40, p=0.5, hidden=(16,),
-              train_every=1, agents="0,0:1,0;0,2:4,0;4,2:0,0", optimizer="lazy-adam")  # fmt: skip
-
-    def run(drop: bool):
-        batch = DQNBatch(dqn_config(**kw))
-        if not drop:
-            batch.learner._drop = lambda rows: None
-        batch.run(sync_every=16, compact=drop)
-        return batch, batch.member_results(batch.members[0])
-
-    (kept, a), (dropped, b) = run(False), run(True)
-    assert dropped.learner.held.numel() < kept.learner.held.numel()
-    for k in a[0]:
-        assert torch.equal(a[0][k], b[0][k]), k
-    assert torch.equal(a[1]["q"], b[1]["q"])
-    for k in a[1]["weights"]:
-        assert torch.equal(a[1]["weights"][k], b[1]["weights"][k]), k
 
 
 def test_the_row_step_is_torchs_sparse_adam_bit_for_bit():

@@ -74,18 +74,27 @@ def _configs() -> dict[str, TrainConfig]:
     return cfgs
 
 
-def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
-    cfgs = _configs()
+def _same_files_on_both_engines(tmp_path, resolve, names) -> None:
+    """Train resolve(engine) (the configs of `names`) on each engine; the files must agree."""
     for engine in ("torch", "fused"):
-        resolved = [dataclasses.replace(c, engine=engine).resolved() for c in cfgs.values()]
-        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False, workers=2)
-    for name in cfgs:
+        train_many(resolve(engine), [tmp_path / engine / n for n in names], progress=False,
+                   workers=2)  # fmt: skip
+    for name in names:
         torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
         for file in ("trials.csv", "final.pt"):
             assert (torch_run / file).read_bytes() == (fused_run / file).read_bytes(), (
                 f"{name}/{file}"
             )
         assert '"engine": "fused"' in (fused_run / "config.json").read_text()
+
+
+def test_every_case_in_both_modes_writes_byte_identical_files(tmp_path):
+    cfgs = _configs()
+
+    def resolve(engine):
+        return [dataclasses.replace(c, engine=engine).resolved() for c in cfgs.values()]
+
+    _same_files_on_both_engines(tmp_path, resolve, list(cfgs))
 
 
 def _state(batch: Batch) -> dict:
@@ -238,16 +247,11 @@ def _dqn_configs() -> dict:
 
 def test_the_dqn_learner_writes_byte_identical_files_on_both_engines(tmp_path):
     cfgs = _dqn_configs()
-    for engine in ("torch", "fused"):
-        resolved = [dqn_config(engine=engine, **c) for c in cfgs.values()]
-        train_many(resolved, [tmp_path / engine / name for name in cfgs], progress=False, workers=2)
-    for name in cfgs:
-        torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
-        for file in ("trials.csv", "final.pt"):
-            assert (torch_run / file).read_bytes() == (fused_run / file).read_bytes(), (
-                f"{name}/{file}"
-            )
-        assert '"engine": "fused"' in (fused_run / "config.json").read_text()
+
+    def resolve(engine):
+        return [dqn_config(engine=engine, **c) for c in cfgs.values()]
+
+    _same_files_on_both_engines(tmp_path, resolve, list(cfgs))
 
 
 @pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
