@@ -279,6 +279,9 @@ class DQN(KShare):
     def state_dict(self) -> dict:
         out = {
             "gradient_steps": self.dqn.steps,
+            # The hard target's count of steps since its last copy (TorchRL's HardUpdate
+            # keeps it outside any state_dict).
+            "target_counter": getattr(self.dqn.updater, "counter", 0),
             "loss": {k: v.detach() for k, v in self.dqn.loss.state_dict().items()},
             "optim": self.dqn.optim.state_dict(),
             "final_q": self.final_q,
@@ -308,6 +311,8 @@ class DQN(KShare):
                 load_tables(mine[part], state[part])
         load_tables({"final_q": self.final_q}, state)
         self.dqn.steps = state["gradient_steps"]
+        if hasattr(self.dqn.updater, "counter"):
+            self.dqn.updater.counter = int(state.get("target_counter", 0))
 
     def summary(self) -> dict:
         return {"gradient_steps": self.dqn.steps}
