@@ -1348,8 +1348,9 @@ class FusedEngine:
     def _dqn_ticks(self, n_ticks: int) -> None:
         """n_ticks ticks of the DQN learner, as n_ticks `Batch.step` calls: the kernel ticks
         up to the next tick after which `DQN.after_tick` has work (the finished agents'
-        networks frozen and dropped, the gradient steps), which then runs here in torch,
-        the same code as the torch engine's."""
+        networks frozen and dropped, the gradient steps), which is then called here, in
+        torch, as the torch engine calls it (with `ended` the rows that finished: the
+        other rows' ended trials need nothing of it)."""
         b, learner, cfg = self.batch, self.dqn, self.batch.cfg
         st = b.state
         active = st["active"]
@@ -1365,14 +1366,12 @@ class FusedEngine:
             if not acted:  # every row is done: the other ticks are idle
                 b.tick = end
                 break
-            if finished:
-                rows = (was & ~active).nonzero()[:, 0]
-                learner._freeze(rows)
-                learner._drop(rows)
-                self.Q = self._dqn_tables()
-            if b.tick % cfg.dqn.train_every == 0:
-                for _ in range(cfg.dqn.updates):
-                    learner.train_step()
+            if finished or b.tick % cfg.dqn.train_every == 0:
+                # The plug-in's own step: rows that finished their last trial this tick are
+                # frozen and dropped, then the gradient steps of a training tick.
+                learner.after_tick(st, None, was & ~active, b.tick)
+                if finished:
+                    self.Q = self._dqn_tables()  # the stack was copied
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
 
