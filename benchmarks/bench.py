@@ -24,7 +24,7 @@ Baselines:
 - B, `EnvBatch` below: the library's trainer with its real step driven through
   `PuddleWorldEnv.step` (TorchRL EnvBase) instead of the kernel; bitwise the same results.
 
-The fused engine (`trainers/fused.py`, numba, CPU only; issue 13), section "fused": every
+The fused engine (`trainers/fused/`, numba, CPU only; issue 13), section "fused": every
 tabular learner at each R, one thread, on the same window of ticks as the torch rows (the
 same warm-up, the same ticks). One window of the fused engine takes about a millisecond at
 R = 1, so it is repeated on fresh batches (seeds seed, seed + 1, ...) until the fused time
@@ -652,7 +652,7 @@ def report_fused(
     res: dict[str, list[dict]], plain_best: dict, quick: bool, device: str = "cpu"
 ) -> list[str]:
     """The fused engine's section: its rows, threads, and the issue-13 targets."""
-    lines = ["", "### Fused engine (`trainers/fused.py`, numba, CPU)", ""]
+    lines = ["", "### Fused engine (`trainers/fused/`, numba, CPU)", ""]
     add = lines.append
     if device != "cpu":
         add(

@@ -2,7 +2,7 @@
 
     python benchmarks/dist_bench.py [--rows 64] [--repeat 300]
 
-For 2 and 4 local gloo ranks (127.0.0.1) it times one exchange of `trainers.exchange`
+For 2 and 4 local gloo ranks (127.0.0.1) it times one exchange of `kshare_torch.model.exchange`
 (`Collective.observed`: the all_gather of one tick's rows, K = 1; and of K ticks' pending
 rows at once, K = 10 and 100) against the single-process model update it feeds
 (`SlotModel.observe_pairs` on the same rows, the scatter-add), and prints the bytes each
@@ -24,11 +24,11 @@ import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 import torch.multiprocessing as mp  # noqa: E402
 
-from kshare_torch.models import SlotModel  # noqa: E402
+from kshare_torch.model.counts import SlotModel  # noqa: E402
+from kshare_torch.model.exchange import Collective  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
 from trainers.distributed import shard_rows  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
-from trainers.exchange import Collective  # noqa: E402
 
 COLUMNS = 6  # pair, agent pair, s', valid, one common and one task reward
 

@@ -42,7 +42,7 @@ sys.path.insert(0, ROOT)
 
 import torch  # noqa: E402
 
-from trainers.dqn import dqn_config  # noqa: E402
+from trainers.config import dqn_config  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
 from trainers.fused import FusedEngine  # noqa: E402
 
@@ -73,6 +73,9 @@ def load_baseline(rev: str) -> types.ModuleType:
         source("trainers/dqn.py")
         .replace("from kshare_torch.dqn import", "from _baseline_kshare_dqn import")
         .replace("from trainers.tabular import", "from trainers.engine import")
+        # the modules it imports, where they live today
+        .replace("from kshare_torch.learners import", "from kshare_torch.learners.base import")
+        .replace("from kshare_torch.models import", "from kshare_torch.model.counts import")
     )
     return module("_baseline_trainers_dqn", trainer)
 

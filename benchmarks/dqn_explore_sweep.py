@@ -20,7 +20,8 @@ from pathlib import Path
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from trainers.dqn import dqn_config, train_dqn  # noqa: E402
+from trainers.config import dqn_config  # noqa: E402
+from trainers.run import train_dqn  # noqa: E402
 
 
 def sweep_one(explore: int, runs: int, trials: int, seed: int, folder: Path) -> dict:

@@ -2,7 +2,7 @@
 
 Every rule of the world lives in this file: how a move slips, what a wall or the edge does,
 what a puddle pays and when a trial ends. `transition` is the kernel; `PuddleWorldEnv._step`,
-the trainers and the true-MDP tools (`kshare_torch.mdp`) all read their rules from here.
+the trainers and the true-MDP tools (`envs.mdp`) all read their rules from here.
 
 Coordinates: cell (x, y), 0-based, x to the right and y up; state index s = y * width + x.
 Actions: 0 up (+y), 1 down (-y), 2 left (-x), 3 right (+x).

@@ -13,6 +13,13 @@ from __future__ import annotations
 
 import torch
 
+from envs.world import N_DRAWS
+
+# The purposes of a row's uniforms in one tick (the columns of `Streams.uniforms`); a
+# learner's own draws (Dyna-Q's planning) follow from U_PLAN.
+U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
+U_PLAN = U_MODEL + 1
+
 _MASK = 0xFFFFFFFF
 _MULT = 0x45D9F3B
 _TICK_SALT = 0x2545F491

@@ -1,4 +1,4 @@
-"""Sharing every K ticks (`share_every`, kshare_torch/delay.py): an agent's own rows enter its
+"""Sharing every K ticks (`share_every`, kshare_torch/model/delay.py): an agent's own rows enter its
 view at once, the other members' at the next exchange."""
 
 import copy
@@ -6,8 +6,8 @@ import copy
 import pytest
 import torch
 
-from kshare_torch.delay import Pending
-from kshare_torch.models import SlotModel
+from kshare_torch.model.counts import SlotModel
+from kshare_torch.model.delay import Pending
 from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
 from trainers.fused import FusedEngine

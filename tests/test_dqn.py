@@ -9,15 +9,15 @@ import pytest
 import torch
 
 from envs import load_map
+from envs.mdp import build_mdp, greedy_route, value_iteration
 from kshare_torch import load_run
-from kshare_torch.dqn import BatchedQNet, DQNLearner
-from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
-from kshare_torch.models import SlotModel
+from kshare_torch.model.counts import SlotModel
+from kshare_torch.nets.qnet import BatchedQNet, DQNLearner
 from trainers import checkpoint
 from trainers.cli import main
-from trainers.config import ConfigError, config_dict
-from trainers.dqn import dqn_config, train_dqn
+from trainers.config import ConfigError, config_dict, dqn_config
 from trainers.engine import Batch
+from trainers.run import train_dqn
 
 CHECKPOINT_NAME = "checkpoint-0.pt"
 
@@ -322,7 +322,7 @@ def test_kshare_run_case_6_with_the_dqn_learner_writes_a_folder_load_run_reads(t
     assert (run.trials["imaginary_steps"] > 0).any()
     assert not (out / "checkpoint-0.pt").exists()
     # The optimality check reads the folder as it reads a tabular one.
-    from kshare_torch.optimality import optimality_table
+    from kshare_torch.analysis.optimality import optimality_table
 
     table = optimality_table({"case6": run}, episodes=3)
     assert len(table) == 2 * 3 and table["v_star"].notna().all()
@@ -477,7 +477,7 @@ def test_the_same_code_runs_on_cuda(tiny_map):
 
 
 def test_the_sharing_verdicts_follow_the_intervals():
-    from kshare_torch.dqn_report import sharing_section
+    from kshare_torch.report.dqn_experiment import sharing_section
 
     runs = np.arange(8.0)
     base = {"early_gain": runs, "plateau_sum": 100 + runs, "steps": 1000 + runs}
@@ -544,7 +544,7 @@ def _train(learner: DQNLearner, n: int, steps: int, gen: torch.Generator, keep=N
 def test_networks_kept_by_keep_layout_train_bit_for_bit_as_in_the_whole_stack(n, optimizer):
     # Fused Adam's last numel % 16 elements of a parameter round differently (its scalar
     # path): b1 [n, 1, 4] of 7 or 13 networks has such a tail. keep_layout keeps it in place.
-    from kshare_torch.dqn import keep_layout
+    from kshare_torch.nets.qnet import keep_layout
 
     def learner():
         torch.manual_seed(0)
@@ -611,8 +611,8 @@ def test_dropping_finished_agents_changes_no_result(tiny_map, optimizer):
 
 
 def test_the_experiment_writes_dqn_md_with_the_sharing_verdicts_and_a_figure(tmp_path):
-    from kshare_torch.dqn_report import dqn_report
-    from trainers.dqn_experiment import dqn_experiment
+    from kshare_torch.report.dqn_experiment import dqn_report
+    from trainers.studies.dqn_experiment import dqn_experiment
 
     report = dqn_experiment(runs=2, trials=3, out=tmp_path, step_cap=20, hidden=(8,))
     text = report.read_text()
@@ -654,8 +654,8 @@ def test_explore_trials_lowers_epsilon_from_1_to_epsilon_per_agent(tiny_map, mon
 
 
 def test_the_experiment_runs_on_puddle25_with_table1_or_refuses_an_unknown_world(tmp_path):
-    from kshare_torch.dqn_report import CASES
-    from trainers.dqn_experiment import EXPERIMENT_CASES, experiment_configs
+    from kshare_torch.report.dqn_experiment import CASES
+    from trainers.studies.dqn_experiment import EXPERIMENT_CASES, experiment_configs
 
     cfgs = experiment_configs(runs=2, trials=40, out=tmp_path, world="puddle25")
     assert tuple(cfgs) == tuple(EXPERIMENT_CASES) == CASES  # the cases the report reads
@@ -680,7 +680,7 @@ def test_lazy_adam_without_a_one_hot_layer_is_adam():
 
 
 def test_the_sparse_row_lookup_gives_the_same_q_and_the_dense_gradient_on_its_rows():
-    from kshare_torch.lazy_adam import online_q
+    from kshare_torch.nets.lazy_adam import online_q
 
     torch.manual_seed(0)
     net = BatchedQNet(5, 15, 5, (16,))
@@ -754,7 +754,7 @@ def test_a_lazy_adam_step_is_a_hand_written_lazy_adam_and_rows_not_sampled_stay(
 
 
 def test_the_row_step_is_torchs_sparse_adam_bit_for_bit():
-    from kshare_torch.lazy_adam import RowLookup, RowSparseAdam
+    from kshare_torch.nets.lazy_adam import RowLookup, RowSparseAdam
 
     torch.manual_seed(0)
     n, S, H = 6, 20, 8
@@ -796,7 +796,7 @@ def test_the_row_step_is_torchs_sparse_adam_bit_for_bit():
 def test_the_soft_update_is_torchrls_soft_update_bit_for_bit(optimizer):
     # DQNLearner.update_target lerps the tensors SoftUpdate does, by one _foreach_lerp_:
     # against SoftUpdate.step itself, through steps, a `keep` and a load of the loss.
-    from kshare_torch.dqn import keep_layout
+    from kshare_torch.nets.qnet import keep_layout
 
     def learner():
         torch.manual_seed(0)
@@ -827,7 +827,7 @@ def test_the_soft_update_is_torchrls_soft_update_bit_for_bit(optimizer):
 
 
 def test_n_step_transitions_sum_the_rewards_of_the_entries_that_continue_each_other():
-    from kshare_torch.dqn import AgentRing
+    from kshare_torch.nets.qnet import AgentRing
 
     ring = AgentRing(2, 4, "cpu")
     one = torch.ones(2, dtype=torch.bool)

@@ -13,11 +13,10 @@ these tests passing.
 import pytest
 import torch
 
-from kshare_torch.dqn import BatchedQNet, DQNLearner
-from trainers.config import TrainConfig
-from trainers.dqn import dqn_config
-from trainers.dqn_experiment import SMALL_MAP
+from kshare_torch.nets.qnet import BatchedQNet, DQNLearner
+from trainers.config import TrainConfig, dqn_config
 from trainers.engine import Batch
+from trainers.studies.dqn_experiment import SMALL_MAP
 
 AGENTS = "1,1:4,1;9,9:9,6;1,9:9,1;9,1:1,9"
 """Two short routes (goals reached early and often) and two across the puddle block."""

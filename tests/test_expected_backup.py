@@ -1,14 +1,14 @@
-"""The expected-backup reading of eq. 16 (`backup="expected"`, trainers/plugins/expected.py):
+"""The expected-backup reading of eq. 16 (`backup="expected"`, kshare_torch/learners/expected.py):
 the plug-in that shows a new learner is one module plus one registry line."""
 
 import pytest
 import torch
 
+from envs.mdp import build_mdp, greedy_route, value_iteration
 from envs.world import World
-from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
+from kshare_torch.learners.registry import REGISTRY, plugin_name
 from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
-from trainers.plugins import REGISTRY, plugin_name
 
 # A corridor without slip: every (s, a) has one successor, so P_hat is one-hot.
 CORRIDOR = World.from_cells(torch.zeros(1, 6, dtype=torch.long), slip=0.0)

@@ -13,8 +13,7 @@ import torch
 
 from kshare_torch.rng import Streams
 from trainers.cli import main
-from trainers.config import ConfigError, TrainConfig
-from trainers.dqn import dqn_config
+from trainers.config import ConfigError, TrainConfig, dqn_config
 from trainers.engine import Batch
 from trainers.fused import FusedEngine, uniforms_block
 from trainers.run import train_many

@@ -1,12 +1,12 @@
-"""The batched learners against a plain per-agent loop (tests/reference.py), tick by tick."""
+"""The batched learners against a plain per-agent loop (kshare_torch/reference.py), tick by tick."""
 
 import numpy as np
 import pytest
 import torch
 
 from envs.world import PUDDLE, WALL, World
-from kshare_torch.learners import epsilon_greedy, q_update
-from tests.reference import run_side_by_side
+from kshare_torch.learners.base import epsilon_greedy, q_update
+from tests.side_by_side import run_side_by_side
 from trainers.config import TrainConfig
 
 AGENTS3 = "0,0:4,4;4,4:0,0;0,4:4,0"

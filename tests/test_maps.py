@@ -15,10 +15,10 @@ from envs.maps import (
     parse_map,
     validate_agents,
 )
+from envs.mdp import build_mdp, greedy_route, value_iteration
 from envs.world import PUDDLE, WALL, World
-from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
-from kshare_torch.plots import map_text, plot_map
-from trainers.map_cmd import run_map
+from kshare_torch.report.plots import map_text, plot_map
+from trainers.cli import run_map
 
 
 @pytest.fixture(scope="module")

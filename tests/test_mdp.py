@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from envs import TABLE1, load_map
-from envs.world import GOAL_REWARD, PUDDLE, WALL, World
-from kshare_torch.mdp import (
+from envs.mdp import (
     build_mdp,
     epsilon_greedy_policy,
     evaluate_policies,
@@ -21,6 +20,7 @@ from kshare_torch.mdp import (
     simulate_many,
     value_iteration,
 )
+from envs.world import GOAL_REWARD, PUDDLE, WALL, World
 
 GAMMA = 0.95
 

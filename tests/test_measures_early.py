@@ -10,8 +10,10 @@ import pytest
 from matplotlib.figure import Figure
 
 from envs.world import World
-from kshare_torch import figures, report, stats
-from kshare_torch.claims import Claim, case1_levels, claim_verdicts, evaluate_claims
+from kshare_torch import report
+from kshare_torch.analysis import stats
+from kshare_torch.analysis.claims import Claim, case1_levels, claim_verdicts, evaluate_claims
+from kshare_torch.report import figures
 from tests.fixtures import make_synthetic_run
 
 W, H = 6, 5

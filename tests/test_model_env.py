@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from kshare_torch import load_run
-from kshare_torch.model_env import ModelEnv
+from kshare_torch.model.env import ModelEnv
 from trainers.config import TrainConfig
 from trainers.engine import Batch
 from trainers.run import train

@@ -6,9 +6,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kshare_torch.models import DenseModel, PairSample, SlotModel
-from kshare_torch.sharing import apply_ema, combine_rows
-from tests.reference import ATOL, RTOL, Reference, model_tables
+from kshare_torch.model.counts import DenseModel, PairSample, SlotModel
+from kshare_torch.model.sharing import apply_ema, combine_rows
+from kshare_torch.reference import Reference
+from tests.side_by_side import ATOL, RTOL, model_tables
 from tests.test_learners import AGENTS3, small_world
 from trainers.config import TrainConfig
 from trainers.engine import METRICS, Batch
@@ -81,7 +82,7 @@ def test_both_storages_share_the_pair_interface_and_its_successor_rows(storage):
 
 @pytest.mark.parametrize("storage", ["slot", "dense"])
 def test_the_fast_paths_give_bitwise_the_same_model_as_the_general_steps(storage, monkeypatch):
-    import kshare_torch.models as models
+    import kshare_torch.model.counts as models
 
     seen = []
     repeats = models._repeats
@@ -227,7 +228,7 @@ def test_dyna_q_model_is_the_last_observation_of_each_pair():
                     assert pair // 4 == int(s_before[n])
                 last[key] = rec
     # The full check against the per-agent loop's dict of last observations:
-    from tests.reference import run_side_by_side
+    from tests.side_by_side import run_side_by_side
 
     run_side_by_side(cfg, small_world(), ticks=80, exact=True)
 

@@ -10,14 +10,14 @@ from hypothesis import strategies as st
 
 from envs import World
 from envs.maps import reachable
-from envs.world import FREE, PUDDLE, WALL
-from kshare_torch.mdp import (
+from envs.mdp import (
     build_mdp,
     epsilon_greedy_policy,
     evaluate_policy,
     monte_carlo_return,
     value_iteration,
 )
+from envs.world import FREE, PUDDLE, WALL
 from trainers.config import TrainConfig
 from trainers.engine import Batch
 

@@ -10,14 +10,14 @@ import pandas as pd
 import pytest
 import torch
 
-from kshare_torch.claims import reading_summary
-from kshare_torch.optimality import optimality_table, snapshot_value_ratios
+from kshare_torch.analysis.claims import reading_summary
+from kshare_torch.analysis.optimality import optimality_table, snapshot_value_ratios
+from kshare_torch.learners.schedule import TABLE_SIZE, Schedule, alpha_tables
 from kshare_torch.runs import load_run
 from trainers.cli import main
 from trainers.config import ConfigError, TrainConfig, config_dict, config_from_dict
 from trainers.engine import Batch
 from trainers.fused import FusedEngine
-from trainers.plugins.schedule import TABLE_SIZE, Schedule, alpha_tables
 from trainers.run import train
 
 SMALL = dict(runs=2, trials=4, step_cap=120, seed=3)

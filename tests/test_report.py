@@ -16,9 +16,10 @@ import torch
 from matplotlib.figure import Figure
 
 from envs.world import World
-from kshare_torch import figures, report
-from kshare_torch.claims import evaluate_claims
-from kshare_torch.optimality import optimality_table
+from kshare_torch import report
+from kshare_torch.analysis.claims import evaluate_claims
+from kshare_torch.analysis.optimality import optimality_table
+from kshare_torch.report import figures
 from tests.fixtures import SyntheticRun, make_synthetic_run
 
 W, H = 6, 5
@@ -67,7 +68,7 @@ def test_every_figure_function_draws_a_figure_from_tiny_synthetic_runs(tiny_runs
 
 
 def test_the_map_figure_draws_the_world_of_the_runs_through_plot_map(tiny_runs):
-    pytest.importorskip("kshare_torch.plots")
+    pytest.importorskip("kshare_torch.report.plots")
     fig = figures.fig2_map(tiny_runs, world_loader=_open_world)
     assert isinstance(fig, Figure)
     matplotlib.pyplot.close(fig)
@@ -177,7 +178,7 @@ def test_write_report_marks_claims_of_missing_cases_as_not_evaluated(tiny_runs, 
 
 
 def _optimal_and_random_run(world: World, seed: int = 0):
-    from kshare_torch import mdp
+    from envs import mdp
 
     run = make_synthetic_run(n_runs=2, n_agents=2, n_trials=30, width=W, height=H, seed=seed)
     run.config["step_cap"] = 300
@@ -190,7 +191,7 @@ def _optimal_and_random_run(world: World, seed: int = 0):
 
 
 def test_optimality_table_scores_the_optimal_q_one_and_a_random_q_lower():
-    pytest.importorskip("kshare_torch.mdp")
+    pytest.importorskip("envs.mdp")
     world = _open_world({"height": H, "width": W, "slip": 0.2})
     run = _optimal_and_random_run(world)
     table = optimality_table({"case3": run}, _open_world, episodes=200)
@@ -205,7 +206,7 @@ def test_optimality_table_scores_the_optimal_q_one_and_a_random_q_lower():
 
 
 def test_optimality_table_gives_the_numbers_of_the_one_policy_at_a_time_tools():
-    from kshare_torch import mdp
+    from envs import mdp
 
     world = _open_world({"height": H, "width": W, "slip": 0.2})
     runs = {

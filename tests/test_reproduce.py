@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from nbclient import NotebookClient
 
-import trainers.reproduce
+import trainers.studies.reproduce
 from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
 from trainers.cli import main
@@ -51,11 +51,11 @@ TINY_SHARE_DELAY = {"SHARE_DELAY_CASES": (6,), "SHARE_DELAY_PERIODS": (1, 10)}
 
 
 def _tiny_studies(mp) -> None:
-    import trainers.share_delay
+    import trainers.studies.share_delay
 
-    mp.setattr(trainers.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+    mp.setattr(trainers.studies.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
     for name, value in TINY_SHARE_DELAY.items():
-        mp.setattr(trainers.share_delay, name, value)
+        mp.setattr(trainers.studies.share_delay, name, value)
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def test_reproduce_runs_the_sensitivity_study_once_per_distinct_config(results):
 def test_reproduce_runs_claim_5_under_each_reading_with_q_snapshots(results):
     root = results / "readings"
     folders = sorted(p.relative_to(root).as_posix() for p in root.glob("*/case*"))
-    readings = trainers.reproduce.READINGS
+    readings = trainers.studies.reproduce.READINGS
     assert folders == sorted(
         f"{r}/case{c}" for r in readings for c in (1, 3, 6) if (r, c) != ("expected", 1)
     )

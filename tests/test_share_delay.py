@@ -8,11 +8,11 @@ import pandas as pd
 import pytest
 
 from kshare_torch import report
-from kshare_torch.figures import share_delay_figure
+from kshare_torch.report.figures import share_delay_figure
 from trainers.cli import main
 from trainers.config import ConfigError
-from trainers.reproduce import ReproduceConfig
-from trainers.share_delay import SHARE_DELAY_PERIODS, share_delay_configs
+from trainers.studies.reproduce import ReproduceConfig
+from trainers.studies.share_delay import SHARE_DELAY_PERIODS, share_delay_configs
 
 
 def test_the_study_has_one_folder_per_case_and_arm_sized_by_its_own_fields():

@@ -1,4 +1,4 @@
-"""Measures and intervals of kshare_torch.stats; claim verdicts of kshare_torch.claims."""
+"""Measures and intervals of kshare_torch.analysis.stats; claim verdicts of kshare_torch.analysis.claims."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kshare_torch import stats
-from kshare_torch.claims import Claim, claim_verdicts, compare_runs, evaluate_claims
+from kshare_torch.analysis import stats
+from kshare_torch.analysis.claims import Claim, claim_verdicts, compare_runs, evaluate_claims
 from tests.fixtures import make_synthetic_run
 
 

@@ -8,8 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import trainers.sweep
-from kshare_torch import load_run, stats
+import trainers.studies.sweep
+from kshare_torch import load_run
+from kshare_torch.analysis import stats
 from trainers.cli import main
 
 TINY = [
@@ -87,13 +88,13 @@ def test_sweep_draws_a_figure_per_swept_field(swept):
 
 def test_a_second_call_keeps_finished_points_and_trains_the_rest(swept, monkeypatch):
     calls = []
-    real = trainers.sweep.train_many
+    real = trainers.studies.sweep.train_many
 
     def spy(cfgs, outs, *args, **kwargs):
         calls.append([Path(o).name for o in outs])
         return real(cfgs, outs, *args, **kwargs)
 
-    monkeypatch.setattr(trainers.sweep, "train_many", spy)
+    monkeypatch.setattr(trainers.studies.sweep, "train_many", spy)
     mtimes = {n: (swept / n / "trials.csv").stat().st_mtime_ns for n in POINTS}
     main(["sweep", *TINY, *GRID, "--out", str(swept)])
     assert calls == []

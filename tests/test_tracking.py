@@ -10,7 +10,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from kshare_torch import load_run
-from kshare_torch.claims import evaluate_claims
+from kshare_torch.analysis.claims import evaluate_claims
 from trainers.cli import main
 from trainers.tracking import METRICS, log_reproduction
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from envs.mdp import build_mdp, greedy_route, value_iteration
 from envs.world import PUDDLE, WALL, World
-from kshare_torch.mdp import build_mdp, greedy_route, value_iteration
-from kshare_torch.models import SlotModel
-from tests.reference import ATOL, RTOL, model_tables, run_side_by_side
+from kshare_torch.model.counts import SlotModel
+from tests.side_by_side import ATOL, RTOL, model_tables, run_side_by_side
 from tests.test_learners import AGENTS3, small_world
 from trainers.config import TrainConfig
 from trainers.engine import Batch

@@ -14,9 +14,9 @@ from envs.maps import MapError
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
 from trainers.distributed import RankFailed
-from trainers.dqn_experiment import DQNExperimentCommand
-from trainers.reproduce import ReproduceConfig
 from trainers.run import Interrupted
+from trainers.studies.dqn_experiment import DQNExperimentCommand
+from trainers.studies.reproduce import ReproduceConfig
 from trainers.tracking import Logger
 
 
@@ -86,7 +86,7 @@ class DQNCommand(RunCommand):
 @dataclass(frozen=True)
 class SweepCommand(TrainConfig):
     """Train a grid of config values (one run folder per point), then sweep.csv and a figure
-    per swept field (trainers/sweep.py)."""
+    per swept field (trainers/studies/sweep.py)."""
 
     set: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """FIELD=v1,v2,... (repeatable): the values of one config field; the grid is the product.
@@ -106,7 +106,7 @@ class SweepCommand(TrainConfig):
     """Where the logger writes (default: each point folder's logs/)."""
 
     def execute(self) -> None:
-        from trainers.sweep import CSV, sweep
+        from trainers.studies.sweep import CSV, sweep
 
         out = sweep(
             self,
@@ -126,7 +126,7 @@ class ReproduceCommand(ReproduceConfig):
     """Run the paper's cases 1-9 and write figures and REPORT.md."""
 
     def execute(self) -> None:
-        from trainers.reproduce import reproduce
+        from trainers.studies.reproduce import reproduce
 
         reproduce(self)
 
@@ -136,7 +136,7 @@ class ShareDelayCommand:
     """The share-delay study (issue 14): cases 6 and 5 sharing every K = 1, 10, 100, 1000,
     10^4 and 10^5 ticks and never (each agent alone); writes OUT/share_delay/ (run folders,
     share_delay.csv, share_delay.png, SHARE_DELAY.md) and prints the verdicts
-    (trainers/share_delay.py). `kshare reproduce` runs the same study."""
+    (trainers/studies/share_delay.py). `kshare reproduce` runs the same study."""
 
     out: Path = Path("results")
     """Results folder; the study goes under OUT/share_delay (as in kshare reproduce, so a
@@ -166,7 +166,7 @@ class ShareDelayCommand:
     """The sharing periods K; must include 1 (its arm sets the plateau level)."""
 
     def execute(self) -> None:
-        from trainers.share_delay import share_delay
+        from trainers.studies.share_delay import share_delay
 
         cfg = ReproduceConfig(
             runs=self.runs,
@@ -222,9 +222,45 @@ class MapCommand:
     """Slip probability of the world used for the optimal routes."""
 
     def execute(self) -> None:
-        from trainers.map_cmd import run_map
-
         run_map(self.map, self.agents, str(self.out) if self.out else None, self.slip)
+
+
+def run_map(
+    map: str = "puddle25", agents: str = "table1", out: str | None = None, slip: float = 0.2
+) -> None:
+    """Print the map and, per agent, its optimal greedy route (value iteration, gamma 0.95).
+
+    Args:
+        map: a shipped map name or a map file path.
+        agents: an agent set name or 'sx,sy:gx,gy;...' (see envs.agents.parse_agents).
+        out: where to save a PNG of the map with the routes; none if not given.
+        slip: the slip probability of the world.
+    """
+    from envs.agents import parse_agents
+    from envs.maps import load_map, validate_agents
+    from envs.mdp import optimal_routes
+    from kshare_torch.report.plots import map_text, plot_map
+
+    world = load_map(map, slip=slip)
+    specs = parse_agents(agents)
+    validate_agents(world, specs)
+    print(map_text(world, specs))
+    puddle = world.is_puddle.cpu().numpy()
+    routes = []
+    solved = optimal_routes(world, specs)
+    for i, ((start, goal), (route, q)) in enumerate(zip(specs, solved, strict=True), start=1):
+        g, s = world.state(*goal), world.state(*start)
+        routes.append(route)
+        reached = "reaches goal" if route[-1] == g else "does NOT reach goal"
+        print(
+            f"agent {i} {start}->{goal}: route {len(route) - 1} steps, {reached}, "
+            f"{'puddle free' if not puddle[route].any() else 'crosses puddles'}, "
+            f"optimal value {q[s].max():.3f}"
+        )
+    if out is not None:
+        ax = plot_map(world, specs, routes)
+        ax.figure.savefig(out, dpi=120, bbox_inches="tight")
+        print(f"saved {out}")
 
 
 @dataclass(frozen=True)

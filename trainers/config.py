@@ -11,7 +11,7 @@ import torch
 
 import kshare_torch
 from envs.agents import AgentSpec, parse_agents
-from trainers import plugins
+from kshare_torch.learners import registry
 
 
 class ConfigError(ValueError):
@@ -59,7 +59,7 @@ class DQNSettings:
     step count), the other layers by fused Adam (with xy input, which has no one-hot layer,
     it is adam); adam: fused Adam on every layer; sgd: plain SGD (no momentum),
     w <- w - lr * grad. lazy-adam is the cheaper step and learned better policies at case 6's
-    200 trials (docs/dqn.md; kshare_torch/lazy_adam.py)."""
+    200 trials (docs/dqn.md; kshare_torch/nets/lazy_adam.py)."""
     lr: float = 3e-3
     """Step size of the optimiser."""
     train: Literal["replay", "online"] = "replay"
@@ -227,11 +227,11 @@ class TrainConfig:
     share_every: int = 1
     """K: ticks between the exchanges of a group's model (issue 14). An agent's own real
     observations enter its view at once, the other members' at the next exchange, every K
-    ticks (kshare_torch/delay.py); 1 is the paper's reading (every tick). K > 1 needs the
+    ticks (kshare_torch/model/delay.py); 1 is the paper's reading (every tick). K > 1 needs the
     slot model; both engines run it, byte-identically."""
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
-    paper's wording) or expected (the expectation over P_hat; trainers/plugins/expected.py;
+    paper's wording) or expected (the expectation over P_hat; kshare_torch/learners/expected.py;
     both engines with the slot model, the torch engine with the dense one)."""
     alpha_schedule: Literal["constant", "visits"] = "constant"
     """The step size of the Q updates of Q-learning and the proposed method (real and
@@ -240,7 +240,7 @@ class TrainConfig:
     counts the updates of that agent's Q(s, a) so far, this one included (real and imaginary
     alike). With alpha_power 1 this is the sample average once 1/n falls below alpha (the
     Robbins-Monro step sizes under which tabular Q-learning converges); the values come from
-    one float32 table (trainers/plugins/schedule.py), so both engines use the same numbers.
+    one float32 table (kshare_torch/learners/schedule.py), so both engines use the same numbers.
     Not for Dyna-Q or DQN."""
     alpha_power: float = 1.0
     """omega of the visits schedule, alpha_n = min(alpha, n^-omega); in (0.5, 1] the sum of
@@ -259,7 +259,7 @@ class TrainConfig:
     device: str = "cpu"
     """Torch device: cpu or cuda."""
     engine: Literal["auto", "torch", "fused"] = "auto"
-    """fused: the compiled CPU engine (trainers/fused.py; bitwise the same results as torch,
+    """fused: the compiled CPU engine (trainers/fused/; bitwise the same results as torch,
     many ticks per call); torch: the tensor engine (CUDA, DQN); auto: fused for the tabular
     learners on the CPU, else torch."""
     dqn: DQNSettings = DQNSettings()
@@ -353,7 +353,7 @@ class ResolvedConfig(TrainConfig):
                 f"--q-snapshot-trials {self.q_snapshot_trials}: each must be in 1..{self.trials}"
             )
         object.__setattr__(self, "q_snapshot_trials", tuple(sorted(set(self.q_snapshot_trials))))
-        name = plugins.plugin_name(self)
+        name = registry.plugin_name(self)
         engine = self.engine
         if self.share_every != 1:
             raise_failed(
@@ -389,10 +389,10 @@ class ResolvedConfig(TrainConfig):
                 raise ConfigError(f"--engine fused --learner dqn: {why}; use --engine torch")
             engine = "torch" if engine == "auto" else engine
         object.__setattr__(self, "engine", resolve_engine(engine, name, self.device))
-        if self.mode not in plugins.REGISTRY[name].modes:
+        if self.mode not in registry.REGISTRY[name].modes:
             raise ConfigError(
                 f"--mode {self.mode}: the {self.learner} learner runs "
-                f"{' or '.join(plugins.REGISTRY[name].modes)} mode only; use --mode step"
+                f"{' or '.join(registry.REGISTRY[name].modes)} mode only; use --mode step"
             )
         if not self.snapshot_trials:
             object.__setattr__(self, "snapshot_trials", default_snapshots(self.trials))
@@ -433,6 +433,26 @@ class ResolvedConfig(TrainConfig):
         return list(self.group_ids)
 
 
+DQN_FIELDS = frozenset(f.name for f in dataclasses.fields(DQNSettings))
+
+
+def dqn_config(**fields) -> ResolvedConfig:
+    """A resolved config for the DQN learner; DQNSettings fields may be given flat.
+
+    The DQN learner has no config class of its own: it reads the TrainConfig fields every
+    learner shares (world, budget, p, gamma, eta, epsilon, H, step cap, model slots) and its
+    network settings from `cfg.dqn` (trainers.config.DQNSettings).
+
+    Examples:
+        >>> dqn_config(case=6, runs=2, hidden=(32,)).dqn.hidden
+        (32,)
+    """
+    net = {k: fields.pop(k) for k in list(fields) if k in DQN_FIELDS}
+    if net:
+        fields["dqn"] = dataclasses.replace(fields.get("dqn", DQNSettings()), **net)
+    return TrainConfig(**{"learner": "dqn", **fields}).resolved()
+
+
 def dqn_fused_reason(d: DQNSettings) -> str | None:
     """Why the fused engine cannot run these DQN settings, or None: it runs one-hot networks
     with at most one hidden layer, trained from replay."""
@@ -444,16 +464,16 @@ def dqn_fused_reason(d: DQNSettings) -> str | None:
 
 
 def resolve_engine(engine: str, learner: str, device: str) -> str:
-    """The engine that runs: auto is fused for the learners it runs (trainers.plugins.REGISTRY)
-    on the CPU, else torch. learner: the registry name (`plugins.plugin_name`)."""
+    """The engine that runs: auto is fused for the learners it runs (kshare_torch.learners.registry.REGISTRY)
+    on the CPU, else torch. learner: the registry name (`registry.plugin_name`)."""
     on_cpu = device == "cpu"
-    fused = "fused" in plugins.REGISTRY[learner].engines
+    fused = "fused" in registry.REGISTRY[learner].engines
     if engine not in ("auto", "torch", "fused"):
         raise ConfigError(f"--engine {engine!r}: choose auto, torch or fused")
     if engine == "auto":
         return "fused" if on_cpu and fused else "torch"
     if engine == "fused" and not fused:
-        names = ", ".join(k for k, v in plugins.REGISTRY.items() if "fused" in v.engines)
+        names = ", ".join(k for k, v in registry.REGISTRY.items() if "fused" in v.engines)
         raise ConfigError(
             f"--engine fused --learner {learner}: the fused engine runs the tabular learners "
             f"({names}); use --engine torch or auto"

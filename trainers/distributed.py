@@ -2,11 +2,11 @@
 
 Each rank runs a shard of the batch's rows (`shard_rows`: round robin over (run, agent) rows,
 so the members of one group sit on different ranks) with the torch engine. Once per tick the
-ranks exchange the tick's real transitions (`trainers.exchange.Collective`: one all_gather),
+ranks exchange the tick's real transitions (`kshare_torch.model.exchange.Collective`: one all_gather),
 and every rank applies every row, in batch-row order, to its replica of the group models: the
 replicas agree bit for bit, and the run folder equals the one-process run's byte for byte
 (`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4). Sharing happens every
-tick (the paper's reading), or every K ticks with `--share-every K` (kshare_torch/delay.py):
+tick (the paper's reading), or every K ticks with `--share-every K` (kshare_torch/model/delay.py):
 the pending rows of every rank are then gathered at each exchange, and N processes compute
 what one process computes with the same K (a test).
 
@@ -36,11 +36,12 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from kshare_torch.learners import registry
+from kshare_torch.model.exchange import Collective
 from kshare_torch.runs import trials_frame, write_run
-from trainers import checkpoint, plugins
+from trainers import checkpoint
 from trainers.config import ConfigError, ResolvedConfig, run_config_dict
 from trainers.engine import Batch
-from trainers.exchange import Collective
 from trainers.progress import Progress
 
 INFO = "distributed.json"
@@ -57,7 +58,7 @@ def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
 
 def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
     """ConfigError unless `cfg` can run in `nprocs` processes."""
-    name = plugins.plugin_name(cfg)
+    name = registry.plugin_name(cfg)
     if nprocs < 1:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
     if name not in DISTRIBUTABLE:

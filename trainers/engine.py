@@ -9,7 +9,7 @@ One tick = every agent that still has real trials to do takes one step (SPEC 4):
 6. the learner's model updates from the real rows only;
 7. known goals, visits and trial bookkeeping into preallocated tensors.
 Rows are agents, flat over (config, run, agent); no Python loop runs over them. Steps 5-6
-and the values of step 3 are the learner's (a plug-in, trainers/plugins); the rest is here.
+and the values of step 3 are the learner's (a plug-in, kshare_torch/learners); the rest is here.
 
 State as data: every per-row vector of the tick lives in one TensorDict, `state`, with batch
 size [n] (ROW_KEYS, plus the learner's `row_state`). `run` drops finished rows from it as they
@@ -28,26 +28,30 @@ from tensordict import TensorDict
 
 from envs import World, agent_tensors, load_map, transition, validate_agents
 from envs.world import N_DRAWS
-from kshare_torch.learners import epsilon_greedy
-from kshare_torch.rng import Streams
-from trainers import plugins
+from kshare_torch.learners import registry
+from kshare_torch.learners.base import Step, epsilon_greedy
+from kshare_torch.model.exchange import Local
+from kshare_torch.rng import (
+    U_ACTION,
+    U_CHOICE,
+    U_EXPLORE,
+    U_MODEL,
+    U_PLAN,
+    U_TIE,
+    U_WORLD,
+    Streams,
+)
 from trainers.config import ConfigError, ResolvedConfig
-from trainers.exchange import Local
-from trainers.plugins import Step
 
 METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", "coverage")
 """Columns of the per-trial record, in trials.csv order after run, agent, trial."""
-
-# Columns of each tick's uniforms; a learner's own (Dyna-Q's planning) follow from U_PLAN.
-U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
-U_PLAN = U_MODEL + 1
 
 BATCH_FIELDS = (
     "learner",
     "map",
     "slip",
     "alpha",
-    "alpha_schedule",  # issue 15: the step-size reading (trainers/plugins/schedule.py)
+    "alpha_schedule",  # issue 15: the step-size reading (kshare_torch/learners/schedule.py)
     "alpha_power",
     "gamma",
     "eta",
@@ -62,7 +66,7 @@ BATCH_FIELDS = (
     "engine",
 )
 """Fields that must agree for configs to share one batch; the others may differ per row.
-"learner" agrees by family (trainers.plugins.REGISTRY): Q-learning rows join the proposed
+"learner" agrees by family (kshare_torch.learners.registry.REGISTRY): Q-learning rows join the proposed
 method's batch as rows that never imagine."""
 
 ROW_KEYS = (
@@ -112,7 +116,7 @@ CHECKPOINT_FORMAT = 2
 
 
 def batch_key(cfg: ResolvedConfig) -> tuple:
-    family = plugins.info(cfg).family
+    family = registry.info(cfg).family
     key = (family,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
     # A DQN config trains alone: its networks' settings and its runs are one batch.
     return key + ((cfg.dqn, cfg.first_run, cfg.runs, cfg.agents, cfg.p) if family == "dqn" else ())
@@ -162,7 +166,7 @@ class Batch:
             start, goal = agent_tensors(self.world, agents, "cpu")
             local = cfg.group_ids
             g_count = max(local) + 1
-            imagines = plugins.info(cfg).imagines
+            imagines = registry.info(cfg).imagines
             for r in range(cfg.runs):
                 for a in range(len(agents)):
                     rows["start"].append(int(start[a]))
@@ -211,7 +215,7 @@ class Batch:
         self.visit_bases = ((row[:, None] * self.n_bands + band) * S).reshape(-1)
         self._one = torch.ones((), dtype=torch.long, device=dev)
 
-        self.learner = plugins.make(self)
+        self.learner = registry.make(self)
         n_purposes = U_PLAN + self.learner.extra_purposes
         self.streams = Streams(base.seed, t["run"], t["agent"], n_purposes)
         row_base = row * S
@@ -250,7 +254,7 @@ class Batch:
         self.home: torch.Tensor | None = None
         """The rows this process runs (`restrict`; None: every row)."""
         self.exchange = Local()
-        """How this process's rows meet the others' (trainers/exchange.py)."""
+        """How this process's rows meet the others' (kshare_torch/model/exchange.py)."""
         self.retired = torch.zeros(3, dtype=torch.long, device=dev)
         self._u_block: tuple[int, torch.Tensor] | None = None
 
@@ -480,7 +484,7 @@ class Batch:
         learner's. The random streams are counter based, so the tick is their whole state."""
         return {
             "format": CHECKPOINT_FORMAT,
-            "learner": plugins.plugin_name(self.cfg),
+            "learner": registry.plugin_name(self.cfg),
             "tick": self.tick,
             "rows": {k: v.cpu() for k, v in self._every_row().items()},  # every row
             "tables": {
@@ -494,7 +498,7 @@ class Batch:
     def load_state_dict(self, state: dict) -> None:
         """Load `state_dict` output into a batch built from the same configs; ConfigError
         (one line) when it was written by another version or does not fit."""
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != plugins.plugin_name(
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != registry.plugin_name(
             self.cfg
         ):
             raise ConfigError("was written by another version or learner of kshare_torch")

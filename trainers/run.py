@@ -11,8 +11,9 @@ from pathlib import Path
 import torch
 
 from envs.maps import load_map, validate_agents
+from kshare_torch.learners import registry
 from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
-from trainers import checkpoint, plugins
+from trainers import checkpoint
 from trainers.checkpoint import Checkpointing
 from trainers.config import (
     ConfigError,
@@ -155,7 +156,7 @@ def _train_lane(
 
 def estimated_cost(cfg: ResolvedConfig) -> float:
     """Relative cost of a config: rows x trials x ticks per real step (a planning guess)."""
-    per_step = plugins.info(cfg).cost_per_step(cfg)
+    per_step = registry.info(cfg).cost_per_step(cfg)
     return cfg.runs * cfg.n_agents * cfg.trials * per_step
 
 
@@ -341,3 +342,24 @@ def _train_folder(
 
 class Interrupted(RuntimeError):
     """Ctrl-C during training; the message says how to resume."""
+
+
+def train_dqn(
+    cfg: ResolvedConfig,
+    out: str | Path,
+    progress: bool = False,
+    checkpoints: Checkpointing | None = None,
+) -> Path:
+    """Train one DQN config and write its run folder (docs/run_folder.md); returns the folder.
+
+    The one driver (`trainers.run.train_many`) with the DQN plug-in: a checkpoint in
+    `checkpoints.folder` is written while training and resumed when it is there.
+
+    Examples:
+        >>> train_dqn(dqn_config(map="maze9", agents="0,0:8,8", runs=1, trials=2),
+        ...           "/tmp/dqn")  # doctest: +SKIP
+    """
+    out = Path(out)
+    make_folder(out)
+    train_many([cfg], [out], progress, desc=cfg.label(), checkpoints=checkpoints)
+    return out

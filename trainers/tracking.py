@@ -135,7 +135,7 @@ def log_run(
 
 def claim_scalars(claims) -> dict[str, float]:
     """claims/{label} and claims/{number} -> 1.0 holds / 0.0 fails; not evaluated: left out."""
-    from kshare_torch.claims import claim_verdicts
+    from kshare_torch.analysis.claims import claim_verdicts
 
     out = {f"claims/{c.label}": float(c.holds) for c in claims if c.holds is not None}
     out.update(
@@ -169,7 +169,7 @@ def log_reproduction(
     """
     import pandas as pd
 
-    from kshare_torch.claims import evaluate_claims
+    from kshare_torch.analysis.claims import evaluate_claims
     from kshare_torch.report import OPTIMALITY_CSV, load_results
 
     if kind == "none":

@@ -1,0 +1,218 @@
+"""The proposed method (SPEC 3), and Q-learning as its rows without a model.
+
+Q-values: one table [N, S, 4]. Real rows update it with the real reward (eq. 1); imaginary
+rows with a sample of their group's model (eq. 16: s' ~ P_hat, reward sum_k R_hat_k). The
+model (kshare_torch.model.counts) is shared by the members of a group and learns from real steps
+only. A batch may mix Q-learning configs in: their rows have p = 1 (always real) and never
+write the model. The step size is alpha, or alpha_n(s, a) under `--alpha-schedule visits`
+(kshare_torch/learners/schedule.py).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from envs.world import COMMON_KINDS
+from kshare_torch.learners.base import QTable, Step, q_update_flat
+from kshare_torch.learners.schedule import Schedule
+from kshare_torch.model.counts import DenseModel, SlotModel, load_tables
+from kshare_torch.model.delay import Pending
+
+
+def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The columns of the world's rewards the group model shares, and the task's own."""
+    common = [i for i, c in enumerate(COMMON_KINDS) if c]
+    task = [i for i, c in enumerate(COMMON_KINDS) if not c]
+    return torch.tensor(common, device=device), torch.tensor(task, device=device)
+
+
+class KShare(QTable):
+    def __init__(self, batch):
+        super().__init__(batch)
+        self._init_model(batch, batch.any_uses_model)
+        self.schedule = None
+        if batch.cfg.alpha_schedule == "visits":
+            self.schedule = Schedule(batch.cfg, self.q.numel(), batch.device)
+
+    def _update(self, idx, reward, rs_next, stop, valid) -> None:
+        """The Q update of real and imaginary steps: eq. 1 / 16 with the constant alpha, or
+        with the visits schedule's alpha_n (kshare_torch/learners/schedule.py)."""
+        cfg = self.cfg
+        if self.schedule is None:
+            q_update_flat(self.q, idx, reward, rs_next, stop, valid, cfg.alpha, cfg.gamma)
+        else:
+            self.schedule.update(self.q, idx, reward, rs_next, stop, valid, cfg.gamma)
+
+    def _init_model(self, batch, wanted: bool) -> None:
+        """The group model (when `wanted`), the reward kinds it splits, and `imagines`."""
+        cfg = batch.cfg
+        self._common_idx, self._task_idx = reward_kinds(batch.device)
+        self.group = batch.group  # [N] every row's group, for row_state and export
+        self.model = None
+        if wanted:
+            args = (
+                self.group,
+                batch.n_states,
+                batch.valid_pairs,
+                cfg.eta,
+                len(self._common_idx),
+                len(self._task_idx),
+            )
+            self.model = (
+                SlotModel(*args, slots=cfg.model_slots)
+                if cfg.model == "slot"
+                else DenseModel(*args)
+            )
+        self.imagines = self.model is not None
+        self.pending = None  # sharing every K > 1 ticks: each agent's rows since the exchange
+        self.cur = 0
+        """Entries each agent has pending (the ticks since the last exchange)."""
+        if self.model is not None and cfg.share_every > 1:
+            self.pending = Pending(
+                cfg.share_every, batch.n_rows, len(self._common_idx), len(self._task_idx),
+                cfg.eta, batch.device,
+            )  # fmt: skip
+
+    def row_state(self) -> dict[str, torch.Tensor]:
+        if self.model is None:
+            return {}
+        out = {"pair_base": self.model.pair_base(self.group)}
+        if self.pending is not None:  # agents alone in their group share with no one
+            out["alone"] = torch.bincount(self.group).index_select(0, self.group) == 1
+        return out
+
+    def imagine(self, state, qi, u):
+        # qi - row4 = s * 4 + a; the model's pair index of the row's group.
+        pair = state["pair_base"] + (qi - state["row4"])
+        if self.cur:  # the agent's view: the last exchange's model and its own rows since
+            return self.pending.sample(self.model, self.cur, state["row"], pair, qi, u), pair
+        return self.model.sample_pairs(pair, qi, u), pair
+
+    def learn(self, state, step: Step):
+        if step.dream is None:  # no model: every acting row is real
+            self._update(
+                step.qi,
+                step.r_real,
+                state["row_base"] + step.s_real,
+                step.term,
+                step.real_act,
+            )
+            return None
+        sample, _ = step.dream
+        real = step.real
+        self._update(
+            step.qi,
+            torch.where(real, step.r_real, sample.reward),
+            state["row_base"] + torch.where(real, step.s_real, sample.s_next),
+            torch.where(real, step.term, step.stop_im),
+            step.real_act | step.imag_ok,
+        )
+        return None
+
+    def observe(self, state, step: Step) -> None:
+        if self.model is None:
+            return
+        sample, pair = step.dream
+        r_common = step.rewards.index_select(1, self._common_idx)
+        r_task = step.rewards.index_select(1, self._task_idx)
+        valid = step.real_act & state["uses_model"]
+        if self.pending is None:
+            self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid, sample.succ)
+            return
+        # Sharing every K ticks: rows of agents alone in their group enter the model now,
+        # the others' wait in `pending` for the exchange after the K-th tick.
+        alone = state["alone"]
+        self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid & alone, None)
+        self.pending.record(self.cur, state["row"], pair, step.qi, step.s_real, r_common,
+                            r_task, valid & ~alone)  # fmt: skip
+        self.cur += 1
+        if self.cur == self.pending.K:
+            if self.exchange.distributed:
+                self.pending.gather(self.exchange)
+            self.pending.flush(self.model)
+            self.cur = 0
+
+    def _apply(self, state, pair, agent_pair, s_next, r_common, r_task, valid, succ) -> None:
+        """The model update from this tick's rows (succ: the sample's, to save a lookup)."""
+        if not self.exchange.distributed:
+            self.model.observe_pairs(pair, agent_pair, s_next, r_common, r_task, valid, succ=succ)
+            return
+        # Rows in several processes: every process applies every row's transition of this
+        # tick, in batch-row order, to its replica of the models (the same order as one
+        # process), so the replicas agree bit for bit.
+        mine = torch.cat(
+            [
+                torch.stack([pair, agent_pair, s_next, valid], 1).double(),
+                r_common.double(),
+                r_task.double(),
+            ],
+            1,
+        )
+        every = self.exchange.observed(state["row"], mine)
+        kc = r_common.shape[1]
+        self.model.observe_pairs(
+            every[:, 0].long(),
+            every[:, 1].long(),
+            every[:, 2].long(),
+            every[:, 4 : 4 + kc].float(),
+            every[:, 4 + kc :].float(),
+            every[:, 3] != 0,
+        )
+
+    def coverage(self, state):
+        if self.model is None:
+            return 0.0
+        if self.cur:
+            return self.pending.coverage(self.model, self.cur, state["row"], state["group"])
+        return self.model.coverage(state["group"])
+
+    def check(self) -> None:
+        if self.model is not None and hasattr(self.model, "check"):
+            self.model.check()
+
+    def export(self, m, state) -> dict:
+        model = self._member_model(m) if m.cfg.learner == "kshare" else {}
+        return {"q": self.member_q(m), **self.member_snapshots(m), "model": model}
+
+    def _member_model(self, m) -> dict[str, torch.Tensor]:
+        md = self.model
+        if md is None:
+            return {}
+        R, A, S = m.cfg.runs, m.n_agents, self.n_states
+        G = m.n_groups
+        g0, g1 = m.group_offset * S * 4, (m.group_offset + R * G) * S * 4
+        a0, a1 = m.start * S * 4, m.stop * S * 4
+        w = md.n_successors
+        # clone: a view would save the whole batch's table (every member and the dummy row
+        # the torch engine writes to) into this member's final.pt.
+        out = {
+            "common_reward": md.common[g0 * w : g1 * w].view(R, G, S, 4, w, -1).cpu().clone(),
+            "task_reward": md.task[a0 * w : a1 * w].view(R, A, S, 4, w, -1).cpu().clone(),
+            "group": self.group[m.start : m.stop].view(R, A).cpu()
+            - m.group_offset
+            - torch.arange(R)[:, None] * G,
+        }
+        if isinstance(md, SlotModel):
+            out["successor"] = md.successor[g0:g1].view(R, G, S, 4, w).to(torch.int32).cpu()
+        out["count"] = md.count[g0 * w : g1 * w].view(R, G, S, 4, w).to(torch.int32).cpu()
+        return out
+
+    def state_dict(self) -> dict:
+        out = self.table_state()
+        if self.model is not None:
+            out["model"] = self.model.state_dict()
+        if self.pending is not None:
+            out["pending"] = {**self.pending.state_dict(), "cur": torch.tensor(self.cur)}
+        if self.schedule is not None:
+            out["alpha_count"] = self.schedule.count
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.load_q(state)
+        if self.model is not None:
+            self.model.load_state_dict(state["model"])
+        if self.pending is not None:
+            load_tables(self.pending.state_dict(), state["pending"])
+            self.cur = int(state["pending"]["cur"])
+        if self.schedule is not None:
+            load_tables({"alpha_count": self.schedule.count}, state)

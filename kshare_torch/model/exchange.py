@@ -1,0 +1,86 @@
+"""How the rows of one batch meet when they live in several processes (issue 14).
+
+The engine asks its exchange two things:
+- `total(x)`: a count summed over every process (active rows, trials done), so that every
+  process ends, compacts its own rows and checkpoints at the same syncs;
+- `observed(rows, values)`: the real transitions of one tick from every process, as every
+  row's entry in batch-row order, so that each process applies the same rows in the same
+  order to its replica of the group models (part 1 of kshare_torch.model.sharing: local rows;
+  parts 2 and 3, combining and applying, then run unchanged and bit for bit alike).
+
+`Local` is the single process (both are identities). `Collective` runs over a
+torch.distributed process group (gloo on CPU, nccl on CUDA): one `all_gather` of the tick's
+rows per tick, padded to the largest shard, and one `all_reduce` per sync.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class Local:
+    """One process holds every row."""
+
+    distributed = False
+
+    def total(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    def agree(self, flag: bool) -> bool:
+        return flag
+
+
+class Collective:
+    """Rows spread over the ranks of the default torch.distributed process group.
+
+    Args:
+        n_rows: N, the rows of the whole batch.  home: [n] this rank's rows (every rank sends
+        as many as the largest shard, padded, so that all_gather sees equal shapes).
+    """
+
+    distributed = True
+
+    def __init__(self, n_rows: int, home: torch.Tensor):
+        import torch.distributed as dist
+
+        self.dist = dist
+        self.home = home
+        """[n] this rank's rows."""
+        shard_size = torch.tensor([len(home)])
+        dist.all_reduce(shard_size, op=dist.ReduceOp.MAX)
+        shard_size = int(shard_size)
+        self.n_rows, self.shard_size = n_rows, shard_size
+        self.world = dist.get_world_size()
+        self.bytes_sent = 0
+        """Bytes this rank sent in `observed` calls (for the benchmark)."""
+
+    def total(self, x: torch.Tensor) -> torch.Tensor:
+        y = x.clone()
+        self.dist.all_reduce(y)
+        return y
+
+    def agree(self, flag: bool) -> bool:
+        """True on every rank when it is True on any (e.g. a checkpoint is due)."""
+        t = torch.tensor([int(flag)])
+        self.dist.all_reduce(t, op=self.dist.ReduceOp.MAX)
+        return bool(t.item())
+
+    def observed(self, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """Every rank's rows of one tick, as [N, C] in batch-row order.
+
+        Args: rows [n] long, this rank's batch rows; values [n, C] float64 (indices and
+            float32 rewards are exact in float64). Rows no rank sent are zero (their valid
+            column is False, so the model ignores them, as it ignores inactive rows).
+        """
+        n, C = values.shape
+        pad = torch.zeros(self.shard_size, C + 1, dtype=torch.float64, device=values.device)
+        pad[:, 0] = self.n_rows  # rows beyond n go to the dummy row N
+        pad[:n, 0] = rows.to(torch.float64)
+        pad[:n, 1:] = values
+        parts = [torch.empty_like(pad) for _ in range(self.world)]
+        self.dist.all_gather(parts, pad)
+        self.bytes_sent += pad.numel() * pad.element_size()
+        got = torch.cat(parts)
+        out = torch.zeros(self.n_rows + 1, C, dtype=torch.float64, device=values.device)
+        out.index_copy_(0, got[:, 0].long(), got[:, 1:])
+        return out[:-1]

@@ -1,0 +1,1 @@
+"""Q-networks for the neural learner (`qnet`) and lazy Adam (`lazy_adam`)."""
