@@ -13,7 +13,7 @@ from envs.world import World
 from kshare_torch import report
 from kshare_torch.analysis import stats
 from kshare_torch.analysis.claims import Claim, case1_levels, claim_verdicts, evaluate_claims
-from kshare_torch.report import figures
+from kshare_torch.report import figures, markdown
 from tests.fixtures import make_synthetic_run
 
 W, H = 6, 5
@@ -62,7 +62,7 @@ def test_coverage_at_early_trials_is_the_coverage_column_of_those_trials(run):
 @pytest.mark.parametrize("share", stats.COVERAGE_LEVELS)
 def test_trials_and_real_steps_to_coverage_match_a_loop_over_the_trials(run, share):
     m = stats.run_measures(run)
-    key = stats._level_key(share)
+    key = stats.level_key(share)
     for r in range(3):
         rows = _rows(run.trials, r, 0)
         n = _first(rows, lambda x: x.coverage >= share)
@@ -178,6 +178,6 @@ def test_the_report_shows_the_new_measures(tmp_path):
     assert "| 3g |" in text and "(supporting)" in text
     assert "### Figs. 9-11" in text
     # The coverage at trial 5 of case 9 is the one computed by run_measures.
-    want = report._boot(stats.run_measures(more["case9"])["agent1_coverage_at5"])
+    want = markdown.boot(stats.run_measures(more["case9"])["agent1_coverage_at5"])
     row = next(line for line in text.splitlines() if line.startswith("| case9 | 0."))
     assert row.split(" | ")[4] == want

@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 import torch
 
-from kshare_torch.analysis.claims import reading_summary
 from kshare_torch.analysis.optimality import optimality_table, snapshot_value_ratios
+from kshare_torch.analysis.readings import reading_summary
 from kshare_torch.learners.schedule import TABLE_SIZE, Schedule, alpha_tables
 from kshare_torch.runs import load_run
 from trainers.cli import main

@@ -20,6 +20,8 @@ from kshare_torch import report
 from kshare_torch.analysis.claims import evaluate_claims
 from kshare_torch.analysis.optimality import optimality_table
 from kshare_torch.report import figures
+from kshare_torch.report.cases import mode_reading
+from kshare_torch.report.sensitivity import sensitivity_reading
 from tests.fixtures import SyntheticRun, make_synthetic_run
 
 W, H = 6, 5
@@ -335,14 +337,14 @@ SENS_SETTINGS = {"defaults": {"p": 1 / 11}, "runs": 8, "trials": 60, "step_cap":
 
 @pytest.mark.parametrize("best", [0.2, 0.05])
 def test_the_sensitivity_reading_is_computed_from_the_table(best):
-    line = report.sensitivity_reading(_sensitivity_table(best), "p")
+    line = sensitivity_reading(_sensitivity_table(best), "p")
     assert line.startswith("case6, p: early gain highest at p=" + f"{best:.4g}")
     assert "separated from the default p=0.09091" in line
     assert "not separated from the default" in line.split(";")[1]  # final gain: all equal
 
 
 def test_the_sensitivity_reading_names_the_default_when_it_is_best():
-    line = report.sensitivity_reading(_sensitivity_table(1 / 11), "p")
+    line = sensitivity_reading(_sensitivity_table(1 / 11), "p")
     assert "early gain highest at p=0.09091 (the default), ahead of the next best" in line
     assert "(separated:" in line
 
@@ -376,14 +378,14 @@ def _shifted(run, gain: float):
 )
 def test_the_step_against_trial_line_is_measured_from_the_runs(tiny_runs, shift, head):
     step = tiny_runs["case3"]
-    line = report.mode_reading({"case3": step, "case3_trial": _shifted(step, shift)})
+    line = mode_reading({"case3": step, "case3_trial": _shifted(step, shift)})
     assert line.startswith(head + ", measured over the last 20% of the trials")
     for words in ("real steps per trial", "imaginary steps per real step", "coverage"):
         assert words in line
     # The same steps and planning in both modes: the line reads them, nothing is typed in.
     assert "not shorter in every case" in line and "plans about as much per real step" in line
     assert ("not bought with more planning" in line) == (shift > 0)
-    assert report.mode_reading({"case3": step}) == ""
+    assert mode_reading({"case3": step}) == ""
 
 
 READ_SETTINGS = {

@@ -8,7 +8,9 @@ import pandas as pd
 import pytest
 
 from kshare_torch import report
+from kshare_torch.analysis.share_delay import share_delay_stop
 from kshare_torch.report.figures import share_delay_figure
+from kshare_torch.report.share_delay import SHARE_DELAY_HEADING, share_delay_reading
 from trainers.cli import main
 from trainers.config import ConfigError
 from trainers.studies.reproduce import ReproduceConfig
@@ -71,8 +73,8 @@ def _table(lift: dict[str, float], runs: int = 12) -> pd.DataFrame:
 
 def test_the_verdict_says_sharing_pays_at_every_k_when_every_k_beats_never():
     table = _table({"1": 2.0, "10": 1.8, "100": 1.2, "1000": 0.8})
-    assert report.share_delay_stop(table) is None
-    lines = report.share_delay_reading(table)
+    assert share_delay_stop(table) is None
+    lines = share_delay_reading(table)
     assert "- case6: sharing pays at every K tried (up to 1000)." in lines
     assert any(line.startswith("- case6, K = 1000 minus never: early gain 0.") for line in lines)
     cost = next(line for line in lines if "cost of delay" in line)
@@ -82,11 +84,11 @@ def test_the_verdict_says_sharing_pays_at_every_k_when_every_k_beats_never():
 
 def test_the_verdict_names_the_smallest_k_whose_early_gain_is_not_above_never():
     table = _table({"1": 2.0, "10": 1.5, "100": 0.0, "1000": 0.5})
-    assert report.share_delay_stop(table) == 100
-    lines = report.share_delay_reading(table)
+    assert share_delay_stop(table) == 100
+    lines = share_delay_reading(table)
     assert any(line.startswith("- case6: sharing stops paying at K = 100 ") for line in lines)
     assert not any("pays at every K" in line for line in lines)
-    assert report.share_delay_stop(_table({"1": 0.0, "10": 1.0})) == 1
+    assert share_delay_stop(_table({"1": 0.0, "10": 1.0})) == 1
 
 
 def test_the_figure_draws_three_panels_against_k_with_never_to_the_right():
@@ -120,13 +122,15 @@ def test_kshare_share_delay_writes_the_table_figure_and_section_end_to_end(tmp_p
     assert table.loc[table["arm"] == "never", "K"].isna().all()
     assert (root / "share_delay.png").stat().st_size > 5_000
     text = (root / "SHARE_DELAY.md").read_text()
-    assert text.startswith("## Knowledge that arrives late: sharing every K ticks (issue 14)")
+    assert text.startswith(
+        "## Knowledge that arrives late: sharing every K ticks (the share-delay study)"
+    )
     assert "![sharing every K ticks](./share_delay.png)" in text
     verdict = [line for line in printed.splitlines() if line.startswith("- case6: sharing ")]
     assert len(verdict) == 1 and verdict[0] in text
     # The report of the same folder shows the study, its figure and the same verdict.
     page = report.render_report(out, optimality=False).read_text()
-    assert report.SHARE_DELAY_HEADING in page and verdict[0] in page
+    assert SHARE_DELAY_HEADING in page and verdict[0] in page
     assert (out / "figures" / "share_delay.png").stat().st_size > 5_000
     # A second call keeps the complete folders.
     stamp = (root / "case6" / "K10" / "trials.csv").stat().st_mtime_ns

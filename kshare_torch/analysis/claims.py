@@ -71,9 +71,10 @@ class Claim:
     (a case it needs is missing). rule: the decision rule in words. detail: what was
     compared, or why it was not evaluated. supporting: a part reported as supporting
     evidence only, which does not enter the claim's verdict (`claim_verdicts`): claim 3's
-    parts in real steps (3g-3i, issue 15), beside the trial-based parts the verdict rests on.
-    figure, panel: the report's figure (file stem) and its panel that show the compared
-    measure (`claim_figure`); "" when none does (claim 5: the optimality table).
+    parts in real steps (3g-3i), beside the trial-based parts the verdict rests on.
+    measure, cases: the compared measure (a key of `stats.run_measures`, or a column of the
+    optimality table) and the cases it compares, which the report uses to link the figure
+    that draws it.
     """
 
     number: int
@@ -86,8 +87,8 @@ class Claim:
     part: str = ""
     rule: str = ""
     supporting: bool = False
-    figure: str = ""
-    panel: str = ""
+    measure: str = ""
+    cases: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
@@ -103,30 +104,11 @@ RULE_NONINF = (
 RULE_OPT = "near optimal: the lower bound of the 95% interval of the mean ratio is at least {t:.2f}"
 
 
-CLAIM_FIGURES = {
-    "plateau_sum": ("fig8_trials_to_plateau", "left"),
-    "steps_plateau_sum": ("fig8_trials_to_plateau", "right"),
-    "early_coverage": ("fig12_cases_7_9", "bottom left, trials 1-50"),
-    "agent1_early_gain": ("fig12_cases_7_9", "top left, trials 1-50"),
-}
-"""Measure -> (figure file stem, panel) of the figure that draws it; the gains of cases 1-6
-are in Fig. 4 (cases 1-3) or Fig. 5 (cases 3-6)."""
-
-
-def claim_figure(key: str, cases: Sequence[str]) -> tuple[str, str]:
-    """(figure file stem, panel or "") of the figure showing measure `key` of `cases`."""
-    if key in CLAIM_FIGURES:
-        return CLAIM_FIGURES[key]
-    if key in ("early_gain", "final_gain"):
-        early = "left, trials 1-50" if key == "early_gain" else "right, last 20% of trials"
-        if set(cases) <= {"case1", "case2", "case3"}:
-            return "fig4_gain_cases_1_3", early
-        return "fig5_gain_cases_3_6", early
-    return "", ""
-
-
-def _not_evaluated(number: int, part: str, text: str, rule: str, why: str) -> Claim:
-    return Claim(number, text, math.nan, math.nan, math.nan, None, why, part, rule)
+def _not_evaluated(
+    number: int, part: str, text: str, rule: str, why: str, measure: str, cases: tuple[str, ...]
+) -> Claim:
+    nan = math.nan
+    return Claim(number, text, nan, nan, nan, None, why, part, rule, measure=measure, cases=cases)
 
 
 def compare_runs(
@@ -156,7 +138,7 @@ def compare_runs(
     return est, low, high, bool(holds)
 
 
-def _compare(
+def compare_claim(
     number: int,
     part: str,
     text: str,
@@ -169,15 +151,15 @@ def _compare(
     seed: int,
     margin: float = NONINFERIORITY_MARGIN,
 ) -> Claim:
-    """A claim about mean(measure of case a) - mean(measure of case b), over runs."""
+    """A claim about mean(measure `key` of case a) - mean(of case b), over runs, by the rule
+    of `direction` (`compare_runs`); not evaluated when either case lacks the measure."""
     rule = {"above": RULE_ABOVE, "below": RULE_BELOW, "noninf": RULE_NONINF.format(m=margin)}[
         direction
     ]
     missing = [c for c in (a, b) if c not in measures or key not in measures[c]]
     if missing:
-        return _not_evaluated(
-            number, part, text, rule, f"not evaluated: {', '.join(missing)} missing {key}"
-        )
+        why = f"not evaluated: {', '.join(missing)} missing {key}"
+        return _not_evaluated(number, part, text, rule, why, key, (a, b))
     va, vb = measures[a][key], measures[b][key]
     est, low, high, holds = compare_runs(va, vb, direction, margin, n_boot, seed)
     pairing = "paired by run" if va.size == vb.size else "independent runs"
@@ -185,7 +167,9 @@ def _compare(
         f"{key}: {a} {np.mean(va):.4g} vs {b} {np.mean(vb):.4g}, "
         f"{a} - {b} ({va.size} vs {vb.size} runs, {pairing})"
     )
-    return Claim(number, text, est, low, high, bool(holds), detail, part, rule)
+    return Claim(
+        number, text, est, low, high, bool(holds), detail, part, rule, measure=key, cases=(a, b)
+    )
 
 
 def evaluate_claims(
@@ -200,8 +184,9 @@ def evaluate_claims(
 
     Args:
         runs: case name ("case1" .. "case9") -> Run (fields config, trials, final, summary).
-        optimality: the table of `kshare_torch.analysis.optimality.optimality_table` (columns case, run,
-            agent, value_ratio, gain_ratio), or None: claim 5 is then not evaluated.
+        optimality: the table of `kshare_torch.analysis.optimality.optimality_table`
+            (columns case, run, agent, value_ratio, gain_ratio), or None: claim 5 is then not
+            evaluated.
     Returns:
         one Claim per sub-statement, in SPEC order. A missing case makes the parts that
         need it "not evaluated" (holds None); nothing raises.
@@ -211,8 +196,9 @@ def evaluate_claims(
     c = []
 
     def cmp(number, part, text, key, a, b, direction):
-        c.append(_compare(number, part, text, measures, key, a, b, direction, n_boot, seed, margin))
-        c[-1].figure, c[-1].panel = claim_figure(key, (a, b))
+        c.append(
+            compare_claim(number, part, text, measures, key, a, b, direction, n_boot, seed, margin)
+        )
 
     t1 = "the proposed method (case 3) needs fewer real trials than Q-learning (case 1)"
     cmp(1, "a", t1 + ": smaller summed trials to plateau", "plateau_sum", "case3", "case1", "below")
@@ -331,11 +317,8 @@ def _optimality_claims(
     out = []
     for part, col, text in parts:
         if optimality is None or col not in optimality or not (optimality["case"] == case).any():
-            out.append(
-                _not_evaluated(
-                    5, part, text, rule, f"not evaluated: no optimality table for {case}"
-                )
-            )
+            why = f"not evaluated: no optimality table for {case}"
+            out.append(_not_evaluated(5, part, text, rule, why, col, (case,)))
             continue
         per_run = (
             optimality[optimality["case"] == case]
@@ -348,7 +331,17 @@ def _optimality_claims(
         holds = bool(low >= 1 - tolerance)
         out.append(
             Claim(
-                5, text, est, low, high, holds, f"{col} of {case}, {per_run.size} runs", part, rule
+                5,
+                text,
+                est,
+                low,
+                high,
+                holds,
+                f"{col} of {case}, {per_run.size} runs",
+                part,
+                rule,
+                measure=col,
+                cases=(case,),
             )
         )
     return out
@@ -363,60 +356,3 @@ def claim_verdicts(claims: list[Claim]) -> dict[int, bool | None]:
         hs = [c.holds for c in claims if c.number == n and not c.supporting]
         out[n] = False if False in hs else (None if None in hs else True)
     return out
-
-
-def reading_per_run(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """One reading and case of `readings.csv` as (trials [K], ratios [R, K]): V_pi/V* per
-    run (mean over agents) at each snapshot trial, runs in order."""
-    wide = table.groupby(["run", "trial"])["value_ratio"].mean().unstack("trial").sort_index()
-    return wide.columns.to_numpy(dtype=int), wide.to_numpy(dtype=np.float64)
-
-
-def reading_summary(
-    table: pd.DataFrame,
-    tolerance: float = OPTIMALITY_TOLERANCE,
-    n_boot: int = 2000,
-    seed: int = 0,
-) -> pd.DataFrame:
-    """Claim 5 under each reading (issue 15), from `readings.csv` (columns reading, case, run,
-    agent, trial, value_ratio).
-
-    Per reading and case: the last snapshot's mean V_pi/V* over runs (mean over agents per run)
-    and its 95% bootstrap interval; `reached`: the first snapshot trial at which that
-    interval's lower bound is at least 1 - tolerance (claim 5's rule, RULE_OPT), or -1; per
-    run, the first snapshot trial from which the run's ratio stays at least 1 - tolerance to
-    the last snapshot (runs that never do are censored): `runs_reaching` of `runs`, and the
-    mean of their trials with its interval (NaN when none). `holds`: the rule at the last
-    snapshot.
-    """
-    level = 1 - tolerance
-    rows = []
-    for (reading, case), part in table.groupby(["reading", "case"], sort=False):
-        trials, ratios = reading_per_run(part)
-        bounds = [bootstrap_ci(ratios[:, k], n_boot=n_boot, seed=seed) for k in range(len(trials))]
-        est, low, high = bounds[-1]
-        reached = next((int(t) for t, b in zip(trials, bounds, strict=True) if b[1] >= level), -1)
-        above = ratios >= level
-        # stays[r, k]: run r is at the level at snapshot k and every later one.
-        stays = np.flip(np.logical_and.accumulate(np.flip(above, 1), axis=1), 1)
-        first = np.where(stays.any(1), trials[np.argmax(stays, axis=1)], -1)
-        hit = first[first >= 0]
-        t_est, t_low, t_high = bootstrap_ci(hit, n_boot=n_boot, seed=seed)
-        rows.append(
-            {
-                "reading": reading,
-                "case": case,
-                "runs": ratios.shape[0],
-                "last_trial": int(trials[-1]),
-                "ratio": est,
-                "ratio_low": low,
-                "ratio_high": high,
-                "holds": bool(low >= level),
-                "reached": reached,
-                "runs_reaching": int(hit.size),
-                "trials_to_level": t_est,
-                "trials_to_level_low": t_low,
-                "trials_to_level_high": t_high,
-            }
-        )
-    return pd.DataFrame(rows)

@@ -14,13 +14,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from envs import mdp
+from envs import load_map, mdp
 from kshare_torch.analysis.claims import ordered_cases
-from kshare_torch.report.figures import default_world_loader
 
 MC_EPISODES = 200
 """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the optimality
 table."""
+
+
+def default_world_loader(config: Mapping) -> Any:
+    """The run's World: `envs.load_map(config["map"], slip=config["slip"])`."""
+    slip = config.get("slip")
+    return load_map(config.get("map") or "puddle25", slip=0.2 if slip is None else float(slip))
 
 
 def _cfg(config: Mapping, names: Sequence[str], default: Any) -> Any:

@@ -191,7 +191,7 @@ def steps_to_coverage(
     return _sum_first(steps, n), censored
 
 
-def _level_key(share: float) -> str:
+def level_key(share: float) -> str:
     """0.9 -> "90", 0.99 -> "99" (the keys of `run_measures`)."""
     return f"{share * 100:.10g}".replace(".", "_")
 
@@ -274,6 +274,12 @@ def bootstrap_diff_ci(
     return float(a.mean() - b.mean()), float(low), float(high)
 
 
+def interval_direction(ci: tuple[float, float, float]) -> int:
+    """-1, 0 or 1: the interval (estimate, low, high) lies below 0, holds 0 (or is NaN), or
+    lies above 0. An interval that does not hold 0 separates the two means."""
+    return -1 if ci[2] < 0 else 1 if ci[1] > 0 else 0
+
+
 def bootstrap_band(
     curves: np.ndarray, n_boot: int = 1000, level: float = 0.95, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -307,7 +313,7 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
     plateau_censored (censored agents per run) and steps_plateau_sum (real steps until
     plateau, `steps_to_plateau`, summed over agents).
 
-    Early coverage (issue 15): agent1_coverage_at{t} (agent 1's coverage at the end of real
+    Early coverage: agent1_coverage_at{t} (agent 1's coverage at the end of real
     trial t, t in COVERAGE_TRIALS, t <= T), and for each share in COVERAGE_LEVELS (key
     "90", "99"): agent1_trials_to_cov{key}, agent1_steps_to_cov{key} (agent 1's real trials
     and real steps until that coverage) and agent1_cov{key}_censored (1 when never reached:
@@ -329,7 +335,7 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
         if "steps" in run.trials:
             steps = metric_matrix(run.trials, "steps")
             for share in COVERAGE_LEVELS:
-                key = _level_key(share)
+                key = level_key(share)
                 n, cens = trials_to_coverage(cov, share)
                 out[f"agent1_trials_to_cov{key}"] = n[:, 0].astype(np.float64)
                 out[f"agent1_steps_to_cov{key}"] = steps_to_coverage(cov, steps, share)[0][:, 0]
@@ -345,3 +351,25 @@ def run_measures(run: Any, levels: np.ndarray | None = None) -> dict[str, np.nda
             st = steps_to_plateau(g, metric_matrix(run.trials, "steps"), levels)[0]
             out["steps_plateau_sum"] = st.sum(axis=1)
     return out
+
+
+def point_measures(run: Any, levels: np.ndarray | None = None) -> pd.DataFrame:
+    """The per-run measures of one run folder, as `kshare sweep` and the studies tabulate
+    them: one row per run with run, early_gain, final_gain (means over agents),
+    trials_to_plateau, plateau_censored and steps_to_plateau (sums over agents; censored
+    agents count all their trials and steps). The plateau levels [A] are the folder's own
+    (`plateau_levels` of its gains) unless `levels` is given."""
+    g = gain_matrix(run.trials)
+    levels = plateau_levels(g) if levels is None else levels
+    n, censored = trials_to_plateau(g, levels)
+    steps = steps_to_plateau(g, metric_matrix(run.trials, "steps"), levels)[0]
+    return pd.DataFrame(
+        {
+            "run": np.sort(run.trials["run"].unique()),
+            "early_gain": early_gain(g).mean(axis=1),
+            "final_gain": final_gain(g).mean(axis=1),
+            "trials_to_plateau": n.sum(axis=1),
+            "plateau_censored": censored.sum(axis=1),
+            "steps_to_plateau": steps.sum(axis=1),
+        }
+    )

@@ -6,10 +6,11 @@ shared by all agents) and answers whether sharing speeds up the DQN learner, and
 and 3 of SPEC 6. It reads the folders only, so it can be rerun.
 
 Nothing here is a second copy of the paper's analysis: the measures are
-`kshare_torch.analysis.stats`', every verdict is `kshare_torch.analysis.claims.compare_runs`' rule (the claims
-are `claims.Claim`s), the figure is `kshare_torch.report.figures.gain_figure` and the tables are
-`kshare_torch.report`'s. What is the experiment's own: its case names, its shorter early and
-plateau windows (the budgets are short) and the plateau level from dqn_q (it has no case 1).
+`kshare_torch.analysis.stats`', every verdict is `kshare_torch.analysis.claims.compare_runs`'
+rule (the claims are `claims.Claim`s), the figure is `kshare_torch.report.figures.gain_figure`
+and the tables are `kshare_torch.report.markdown`'s. What is the experiment's own: its case
+names, its shorter early and plateau windows (the budgets are short) and the plateau level
+from dqn_q (it has no case 1).
 
 Examples:
     >>> import numpy as np
@@ -28,12 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from kshare_torch.analysis import claims, stats
+from kshare_torch.report import layout
+from kshare_torch.report import markdown as md
+from kshare_torch.runs import load_run
 
 CASES = ("dqn_q", "dqn_model", "dqn_shared")
 """The experiment's cases, in report order: no model (p = 1), the model alone, the model
 shared by all agents. dqn_q sets the plateau levels."""
-SMALL_MAP_FILE = "small11.txt"
-"""The file name under which the experiment writes its small world into its folder."""
 
 SHARING_PAIRS = (("dqn_shared", "dqn_model"), ("dqn_shared", "dqn_q"), ("dqn_model", "dqn_q"))
 SHARING_MEASURES = (
@@ -55,14 +57,6 @@ CLAIMS = (
 )  # fmt: skip
 """Claims 1 and 3 of SPEC 6 for the DQN learner (for 3 only its endpoints, alone against all
 shared): (number, part, text, measure, case A, case B, direction of `claims.compare_runs`)."""
-
-
-def _table(header: list[str], rows: list[list]) -> str:
-    """A Markdown table: `kshare_torch.report`'s, imported at the call (report loads
-    matplotlib, and the CLI imports this module through trainers.studies.dqn_experiment)."""
-    from kshare_torch.report import _table
-
-    return _table(header, rows)
 
 
 def windows(trials: int) -> tuple[int, int]:
@@ -150,7 +144,7 @@ def sharing_section(
         "",
         *out,
         "",
-        _table(header, rows),
+        md.table(header, rows),
         "",
     ]
 
@@ -158,13 +152,15 @@ def sharing_section(
 def dqn_claims(measures: Mapping[str, Mapping[str, np.ndarray]]) -> list[claims.Claim]:
     """CLAIMS tested on the experiment's measures, by the paper's claims' rules."""
     return [
-        claims._compare(number, part, text, measures, key, a, b, direction, n_boot=2000, seed=0)
+        claims.compare_claim(
+            number, part, text, measures, key, a, b, direction, n_boot=2000, seed=0
+        )
         for number, part, text, key, a, b, direction in CLAIMS
     ]
 
 
 def _claims_table(tested: list[claims.Claim]) -> str:
-    return _table(
+    return md.table(
         ["claim", "estimate (difference of means over runs)", "95% bootstrap CI", "holds"],
         [
             [
@@ -181,10 +177,10 @@ def _claims_table(tested: list[claims.Claim]) -> str:
 def dqn_report(out: str | Path) -> Path:
     """DQN.md, dqn_gain.png and dqn_experiment.json from the experiment's three run folders
     in `out` (written by dqn_experiment; this reads them only, so it can be rerun)."""
+    # matplotlib loads only when the figure is drawn
     import matplotlib.pyplot as plt
 
     from kshare_torch.report import figures
-    from kshare_torch.runs import load_run
 
     out = Path(out)
     loaded = {name: load_run(out / name) for name in CASES}
@@ -196,7 +192,7 @@ def dqn_report(out: str | Path) -> Path:
     levels = stats.plateau_levels(stats.gain_matrix(loaded["dqn_q"].trials))
     measures = {k: case_measures(r, levels, n_early, window) for k, r in loaded.items()}
     n_agents = len(levels)
-    if cfg["map"].endswith(SMALL_MAP_FILE):
+    if cfg["map"].endswith(layout.SMALL_MAP_FILE):
         world = f"11 x 11 scaled puddle world, {n_agents} agents (Table 1 scaled)"
     else:
         world = f"{cfg['map']} ({cfg['width']} x {cfg['height']}), {n_agents} agents"
@@ -215,11 +211,11 @@ def dqn_report(out: str | Path) -> Path:
         "### Sharing",
         "",
         *sharing_section(measures),
-        "![learning curves](dqn_gain.png)",
+        f"![learning curves]({layout.DQN_FIGURE})",
         "",
         "### All cases",
         "",
-        _table(
+        md.table(
             [
                 "case",
                 "early gain",
@@ -246,7 +242,7 @@ def dqn_report(out: str | Path) -> Path:
         _claims_table(dqn_claims(measures)),
         "",
     ]
-    (out / "DQN.md").write_text("\n".join(lines) + "\n")
+    (out / layout.DQN_MD).write_text("\n".join(lines) + "\n")
     fig = figures.gain_figure(
         loaded,
         list(CASES),
@@ -254,9 +250,9 @@ def dqn_report(out: str | Path) -> Path:
         smooth=5,
         n_boot=500,
     )
-    fig.savefig(out / "dqn_gain.png", dpi=120)
+    fig.savefig(out / layout.DQN_FIGURE, dpi=120)
     plt.close(fig)
-    (out / "dqn_experiment.json").write_text(
+    (out / layout.DQN_JSON).write_text(
         json.dumps(
             {
                 "map": Path(cfg["map"]).name,
@@ -270,4 +266,4 @@ def dqn_report(out: str | Path) -> Path:
             indent=2,
         )
     )
-    return out / "DQN.md"
+    return out / layout.DQN_MD

@@ -9,10 +9,10 @@ that of the plotted line.
 Learning curves (Figs. 4, 5, 12 and step against trial mode) have two views side by side
 (`curve_views`): every trial on a log x axis, unsmoothed, so the first 50 trials (the early
 gain's window, where the claims live) take most of the width; and the trials after them,
-smoothed, with the y axis fitted to that part. On one linear axis the bands could not be
-seen (issue 15): the first trials' gain (about -10) set the y range while the band at the
-plateau is about 0.1 gain wide with 64 runs, under 1% of the axis, and drawn at alpha 0.2
-without edges. Bands now have edge lines and a stronger fill.
+smoothed, with the y axis fitted to that part. On one linear axis the bands cannot be seen:
+the first trials' gain (about -10) sets the y range while the band at the plateau is about
+0.1 gain wide with 64 runs, under 1% of the axis. Bands have edge lines, so a narrow one
+still shows.
 
 Examples:
     >>> from tests.fixtures import make_synthetic_run
@@ -36,8 +36,19 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from envs.mdp import optimal_routes  # noqa: E402
 from kshare_torch.analysis import stats  # noqa: E402
-from kshare_torch.analysis.claims import case1_levels  # noqa: E402
+from kshare_torch.analysis.cases import (  # noqa: E402
+    FIG6_TRIAL_CASES,
+    MODE_PAIRS,
+    plateau_table,
+    snapshot_indices,
+)
+from kshare_torch.analysis.optimality import default_world_loader  # noqa: E402
+from kshare_torch.analysis.readings import reading_per_run  # noqa: E402
+from kshare_torch.analysis.share_delay import NEVER  # noqa: E402
+from kshare_torch.report import layout  # noqa: E402
+from kshare_torch.report.plots import plot_map  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -62,14 +73,6 @@ LABELS = {
     "case3_trial": "case 3, trial mode",
     "case6_trial": "case 6, trial mode",
 }
-
-
-def default_world_loader(config: Mapping) -> Any:
-    """The run's World: `envs.load_map(config["map"], slip=config["slip"])`."""
-    from envs import load_map
-
-    slip = config.get("slip")
-    return load_map(config.get("map") or "puddle25", slip=0.2 if slip is None else float(slip))
 
 
 def _label(case: str) -> str:
@@ -191,11 +194,6 @@ def fig5_gain_cases_3_6(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure
     return gain_figure(runs, ["case3", "case4", "case5", "case6"], "Fig. 5: cases 3-6", smooth)
 
 
-FIG6_TRIAL_CASES = ("case3_trial", "case6_trial")
-"""Fig. 6 is drawn from these trial-mode runs, where the imaginary steps are the learner's
-choice; in step mode their ratio to real steps is fixed near (1 - p) / p by construction."""
-
-
 def fig6_imaginary_steps(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
     """Fig. 6: imaginary steps in the trial-mode runs (case3_trial, case6_trial).
 
@@ -275,50 +273,6 @@ def fig7_visits_agent1_case3(runs: Mapping[str, Any]) -> Figure | None:
     return fig
 
 
-PLATEAU_CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
-
-
-def plateau_table(
-    runs: Mapping[str, Any], cases: Sequence[str] = PLATEAU_CASES
-) -> list[dict] | None:
-    """Per case: summed trials to plateau (mean over runs, 95% interval), censored agent-runs,
-    and summed real steps until plateau (`stats.steps_to_plateau`; steps_mean, steps_low,
-    steps_high).
-
-    None when case 1 (which sets the levels) is missing.
-    """
-    levels = case1_levels(runs)
-    if levels is None:
-        return None
-    rows = []
-    for case in cases:
-        if case not in runs:
-            continue
-        g = stats.gain_matrix(runs[case].trials)
-        if g.shape[1] != levels.size:
-            continue
-        n, cens = stats.trials_to_plateau(g, levels)
-        est, low, high = stats.bootstrap_ci(n.sum(axis=1))
-        steps = stats.metric_matrix(runs[case].trials, "steps")
-        st = stats.steps_to_plateau(g, steps, levels)[0].sum(axis=1)
-        s_est, s_low, s_high = stats.bootstrap_ci(st)
-        rows.append(
-            {
-                "case": case,
-                "mean": est,
-                "low": low,
-                "high": high,
-                "censored": int(cens.sum()),
-                "agent_runs": int(cens.size),
-                "trials": g.shape[-1],
-                "steps_mean": s_est,
-                "steps_low": s_low,
-                "steps_high": s_high,
-            }
-        )
-    return rows
-
-
 def fig8_trials_to_plateau(runs: Mapping[str, Any]) -> Figure | None:
     """Fig. 8: summed (over agents) real trials (left) and real steps (right) to plateau,
     mean and 95% interval over runs.
@@ -392,34 +346,12 @@ def fig12_cases_7_9(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | N
     return fig
 
 
-EARLY_SNAPSHOTS = (1, 3, 10)
-"""Fig. 13 shows these snapshot trials when the run recorded all of them (issue 15): the
-model built from one side, two or four, before the visits saturate."""
-
-
-def snapshot_indices(
-    snapshots: Sequence[int], k: int = 3, prefer: Sequence[int] | None = EARLY_SNAPSHOTS
-) -> list[int]:
-    """Indices of the snapshot trials Fig. 13 shows.
-
-    The trials of `prefer` (the early ones) when every one of them was recorded; otherwise
-    k snapshot trials spread over the list (all of them when there are <= k).
-    """
-    snaps = [int(t) for t in snapshots]
-    if prefer and all(t in snaps for t in prefer):
-        return [snaps.index(t) for t in prefer]
-    n = len(snaps)
-    if n <= k:
-        return list(range(n))
-    return sorted({int(round(i)) for i in np.linspace(0, n - 1, k)})
-
-
 def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
     """Fig. 13: cells visited by any agent before three snapshot trials, cases 7-9.
 
-    The snapshots are the early trials EARLY_SNAPSHOTS (1, 3, 10) when the runs recorded
-    them (config snapshot_trials), else three spread over the recorded ones
-    (`snapshot_indices`).
+    The snapshots are the early trials `analysis.cases.EARLY_SNAPSHOTS` when the runs
+    recorded them (config snapshot_trials), else three spread over the recorded ones
+    (`analysis.cases.snapshot_indices`).
 
     Rows are cases, columns snapshot trials; counts are summed over agents and runs, on a
     log colour scale shared by a row; unvisited cells are white.
@@ -460,11 +392,7 @@ def fig13_visits_cases_7_9(runs: Mapping[str, Any]) -> Figure | None:
 def fig_step_vs_trial(runs: Mapping[str, Any], smooth: int = SMOOTH) -> Figure | None:
     """Step mode against trial mode (SPEC 4): gain of case 3 (top) and case 6 (bottom) in
     each mode, in the two views of `curve_views`."""
-    pairs = [
-        (a, b)
-        for a, b in (("case3", "case3_trial"), ("case6", "case6_trial"))
-        if a in runs and b in runs
-    ]
+    pairs = [(a, b) for a, b in MODE_PAIRS if a in runs and b in runs]
     if not pairs:
         log.info("skipping the step-vs-trial figure: no case with both modes")
         return None
@@ -488,8 +416,7 @@ def fig2_map(
 ) -> Figure | None:
     """Fig. 2: the map with the Table 1 agents, drawn by `kshare_torch.report.plots.plot_map`.
 
-    None when plot_map (or the world loader) is not importable yet, the run's map cannot be
-    loaded, or no case 1-6 is loaded.
+    None when the run's map cannot be loaded or no case 1-6 is loaded.
     """
     case = next(
         (c for c in ("case1", "case3", "case6", "case2", "case4", "case5") if c in runs), None
@@ -498,19 +425,12 @@ def fig2_map(
         log.info("skipping Fig. 2: no case with the Table 1 agents")
         return None
     try:
-        from kshare_torch.report.plots import plot_map
-
-        if world_loader is None:
-            world_loader = default_world_loader
-        world = world_loader(runs[case].config)
-    except (ImportError, ValueError, OSError) as e:
-        # No plot_map yet, or the run's map is not a shipped map or file (MapError).
+        world = (world_loader or default_world_loader)(runs[case].config)
+    except (ValueError, OSError) as e:  # the run's map is not a shipped map or file (MapError)
         log.info("skipping Fig. 2: %s", e)
         return None
     agents = [((sx, sy), (gx, gy)) for sx, sy, gx, gy in runs[case].config["agents"]]
     fig, ax = plt.subplots(figsize=(6, 6))
-    from envs.mdp import optimal_routes
-
     routes = [route for route, _ in optimal_routes(world, agents)]
     plot_map(world, agents, routes=routes, ax=ax)
     ax.set_title("Fig. 2: puddle world, the agents of Table 1, optimal routes")
@@ -527,18 +447,14 @@ def fig9_11_starts_goals(
     """Figs. 9-11: the starts (circles) and goals (stars) of cases 7, 8 and 9 on the map,
     one panel per case, from each run folder's config.json `agents`.
 
-    None when no case 7-9 is loaded, or plot_map or the run's map is not available.
+    None when no case 7-9 is loaded, or the run's map cannot be loaded.
     """
     present = _need(runs, list(STARTS_GOALS_CASES), "Figs. 9-11")
     if present is None:
         return None
     try:
-        from kshare_torch.report.plots import plot_map
-
-        if world_loader is None:
-            world_loader = default_world_loader
-        worlds = [world_loader(runs[c].config) for c in present]
-    except (ImportError, ValueError, OSError) as e:
+        worlds = [(world_loader or default_world_loader)(runs[c].config) for c in present]
+    except (ValueError, OSError) as e:  # the run's map is not a shipped map or file (MapError)
         log.info("skipping Figs. 9-11: %s", e)
         return None
     fig, axes = plt.subplots(1, len(present), figsize=(5 * len(present), 5), squeeze=False)
@@ -646,22 +562,22 @@ def _period_label(k: int) -> str:
 
 
 def share_delay_figure(table: Any) -> Figure:
-    """The share-delay study (issue 14): early gain, summed trials to plateau and summed real
+    """The share-delay study: early gain, summed trials to plateau and summed real
     steps to plateau against the sharing period K on a log x axis, one line per case with a
     95% bootstrap band over runs (runs resampled jointly: every arm shares run i's streams);
     the "never" arm (no exchange: each agent alone) is the open marker with its 95% interval
     at NEVER_FACTOR x the largest K, labelled "never". `table`: the tidy share_delay.csv
     (columns case, arm, K, run and the measures; K empty for never)."""
     arm = table["arm"].astype(str)
-    periods = sorted({int(k) for k in table.loc[arm != "never", "K"]})
+    periods = sorted({int(k) for k in table.loc[arm != NEVER, "K"]})
     never_x = NEVER_FACTOR * max(periods, default=1)
     fig, axes = plt.subplots(
         1, len(SHARE_DELAY_MEASURES), figsize=(4.2 * len(SHARE_DELAY_MEASURES), 3.6)
     )
     for case, part in table.groupby("case", sort=False):
         part_arm = part["arm"].astype(str)
-        delayed = part[part_arm != "never"]
-        never = part[part_arm == "never"]
+        delayed = part[part_arm != NEVER]
+        never = part[part_arm == NEVER]
         for ax, measure in zip(axes, SHARE_DELAY_MEASURES, strict=True):
             colour = None
             if len(delayed):
@@ -689,7 +605,7 @@ def share_delay_figure(table: Any) -> Figure:
     ticks = [*periods, never_x]
     for ax, measure in zip(axes, SHARE_DELAY_MEASURES, strict=True):
         ax.set_xscale("log")
-        ax.set_xticks(ticks, [*(_period_label(k) for k in periods), "never"])
+        ax.set_xticks(ticks, [*(_period_label(k) for k in periods), NEVER])
         ax.minorticks_off()
         ax.set(xlabel="sharing period K (ticks)", ylabel=SHARE_DELAY_LABELS[measure])
         ax.grid(alpha=0.3)
@@ -708,13 +624,11 @@ the optimum; the table gives every value."""
 def readings_figure(
     table: Any, words: Mapping[str, str] | None = None, level: float = 0.95
 ) -> Figure | None:
-    """Claim 5 under the open readings (issue 15): V_pi(start) / V*(start) of the greedy
+    """Claim 5 under the open readings: V_pi(start) / V*(start) of the greedy
     policy of each Q snapshot against the trial, one panel per case, one line per reading
     (mean over agents, then over runs, with its 95% bootstrap band), from the tidy table of
     `readings.csv` (columns reading, case, run, agent, trial, value_ratio). The dotted line
     is `level` (claim 5's 0.95 of the optimum)."""
-    from kshare_torch.analysis.claims import reading_per_run
-
     if table is None or len(table) == 0:
         return None
     words = words or {}
@@ -750,18 +664,26 @@ def readings_figure(
 
 
 FIGURES: dict[str, Callable[[Mapping[str, Any]], Figure | None]] = {
-    "fig2_map": fig2_map,
-    "fig4_gain_cases_1_3": fig4_gain_cases_1_3,
-    "fig5_gain_cases_3_6": fig5_gain_cases_3_6,
-    "fig6_imaginary_steps": fig6_imaginary_steps,
-    "fig7_visits_agent1_case3": fig7_visits_agent1_case3,
-    "fig8_trials_to_plateau": fig8_trials_to_plateau,
-    "fig9_11_starts_goals": fig9_11_starts_goals,
-    "fig12_cases_7_9": fig12_cases_7_9,
-    "fig13_visits_cases_7_9": fig13_visits_cases_7_9,
-    "fig_step_vs_trial": fig_step_vs_trial,
+    layout.FIG2_MAP: fig2_map,
+    layout.FIG4_GAIN: fig4_gain_cases_1_3,
+    layout.FIG5_GAIN: fig5_gain_cases_3_6,
+    layout.FIG6_IMAGINARY: fig6_imaginary_steps,
+    layout.FIG7_VISITS: fig7_visits_agent1_case3,
+    layout.FIG8_PLATEAU: fig8_trials_to_plateau,
+    layout.FIG9_11_STARTS_GOALS: fig9_11_starts_goals,
+    layout.FIG12_CASES_7_9: fig12_cases_7_9,
+    layout.FIG13_VISITS: fig13_visits_cases_7_9,
+    layout.FIG_STEP_VS_TRIAL: fig_step_vs_trial,
 }
 """File stem -> figure function, in report order."""
+
+
+def save(fig: Figure, path: Path, dpi: int) -> Path:
+    """Write a figure as PNG and close it; returns the path. No metadata is written, so the
+    same runs give the same bytes."""
+    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    plt.close(fig)
+    return path
 
 
 def save_all(runs: Mapping[str, Any], out_dir: str | Path, dpi: int = 120) -> dict[str, Path]:
@@ -774,11 +696,6 @@ def save_all(runs: Mapping[str, Any], out_dir: str | Path, dpi: int = 120) -> di
     paths = {}
     for name, fn in FIGURES.items():
         fig = fn(runs)
-        if fig is None:
-            continue
-        path = out / f"{name}.png"
-        # No metadata, so the same runs give the same bytes.
-        fig.savefig(path, dpi=dpi, metadata={"Software": None})
-        plt.close(fig)
-        paths[name] = path
+        if fig is not None:
+            paths[name] = save(fig, out / layout.png(name), dpi)
     return paths

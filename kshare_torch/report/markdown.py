@@ -1,0 +1,62 @@
+"""Markdown pieces of the report: numbers, intervals, verdicts and tables."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from kshare_torch.analysis import stats
+
+
+def num(x: float | None, digits: int = 3) -> str:
+    """A number with `digits` decimals; "n/a" for None, NaN and infinities."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}f}"
+
+
+def ci(est: float, low: float, high: float, digits: int = 3) -> str:
+    """ "est [low, high]"."""
+    return f"{num(est, digits)} [{num(low, digits)}, {num(high, digits)}]"
+
+
+def boot(values: np.ndarray, digits: int = 3) -> str:
+    """The mean of per-run values [R] with its 95% percentile bootstrap interval over runs."""
+    return ci(*stats.bootstrap_ci(values), digits=digits)
+
+
+def value(v: float) -> str:
+    """A swept value, short: 1/11 as 0.09091."""
+    return f"{float(v):.4g}"
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A Markdown table; a "|" or a line break inside a cell is escaped."""
+
+    def cell(v):
+        return str(v).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def verdict(holds: bool | None) -> str:
+    return {True: "holds", False: "does not hold", None: "not evaluated"}[holds]
+
+
+def separated(apart: bool) -> str:
+    return "separated" if apart else "not separated"
+
+
+def json_value(v: Any) -> str:
+    """A config value as compact JSON with sorted keys."""
+    return json.dumps(v, sort_keys=True, separators=(",", ":"))
+
+
+def image(alt: str, path: str) -> str:
+    return f"![{alt}]({path})"
