@@ -1,8 +1,13 @@
-"""The `kshare` command: run, reproduce, sweep, share-delay, report, map. Flags come from the
-dataclasses."""
+"""The `kshare` command: run, reproduce, sweep, share-delay, report, map, bench, dqn,
+dqn-experiment, and rank (one rank of a torchrun job). Flags come from the dataclasses.
+
+    torchrun --nproc-per-node N -m trainers.cli rank <kshare run flags> --out DIR
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import runpy
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,14 +15,24 @@ from typing import Literal
 
 import tyro
 
-from envs.maps import MapError
+from envs.agents import parse_agents
+from envs.maps import MapError, load_map, validate_agents
+from envs.mdp import optimal_routes
+from kshare_torch.report import render_report
 from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, TrainConfig
-from trainers.distributed import RankFailed
-from trainers.run import Interrupted
-from trainers.studies.dqn_experiment import DQNExperimentCommand
-from trainers.studies.reproduce import ReproduceConfig
-from trainers.tracking import Logger
+from trainers.distributed import RankFailed, torchrun_rank
+from trainers.run import Interrupted, resume, train
+from trainers.studies.dqn_experiment import dqn_experiment
+from trainers.studies.reproduce import ReproduceConfig, reproduce
+from trainers.studies.share_delay import SHARE_DELAY_CASES, SHARE_DELAY_PERIODS, share_delay
+from trainers.studies.sweep import CSV, sweep
+from trainers.tracking import Logger, check_logger, log_run
+
+
+def train_config(cmd: TrainConfig) -> TrainConfig:
+    """The TrainConfig part of a command that extends it (its own flags dropped)."""
+    return TrainConfig(**{f.name: getattr(cmd, f.name) for f in dataclasses.fields(TrainConfig)})
 
 
 @dataclass(frozen=True)
@@ -46,28 +61,13 @@ class RunCommand(TrainConfig):
     Q-learning; trainers/distributed.py). --resume reuses the run's own count."""
 
     def execute(self) -> None:
-        from trainers.run import resume, train
-        from trainers.tracking import check_logger, log_run
-
-        own = (
-            "out",
-            "force",
-            "progress",
-            "resume",
-            "checkpoint_minutes",
-            "checkpoint_trials",
-            "logger",
-            "logger_dir",
-            "nprocs",
-        )
         check_logger(self.logger)  # a missing extra fails now, not after hours of training
         every = (self.checkpoint_trials, self.checkpoint_minutes)
         if self.resume is not None:
             path = resume(self.resume, self.progress, *every)
         else:
-            fields = {k: v for k, v in self.__dict__.items() if k not in own}
             path = train(
-                TrainConfig(**fields), self.out, self.progress, self.force, *every, self.nprocs
+                train_config(self), self.out, self.progress, self.force, *every, self.nprocs
             )
         print(f"run folder: {path}  (load it with kshare_torch.load_run('{path}'))")
         logs = log_run(path, self.logger, self.logger_dir)
@@ -106,10 +106,8 @@ class SweepCommand(TrainConfig):
     """Where the logger writes (default: each point folder's logs/)."""
 
     def execute(self) -> None:
-        from trainers.studies.sweep import CSV, sweep
-
         out = sweep(
-            self,
+            train_config(self),
             self.set,
             self.out,
             self.force,
@@ -126,17 +124,15 @@ class ReproduceCommand(ReproduceConfig):
     """Run the paper's cases 1-9 and write figures and REPORT.md."""
 
     def execute(self) -> None:
-        from trainers.studies.reproduce import reproduce
-
         reproduce(self)
 
 
 @dataclass(frozen=True)
 class ShareDelayCommand:
-    """The share-delay study (issue 14): cases 6 and 5 sharing every K = 1, 10, 100, 1000,
-    10^4 and 10^5 ticks and never (each agent alone); writes OUT/share_delay/ (run folders,
-    share_delay.csv, share_delay.png, SHARE_DELAY.md) and prints the verdicts
-    (trainers/studies/share_delay.py). `kshare reproduce` runs the same study."""
+    """The share-delay study: cases 6 and 5 sharing every K ticks (K = 1 up to 10^5) and
+    never (each agent alone); writes OUT/share_delay/ (run folders, share_delay.csv,
+    share_delay.png, SHARE_DELAY.md) and prints the verdicts (trainers/studies/share_delay.py).
+    `kshare reproduce` runs the same study."""
 
     out: Path = Path("results")
     """Results folder; the study goes under OUT/share_delay (as in kshare reproduce, so a
@@ -160,14 +156,12 @@ class ShareDelayCommand:
     """Retrain every folder, even those that are complete."""
     progress: bool = True
     """Show a progress bar."""
-    cases: tuple[int, ...] = (6, 5)
+    cases: tuple[int, ...] = SHARE_DELAY_CASES
     """The cases to run (each with every period and never)."""
-    periods: tuple[int, ...] = (1, 10, 100, 1000, 10_000, 100_000)
+    periods: tuple[int, ...] = SHARE_DELAY_PERIODS
     """The sharing periods K; must include 1 (its arm sets the plateau level)."""
 
     def execute(self) -> None:
-        from trainers.studies.share_delay import share_delay
-
         cfg = ReproduceConfig(
             runs=self.runs,
             trials=self.trials,
@@ -194,8 +188,6 @@ class ReportCommand:
     """The results folder written by kshare reproduce."""
 
     def execute(self) -> None:
-        from kshare_torch.report import render_report
-
         if not self.results.is_dir():
             raise RunFolderError(
                 f"{self.results}: no such folder; give the folder that kshare reproduce wrote"
@@ -236,10 +228,7 @@ def run_map(
         out: where to save a PNG of the map with the routes; none if not given.
         slip: the slip probability of the world.
     """
-    from envs.agents import parse_agents
-    from envs.maps import load_map, validate_agents
-    from envs.mdp import optimal_routes
-    from kshare_torch.report.plots import map_text, plot_map
+    from kshare_torch.report.plots import map_text, plot_map  # matplotlib only for kshare map
 
     world = load_map(map, slip=slip)
     specs = parse_agents(agents)
@@ -273,8 +262,6 @@ class BenchCommand:
     """cpu or cuda: where the library's configurations run (cuda adds R = 4096 and 32768)."""
 
     def execute(self) -> None:
-        import runpy
-
         script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
         if not script.is_file():
             raise ConfigError(
@@ -284,6 +271,51 @@ class BenchCommand:
             raise ConfigError(f"--device {self.device}: choose cpu or cuda")
         sys.argv = [str(script), "--device", self.device] + (["--quick"] if self.quick else [])
         runpy.run_path(str(script), run_name="__main__")
+
+
+@dataclass(frozen=True)
+class DQNExperimentCommand:
+    """DQN without a model, with the model alone and shared by all 8: claims 1 and 3."""
+
+    out: Path = Path("results-dqn")
+    """Folder for the three run folders, DQN.md and dqn_gain.png."""
+    runs: int = 4
+    """Runs per case."""
+    trials: int = 60
+    """Real trials per agent."""
+    quick: bool = False
+    """2 runs x 15 trials, step cap 200 (a few minutes on one CPU thread)."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    world: Literal["small11", "puddle25"] = "small11"
+    """small11: the 11 x 11 world, step cap 500 (minutes); puddle25: the paper's world and
+    Table 1's agents, step cap 5000 (2-3 hours for 4 runs x 40 trials here)."""
+
+    def execute(self) -> None:
+        report = dqn_experiment(
+            self.runs, self.trials, self.out, self.quick, self.device, self.world
+        )
+        print(f"report: {report}")
+
+
+@dataclass(frozen=True)
+class RankCommand(RunCommand):
+    """One rank of a run started by torchrun, which sets each rank's environment:
+    `torchrun --nproc-per-node N [--nnodes M ...] -m trainers.cli rank <kshare run flags>
+    --out DIR`. Every rank writes the same run folder; --resume, --logger and --nprocs are
+    not used here (a second torchrun with the same N continues from the checkpoints)."""
+
+    def execute(self) -> None:
+        if self.out is None:
+            raise ConfigError("give --out: every rank writes to the same run folder")
+        torchrun_rank(
+            train_config(self),
+            self.out,
+            self.force,
+            self.progress,
+            self.checkpoint_trials,
+            self.checkpoint_minutes,
+        )
 
 
 COMMANDS = {
@@ -296,6 +328,7 @@ COMMANDS = {
     "bench": BenchCommand,
     "dqn": DQNCommand,
     "dqn-experiment": DQNExperimentCommand,
+    "rank": RankCommand,
 }
 
 

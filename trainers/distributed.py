@@ -1,21 +1,23 @@
-"""Agents in separate processes, sharing their models through torch.distributed (issue 14).
+"""Agents in separate processes, sharing their models through torch.distributed.
 
 Each rank runs a shard of the batch's rows (`shard_rows`: round robin over (run, agent) rows,
 so the members of one group sit on different ranks) with the torch engine. Once per tick the
-ranks exchange the tick's real transitions (`kshare_torch.model.exchange.Collective`: one all_gather),
-and every rank applies every row, in batch-row order, to its replica of the group models: the
-replicas agree bit for bit, and the run folder equals the one-process run's byte for byte
-(`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4). Sharing happens every
-tick (the paper's reading), or every K ticks with `--share-every K` (kshare_torch/model/delay.py):
-the pending rows of every rank are then gathered at each exchange, and N processes compute
-what one process computes with the same K (a test).
+ranks exchange the tick's real transitions (`kshare_torch.model.exchange.Collective`: one
+all_gather), and every rank applies every row, in batch-row order, to its replica of the
+group models: the replicas agree bit for bit, and the run folder equals the one-process
+run's byte for byte (`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4).
+Sharing happens every tick (the paper's reading), or every K ticks with `--share-every K`
+(kshare_torch/model/delay.py): the pending rows of every rank are then gathered at each
+exchange, and N processes compute what one process computes with the same K (a test).
 
 Two ways to start it:
 - `kshare run ... --nprocs N`: N local processes, gloo on 127.0.0.1 (`launch`);
 - `torchrun --nproc-per-node N [--nnodes M --rdzv-backend c10d --rdzv-endpoint HOST:PORT]
-  -m trainers.distributed --case 6 ... --out DIR` (`main`: the ranks read torchrun's env).
+  -m trainers.cli rank --case 6 ... --out DIR` (`kshare rank`, `torchrun_rank`: the ranks
+  read torchrun's environment).
 
-Faults: collectives time out (`--dist-timeout`, default 120 s); a rank that fails exits
+Faults: collectives time out (120 s; under torchrun the environment variable
+KSHARE_DIST_TIMEOUT sets it); a rank that fails exits
 with a one-line message, and `launch` names the rank that died first and stops the others.
 Checkpoints are per rank (`checkpoint-rank{r}-of{N}.pt`, written atomically at the same
 sync on every rank); `kshare run --resume DIR` relaunches the same N and continues byte for
@@ -27,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import multiprocessing as mp
 import os
 import socket
 import sys
@@ -40,8 +43,9 @@ from kshare_torch.learners import registry
 from kshare_torch.model.exchange import Collective
 from kshare_torch.runs import trials_frame, write_run
 from trainers import checkpoint
-from trainers.config import ConfigError, ResolvedConfig, run_config_dict
+from trainers.config import ConfigError, ResolvedConfig, TrainConfig, run_config_dict
 from trainers.engine import Batch
+from trainers.folders import check_out, check_world, make_folder
 from trainers.progress import Progress
 
 INFO = "distributed.json"
@@ -57,10 +61,12 @@ def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
 
 
 def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
-    """ConfigError unless `cfg` can run in `nprocs` processes."""
+    """ConfigError unless `cfg` can run in `nprocs` processes (one process runs any)."""
     name = registry.plugin_name(cfg)
     if nprocs < 1:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
+    if nprocs == 1:
+        return
     if name not in DISTRIBUTABLE:
         raise ConfigError(
             f"--nprocs {nprocs} --learner {cfg.learner}: processes share through the group "
@@ -74,6 +80,12 @@ def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
 
 def checkpoint_path(out: Path, rank: int, world: int) -> Path:
     return Path(out) / f"checkpoint-rank{rank}-of{world}.pt"
+
+
+def recorded_processes(out: Path) -> int:
+    """The process count of an interrupted run in `out`: its INFO's, 1 when it has none."""
+    info = Path(out) / INFO
+    return int(json.loads(info.read_text())["nprocs"]) if info.is_file() else 1
 
 
 def torch_engine(cfg: ResolvedConfig) -> ResolvedConfig:
@@ -207,8 +219,6 @@ def launch(
     The folder (with config.json) must exist. If a rank dies, the others are stopped and
     RankFailed names the first one that died.
     """
-    import multiprocessing as mp
-
     check_distributable(cfg, nprocs)
     cfg = torch_engine(cfg)
     out = Path(out)
@@ -255,36 +265,32 @@ def _death_order(p) -> int:
     return 0 if p.exitcode < 0 else 1
 
 
-def main(argv=None) -> None:
-    """`torchrun ... -m trainers.distributed <kshare run flags>`: one rank per process."""
-    import tyro
-
-    from trainers.cli import RunCommand
-    from trainers.run import check_out, check_world, make_folder
-
-    cmd = tyro.cli(RunCommand, args=argv)
-    if cmd.out is None:
-        sys.exit("error: give --out: every rank writes to the same run folder")
-    from trainers.config import TrainConfig
-
-    own = {f.name for f in dataclasses.fields(RunCommand)} - {
-        f.name for f in dataclasses.fields(TrainConfig)
-    }
-    cfg = TrainConfig(**{k: v for k, v in cmd.__dict__.items() if k not in own}).resolved()
+def torchrun_rank(
+    cfg: TrainConfig,
+    out: Path,
+    force: bool = False,
+    progress: bool = True,
+    every_trials: int = 0,
+    minutes: float = 5.0,
+) -> None:
+    """One rank of a run started by torchrun (`kshare rank`): the process group comes from
+    torchrun's environment; rank 0 checks and makes the run folder `out` unless the ranks
+    resume from their checkpoints there, then every rank trains its shard. A ConfigError
+    ends the rank with "error: rank r: ..." and exit status 2."""
+    cfg = cfg.resolved()
     timeout = float(os.environ.get("KSHARE_DIST_TIMEOUT", "120"))
     dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout))
     rank, world = dist.get_rank(), dist.get_world_size()
     try:
         check_distributable(cfg, world)
         cfg = torch_engine(cfg)
-        out = Path(cmd.out)
-        if rank == 0 and not any(checkpoint_path(out, 0, world).parent.glob("checkpoint-rank*")):
-            check_out(out, cmd.force)
+        out = Path(out)
+        if rank == 0 and not any(out.glob("checkpoint-rank*")):
+            check_out(out, force)
             check_world(cfg)
             make_folder(out)
         dist.barrier()
-        run_rank(cfg, out, cmd.progress and rank == 0, cmd.checkpoint_trials,
-                 cmd.checkpoint_minutes)  # fmt: skip
+        run_rank(cfg, out, progress and rank == 0, every_trials, minutes)
     except ConfigError as err:
         print(f"error: rank {rank}: {err}", file=sys.stderr)
         sys.exit(2)
@@ -293,7 +299,3 @@ def main(argv=None) -> None:
             dist.destroy_process_group()
     if rank == 0:
         print(f"run folder: {out}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,8 +1,15 @@
-"""train(cfg) -> run folder, and the batching of many configs into few tensor programs."""
+"""train(cfg) -> run folder, and the batching of many configs into few tensor programs.
+
+`train_many` trains any number of resolved configs in this process (or in lanes of
+processes for the torch engine); `train` and `resume` train one run folder, in this process
+or, with nprocs > 1, in local ranks that share their models (trainers/distributed.py):
+`_train_folder` is where that choice is made.
+"""
 
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import time
 from collections import defaultdict
@@ -10,10 +17,9 @@ from pathlib import Path
 
 import torch
 
-from envs.maps import load_map, validate_agents
 from kshare_torch.learners import registry
 from kshare_torch.runs import FILES, is_complete, trials_frame, write_run
-from trainers import checkpoint
+from trainers import checkpoint, distributed
 from trainers.checkpoint import Checkpointing
 from trainers.config import (
     ConfigError,
@@ -24,39 +30,14 @@ from trainers.config import (
     run_config_dict,
 )
 from trainers.engine import Batch, batch_key
+from trainers.folders import check_out, check_world, make_folder
 from trainers.progress import Progress
 
 
-def check_out(out: Path, force: bool) -> None:
-    """Refuse a non-empty or unwritable output folder, before any work is done."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise ConfigError(
-            f"--out {out}: folder is not empty; choose a new folder or pass --force to overwrite it"
-        )
-    probe = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
-    if not _writable(probe):
-        raise ConfigError(f"--out {out}: {probe} is not writable; choose another folder")
-
-
-def make_folder(out: Path) -> None:
-    """mkdir -p, with a ConfigError that names the folder when it cannot be made."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(
-            f"--out {out}: cannot create it ({err.strerror}); choose another folder"
-        ) from None
-
-
-def _writable(folder: Path) -> bool:
-    return os.access(folder, os.W_OK | os.X_OK)
-
-
-def check_world(cfg: ResolvedConfig) -> None:
-    """Load the config's map and check its agents on it (raises MapError with the reason)."""
-    validate_agents(load_map(cfg.map, slip=cfg.slip), cfg.specs)
+def checkpoint_name(lane: str = "", batch: int = 0) -> str:
+    """The checkpoint file of one batch of `train_many` (lane: "" in this process, "2-" in
+    lane 2); a one-config run writes checkpoint-0.pt."""
+    return f"checkpoint-{lane}{batch}.pt"
 
 
 def train_many(
@@ -114,7 +95,7 @@ def _train_lane(
         path = None
         elapsed = 0.0
         if checkpoints.folder is not None:
-            path = Path(checkpoints.folder) / f"checkpoint-{tag}{n}.pt"
+            path = Path(checkpoints.folder) / checkpoint_name(tag, n)
             if path.is_file():
                 state = checkpoint.load(path)
                 if state.get("extra", {}).get("outs") == names:
@@ -136,7 +117,7 @@ def _train_lane(
             batch, path, bar, checkpoints.every_trials, checkpoints.minutes, extra
         )
         if batch.cfg.engine == "fused":
-            from trainers.fused import FusedEngine  # numba loads only when it is used
+            from trainers.fused import FusedEngine  # numba loads only when the engine is used
 
             FusedEngine(batch, threads=max(threads, 1)).run(saver)
         else:
@@ -199,8 +180,6 @@ def _lane_worker(cfgs, outs, checkpoints, lane, queue) -> None:
 def _train_lanes(
     cfgs, outs, bar: Progress, checkpoints: Checkpointing, workers: int
 ) -> dict[Path, float]:
-    import multiprocessing as mp
-
     lanes = split_lanes(cfgs, workers)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
@@ -268,14 +247,11 @@ def train(
     """
     cfg = cfg.resolved()
     out = Path(out) if out is not None else default_out(cfg)
-    if nprocs != 1:
-        from trainers.distributed import check_distributable
-
-        check_distributable(cfg, nprocs)
+    distributed.check_distributable(cfg, nprocs)
     check_out(out, force)
     check_world(cfg)  # before anything is written: no half-made folder for a bad map
     if force and out.is_dir():
-        for name in (*FILES, "checkpoint-0.pt"):
+        for name in (*FILES, checkpoint_name()):
             (out / name).unlink(missing_ok=True)
     make_folder(out)
     (out / "config.json").write_text(json.dumps(config_dict(cfg), indent=2, sort_keys=True))
@@ -296,15 +272,17 @@ def resume(
             f"--resume {out}: no readable config.json there ({err}); give the "
             "folder of an interrupted kshare run"
         ) from None
-    from trainers.distributed import INFO, checkpoint_path
-
-    nprocs = 1
-    if (out / INFO).is_file():  # a distributed run: the same number of processes again
-        nprocs = int(json.loads((out / INFO).read_text())["nprocs"])
-    first = out / "checkpoint-0.pt" if nprocs == 1 else checkpoint_path(out, 0, nprocs)
-    if not first.is_file():
+    nprocs = distributed.recorded_processes(out)  # a distributed run: the same count again
+    if not _first_checkpoint(out, nprocs).is_file():
         print(f"{out}: no checkpoint yet; starting the run from the beginning")
     return _train_folder(cfg, out, progress, every_trials, minutes, nprocs)
+
+
+def _first_checkpoint(out: Path, nprocs: int) -> Path:
+    """The checkpoint a run folder trained in `nprocs` processes resumes from (rank 0's)."""
+    if nprocs == 1:
+        return out / checkpoint_name()
+    return distributed.checkpoint_path(out, 0, nprocs)
 
 
 def _train_folder(
@@ -315,11 +293,10 @@ def _train_folder(
     minutes: float,
     nprocs: int = 1,
 ) -> Path:
-    checkpoints = Checkpointing(out, every_trials, minutes)
+    """Train `cfg` into its folder `out` (config.json written): in this process through
+    `train_many`, or in `nprocs` local ranks through `distributed.launch`."""
     if nprocs != 1:
-        from trainers.distributed import launch
-
-        return launch(cfg, out, nprocs, progress, every_trials, minutes)
+        return distributed.launch(cfg, out, nprocs, progress, every_trials, minutes)
     try:
         # One config: the fused engine spreads its groups over every core (no result
         # depends on it); the torch engine runs one batch in this process either way.
@@ -328,11 +305,11 @@ def _train_folder(
             [out],
             progress,
             desc=cfg.label(),
-            checkpoints=checkpoints,
+            checkpoints=Checkpointing(out, every_trials, minutes),
             workers=min(os.cpu_count() or 1, 4),
         )
     except KeyboardInterrupt:
-        kept = (out / "checkpoint-0.pt").is_file()
+        kept = _first_checkpoint(out, 1).is_file()
         state = "the last checkpoint is kept" if kept else "no checkpoint was written yet"
         raise Interrupted(
             f"interrupted; {state}: continue with kshare run --resume {out}"

@@ -22,6 +22,12 @@ import shutil
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+import pandas as pd
+
+from kshare_torch.analysis.claims import claim_verdicts, evaluate_claims
+from kshare_torch.report import load_results
+from kshare_torch.report.layout import OPTIMALITY_CSV
+from kshare_torch.runs import load_run
 from trainers.config import ConfigError
 
 Logger = Literal["none", "csv", "tensorboard", "wandb", "mlflow"]
@@ -46,7 +52,7 @@ def make_logger(kind: str, logger_dir: str | Path, name: str):
     check_logger(kind)
     if kind == "none":
         return None
-    from torchrl.record.loggers import get_logger
+    from torchrl.record.loggers import get_logger  # torchrl's loggers load only when used
 
     logger_dir = Path(logger_dir)
     if kind in ("csv", "tensorboard"):
@@ -97,7 +103,7 @@ def _log_text(logger, tag: str, text: str) -> None:
     elif hasattr(logger.experiment, "add_text"):  # CSV and TensorBoard
         logger.experiment.add_text(tag, text, global_step=0)
     else:  # MLflow
-        import mlflow
+        import mlflow  # an optional extra
 
         mlflow.log_text(text, f"{tag}.md")
 
@@ -106,7 +112,7 @@ def _close(logger, kind: str) -> None:
     # Flush now: the TensorBoard writer otherwise buffers until it is garbage-collected.
     logger.close()
     if kind == "mlflow":  # its run is still the active one after close
-        import mlflow
+        import mlflow  # an optional extra
 
         mlflow.end_run()
 
@@ -119,8 +125,6 @@ def log_run(
     logger_dir defaults to the folder's logs/, name to the folder's name. Returns the
     experiment's folder (None for "none").
     """
-    from kshare_torch.runs import load_run
-
     if kind == "none":
         return None
     folder = Path(folder)
@@ -135,8 +139,6 @@ def log_run(
 
 def claim_scalars(claims) -> dict[str, float]:
     """claims/{label} and claims/{number} -> 1.0 holds / 0.0 fails; not evaluated: left out."""
-    from kshare_torch.analysis.claims import claim_verdicts
-
     out = {f"claims/{c.label}": float(c.holds) for c in claims if c.holds is not None}
     out.update(
         {f"claims/{n}": float(v) for n, v in claim_verdicts(claims).items() if v is not None}
@@ -167,11 +169,6 @@ def log_reproduction(
     settings (the reproduce flags) become the claims experiment's hyperparameters.
     Returns logger_dir (default results_dir/logs), or None for "none".
     """
-    import pandas as pd
-
-    from kshare_torch.analysis.claims import evaluate_claims
-    from kshare_torch.report import OPTIMALITY_CSV, load_results
-
     if kind == "none":
         return None
     results_dir = Path(results_dir)
