@@ -10,7 +10,9 @@ import pandas as pd
 import pytest
 from nbclient import NotebookClient
 
-import trainers.studies.reproduce
+import trainers.studies.readings
+import trainers.studies.sensitivity
+import trainers.studies.share_delay
 from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
 from trainers.cli import main
@@ -51,9 +53,7 @@ TINY_SHARE_DELAY = {"SHARE_DELAY_CASES": (6,), "SHARE_DELAY_PERIODS": (1, 10)}
 
 
 def _tiny_studies(mp) -> None:
-    import trainers.studies.share_delay
-
-    mp.setattr(trainers.studies.reproduce, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
+    mp.setattr(trainers.studies.sensitivity, "SENSITIVITY_VALUES", TINY_SENSITIVITY)
     for name, value in TINY_SHARE_DELAY.items():
         mp.setattr(trainers.studies.share_delay, name, value)
 
@@ -99,7 +99,7 @@ def test_reproduce_runs_the_sensitivity_study_once_per_distinct_config(results):
 def test_reproduce_runs_claim_5_under_each_reading_with_q_snapshots(results):
     root = results / "readings"
     folders = sorted(p.relative_to(root).as_posix() for p in root.glob("*/case*"))
-    readings = trainers.studies.reproduce.READINGS
+    readings = trainers.studies.readings.READINGS
     assert folders == sorted(
         f"{r}/case{c}" for r in readings for c in (1, 3, 6) if (r, c) != ("expected", 1)
     )
@@ -127,7 +127,7 @@ def test_reproduce_runs_the_share_delay_study_and_reports_it(results):
     assert sorted(set(table["arm"])) == ["1", "10", "never"]
     assert len(table) == 3 * 2  # 3 arms x 2 runs
     report = (results / "REPORT.md").read_text()
-    assert "## Knowledge that arrives late: sharing every K ticks (issue 14)" in report
+    assert "## Knowledge that arrives late: sharing every K ticks (the share-delay study)" in report
     assert "![sharing every K ticks](figures/share_delay.png)" in report
     assert "- case6: cost of delay, early gain at K = 10 minus at K = 1: " in report
     assert (results / "figures" / "share_delay.png").stat().st_size > 5_000

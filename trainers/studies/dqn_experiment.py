@@ -1,19 +1,18 @@
 """The DQN experiment (`kshare dqn-experiment`): does sharing the model speed up the neural
 learner? Claims 1 and 3 of SPEC 6 for DQN.
 
-This module builds the three configs (`experiment_configs`), trains them
-(`dqn_experiment`, through `trainers.dqn.train_dqn`) and holds the CLI command
-(`DQNExperimentCommand`); the analysis, DQN.md and the figure, is
-`kshare_torch.report.dqn_experiment.dqn_report`. docs/dqn.md describes the experiment and its results.
+This module builds the three configs (`experiment_configs`) and trains them
+(`dqn_experiment`, through `trainers.run.train_dqn`); the analysis, DQN.md and the figure,
+is `kshare_torch.report.dqn_experiment.dqn_report`, and the command `kshare dqn-experiment`
+is trainers/cli.py's. docs/dqn.md describes the experiment and its results.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
-from kshare_torch.report.dqn_experiment import SMALL_MAP_FILE, dqn_report
+from kshare_torch.report.dqn_experiment import dqn_report
+from kshare_torch.report.layout import SMALL_MAP_FILE
 from trainers.config import ConfigError, ResolvedConfig, dqn_config
 from trainers.run import train_dqn
 
@@ -42,7 +41,8 @@ EXPERIMENT_CASES = {
     "dqn_shared": dict(groups="all"),
 }
 """Neural Q-learning without a model (p = 1), with the model alone, with the model shared:
-the config fields of each of kshare_torch.report.dqn_experiment.CASES (the names the report reads)."""
+the config fields of each of kshare_torch.report.dqn_experiment.CASES (the names the report
+reads)."""
 
 WORLDS = ("small11", "puddle25")
 """The experiment's worlds: small11 (SMALL_MAP, SMALL_AGENTS, step cap 500) or puddle25
@@ -99,31 +99,3 @@ def dqn_experiment(
     ).items():
         train_dqn(cfg, out / name)
     return dqn_report(out)
-
-
-# --- commands (for trainers/cli.py) ---------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DQNExperimentCommand:
-    """DQN without a model, with the model alone and shared by all 8: claims 1 and 3."""
-
-    out: Path = Path("results-dqn")
-    """Folder for the three run folders, DQN.md and dqn_gain.png."""
-    runs: int = 4
-    """Runs per case."""
-    trials: int = 60
-    """Real trials per agent."""
-    quick: bool = False
-    """2 runs x 15 trials, step cap 200 (a few minutes on one CPU thread)."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda."""
-    world: Literal["small11", "puddle25"] = "small11"
-    """small11: the 11 x 11 world, step cap 500 (minutes); puddle25: the paper's world and
-    Table 1's agents, step cap 5000 (2-3 hours for 4 runs x 40 trials here)."""
-
-    def execute(self) -> None:
-        report = dqn_experiment(
-            self.runs, self.trials, self.out, self.quick, self.device, self.world
-        )
-        print(f"report: {report}")

@@ -1,7 +1,11 @@
-"""`kshare reproduce`: the paper's cases 1-9 (plus step against trial mode), the sensitivity
-study of p, eta and H (cases 3 and 6), claim 5 under the open readings of the update
-(cases 1, 3 and 6), the share-delay study (cases 6 and 5, trainers/studies/share_delay.py), figures,
-report."""
+"""`kshare reproduce`, the main job: the paper's cases 1-9 (plus step against trial mode),
+then the studies (the sensitivity of p, eta and H, trainers/studies/sensitivity.py; claim 5
+under the open readings, readings.py; the share-delay study, share_delay.py), then the
+figures and REPORT.md (`kshare_torch.report`).
+
+A second call keeps what is complete (cases and study folders with the same settings) and
+trains the rest; --force retrains everything.
+"""
 
 from __future__ import annotations
 
@@ -13,11 +17,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from kshare_torch.analysis.cases import EARLY_SNAPSHOTS
+from kshare_torch.report import render_report
+from kshare_torch.report.layout import OPTIMALITY_CSV, TIMINGS_JSON
 from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
-from trainers.config import ConfigError, ResolvedConfig, TrainConfig, default_snapshots
-from trainers.run import Interrupted, make_folder, train_many
-from trainers.tracking import Logger
+from trainers.config import ResolvedConfig, default_snapshots
+from trainers.folders import check_folder_path, make_folder
+from trainers.run import Interrupted, train_many
+from trainers.studies.common import CHECKPOINT_MINUTES, study_base
+from trainers.studies.readings import run_readings
+from trainers.studies.sensitivity import run_sensitivity
+from trainers.studies.share_delay import run_share_delay
+from trainers.tracking import Logger, check_logger, log_reproduction
 
 QUICK = {
     "runs": 4,
@@ -31,7 +43,6 @@ QUICK = {
     "share_delay_trials": 20,
 }
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
-CHECKPOINT_MINUTES = 3.0
 
 
 @dataclass(frozen=True)
@@ -65,28 +76,29 @@ class ReproduceConfig:
     force: bool = False
     """Retrain every case, even those whose folders are complete."""
     sensitivity: bool = True
-    """Also run the sensitivity study, cases 3 and 6, one field at a time: p 0.05, 1/11, 0.2,
-    0.5; eta 0.5, 0.7, 0.9, 0.99; H 10, 25, 50, 100 (folders under --out/sensitivity; about
-    2 min at the default size here)."""
+    """Also run the sensitivity study: cases 3 and 6 with p, eta and H varied one at a time
+    around their defaults (the values: trainers/studies/sensitivity.py; folders under
+    --out/sensitivity; about 2 min at the default size here)."""
     sensitivity_runs: int = 16
     """Runs per point of the sensitivity study (at most --runs)."""
     sensitivity_trials: int = 300
     """Real trials per agent at each point of the sensitivity study (at most --trials)."""
     readings: bool = True
     """Also run claim 5's study of the open readings: cases 1, 3 and 6 under Table 3's alpha =
-    0.5, alpha = 0.1, the visits step size 1/n and n^-0.7, and the expected backup, with Q
-    snapshots, scored by exact policy evaluation (folders under --out/readings; about 2 min
-    at the default size here with the fused engine)."""
+    0.5 and the other readings of the step size and the imaginary update
+    (trainers/studies/readings.py), with Q snapshots, scored by exact policy evaluation
+    (folders under --out/readings; about 2 min at the default size here with the fused
+    engine)."""
     readings_runs: int = 16
     """Runs per reading and case of the readings study (at most --runs)."""
     readings_trials: int = 300
     """Real trials per agent in the readings study (at most --trials)."""
     share_delay: bool = True
-    """Also run the share-delay study (issue 14): cases 6 and 5 with the group's model
-    exchanged every K = 1, 10, 100, 1000, 10^4 and 10^5 ticks, and never (each agent alone),
-    against one plateau level per case, the K = 1 arm's (folders under --out/share_delay;
-    trainers/studies/share_delay.py; `kshare share-delay` runs it alone; about 7 min at the default
-    size here, most of it the K = 10^5 arms)."""
+    """Also run the share-delay study: cases 6 and 5 with the group's model exchanged every K
+    ticks (K = 1 up to 10^5) and never (each agent alone), against one plateau level per
+    case, the K = 1 arm's (folders under --out/share_delay; trainers/studies/share_delay.py;
+    `kshare share-delay` runs it alone; about 7 min at the default size here, most of it the
+    K = 10^5 arms)."""
     share_delay_runs: int = 16
     """Runs per case and arm of the share-delay study (at most --runs)."""
     share_delay_trials: int = 300
@@ -101,18 +113,15 @@ class ReproduceConfig:
     """Where the logger writes (default: --out/logs)."""
 
     def sized(self) -> ReproduceConfig:
+        """The config at the size it runs: QUICK's under --quick."""
         if not self.quick:
             return self
         return ReproduceConfig(**{**self.__dict__, **QUICK})
 
 
-EARLY_SNAPSHOTS = (1, 3, 10)
-"""Visit snapshots early enough that Fig. 13 shows the model being built from one, two or
-four sides (issue 15); the usual 5%, 20% and 100% of the trials come on top."""
-
-
 def reproduce_snapshots(trials: int) -> tuple[int, ...]:
-    """The trials at which `kshare reproduce` snapshots visit counts."""
+    """The trials at which `kshare reproduce` snapshots visit counts: the early ones of
+    Fig. 13 (`analysis.cases.EARLY_SNAPSHOTS`) and the usual 5%, 20% and 100%."""
     return tuple(
         sorted({t for t in EARLY_SNAPSHOTS if t <= trials} | set(default_snapshots(trials)))
     )
@@ -120,262 +129,51 @@ def reproduce_snapshots(trials: int) -> tuple[int, ...]:
 
 def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     """Folder name -> resolved config, for every case the report reads."""
-    base = dict(
-        runs=cfg.runs,
-        trials=cfg.trials,
-        seed=cfg.seed,
-        device=cfg.device,
-        step_cap=cfg.step_cap,
-        engine=cfg.engine,
-        snapshot_trials=reproduce_snapshots(cfg.trials),
-    )
-    cases = {f"case{c}": TrainConfig(case=c, **base) for c in range(1, 10)}
+    base = study_base(cfg, cfg.runs, cfg.trials, snapshot_trials=reproduce_snapshots(cfg.trials))
+    cases = {f"case{c}": dataclasses.replace(base, case=c) for c in range(1, 10)}
     if cfg.trial_mode:
         for c in (3, 6):
-            cases[f"case{c}_trial"] = TrainConfig(case=c, mode="trial", **base)
+            cases[f"case{c}_trial"] = dataclasses.replace(base, case=c, mode="trial")
     return {name: c.resolved() for name, c in cases.items()}
 
 
-SENSITIVITY_CASES = (3, 6)
-SENSITIVITY_VALUES: dict[str, tuple[float, ...]] = {
-    "p": (0.05, 1 / 11, 0.2, 0.5),
-    "eta": (0.5, 0.7, 0.9, 0.99),
-    "horizon": (10, 25, 50, 100),
-}
-"""The values of each field in the sensitivity study, around the defaults: Table 3's
-eta = 0.9, and p = 1/11 and H = 50 (the paper gives neither, SPEC 4). One field varies at a
-time, the others keep their defaults."""
-SENSITIVITY_DIR = "sensitivity"
-SENSITIVITY_JSON = "sensitivity.json"
+@dataclass(frozen=True)
+class Study:
+    """A study after the cases: the ReproduceConfig flag that runs it, its function
+    (cfg, out, workers) -> folders trained, what an interruption keeps, and its timings.json
+    label with {n} for the folders trained."""
+
+    flag: str
+    run: Callable[[ReproduceConfig, Path, int], int]
+    kept: str
+    label: str
 
 
-def sensitivity_points(cfg: ReproduceConfig) -> tuple[dict[str, ResolvedConfig], list[dict]]:
-    """The sensitivity study's run folders and its points.
+STUDIES = (
+    Study("sensitivity", run_sensitivity, "sensitivity points",
+          "sensitivity study, training {n} run folders, wall clock"),
+    Study("readings", run_readings, "readings folders",
+          "readings study (claim 5), training {n} run folders and scoring their Q snapshots, "
+          "wall clock"),
+    Study("share_delay", run_share_delay, "share-delay folders",
+          "share-delay study, training {n} run folders, wall clock"),
+)  # fmt: skip
+"""The studies after the cases, in order."""
 
-    Returns (folder -> resolved config, one folder per distinct config: the defaults are
-    one folder, "case6/base", shared by the three fields), and the points in table order:
-    {"case", "field", "value", "default", "folder"}, folders relative to --out/sensitivity.
-    Each field's values go through `kshare sweep`'s parser and checks (`sweep.grid`).
-    """
-    from trainers.studies import sweep
 
-    base = TrainConfig(
-        runs=min(cfg.sensitivity_runs, cfg.runs),
-        trials=min(cfg.sensitivity_trials, cfg.trials),
-        seed=cfg.seed,
-        device=cfg.device,
-        step_cap=cfg.step_cap,
-        engine=cfg.engine,
+def _interrupted(kept: str) -> Interrupted:
+    return Interrupted(
+        f"interrupted; finished {kept} and the last checkpoint are kept: "
+        "run the same kshare reproduce command to continue"
     )
-    folders: dict[str, ResolvedConfig] = {}
-    points = []
-    for case in SENSITIVITY_CASES:
-        case_base = dataclasses.replace(base, case=case)
-        for field, values in SENSITIVITY_VALUES.items():
-            default = getattr(case_base, field)
-            texts = ",".join(repr(v) for v in values)
-            for (point, resolved), name in zip(
-                grid := sweep.grid(case_base, [f"{field}={texts}"]),
-                sweep.folder_names(grid),
-                strict=True,
-            ):
-                value = point[field]
-                is_default = value == default
-                folder = f"case{case}/" + ("base" if is_default else name)
-                folders[folder] = resolved
-                points.append(
-                    {
-                        "case": f"case{case}",
-                        "field": field,
-                        "value": value,
-                        "default": is_default,
-                        "folder": folder,
-                    }
-                )
-    return folders, points
-
-
-def _train_missing(folders: dict, root: Path, cfg, desc: str, workers: int) -> list[str]:
-    """Train the study's folders (name -> config) that are not complete with the same
-    settings (all with --force) in one batched call; returns their names."""
-    from trainers.studies import sweep
-
-    todo = [
-        f
-        for f, c in folders.items()
-        if cfg.force or not (is_complete(root / f) and sweep._matches(root / f, c))
-    ]
-    if todo:
-        make_folder(root)
-        train_many(
-            [folders[f] for f in todo],
-            [root / f for f in todo],
-            cfg.progress,
-            desc=desc,
-            checkpoints=Checkpointing(root, 0, CHECKPOINT_MINUTES),
-            workers=workers,
-        )
-    return todo
-
-
-def run_sensitivity(cfg: ReproduceConfig, out: Path, workers: int) -> int:
-    """Train the sensitivity study's missing folders under out/sensitivity (all in one
-    `train_many` call, so points batch and share the cores), then write its table
-    (`sensitivity.csv`: one row per point and run, `kshare sweep`'s measures) and
-    `sensitivity.json` (sizes, values, defaults). Returns how many folders it trained."""
-    import pandas as pd
-
-    from kshare_torch.report import SENSITIVITY_CSV
-    from trainers.studies import sweep
-
-    root = out / SENSITIVITY_DIR
-    folders, points = sensitivity_points(cfg)
-    todo = _train_missing(folders, root, cfg, "sensitivity", workers)
-    measures = {f: sweep.point_measures(root / f) for f in folders}
-    rows = [
-        measures[pt["folder"]].assign(**{k: pt[k] for k in ("case", "field", "value", "default")})
-        for pt in points
-    ]
-    table = pd.concat(rows, ignore_index=True)
-    first = ["case", "field", "value", "default"]
-    table = table[first + [c for c in table.columns if c not in first]]
-    make_folder(root)
-    table.to_csv(root / SENSITIVITY_CSV, index=False)
-    any_cfg = next(iter(folders.values()))
-    (root / SENSITIVITY_JSON).write_text(
-        json.dumps(
-            {
-                "cases": [f"case{c}" for c in SENSITIVITY_CASES],
-                "values": {k: list(v) for k, v in SENSITIVITY_VALUES.items()},
-                "defaults": {k: getattr(TrainConfig(), k) for k in SENSITIVITY_VALUES},
-                "runs": any_cfg.runs,
-                "trials": any_cfg.trials,
-                "step_cap": any_cfg.step_cap,
-                "folders": len(folders),
-            },
-            indent=2,
-        )
-        + "\n"
-    )
-    return len(todo)
-
-
-READINGS: dict[str, tuple[str, dict]] = {
-    "alpha0.5": ("Table 3: alpha = 0.5, sampled backup (the paper's setting)", {}),
-    "alpha0.1": ("alpha = 0.1, sampled backup", {"alpha": 0.1}),
-    "visits": ("alpha_n = min(0.5, 1/n(s,a)), sampled backup", {"alpha_schedule": "visits"}),
-    "visits0.7": (
-        "alpha_n = min(0.5, n(s,a)^-0.7), sampled backup",
-        {"alpha_schedule": "visits", "alpha_power": 0.7},
-    ),
-    "expected": ("alpha = 0.5, expected backup of eq. 16", {"backup": "expected"}),
-}
-"""Claim 5's readings (issue 15): folder name -> (words, the config fields it sets)."""
-READING_CASES = (1, 3, 6)
-READINGS_DIR = "readings"
-READINGS_JSON = "readings.json"
-READING_SNAPSHOTS = (1, 2, 5, 10, 20, 50, 100, 200, 300, 500)
-"""Trials at which the readings study snapshots Q (those within its budget, and its last)."""
-
-
-def reading_snapshots(trials: int) -> tuple[int, ...]:
-    return tuple(sorted({t for t in READING_SNAPSHOTS if t <= trials} | {trials}))
-
-
-def reading_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
-    """Folder (relative to --out/readings) -> resolved config of the readings study. The
-    expected backup leaves case 1 out: Q-learning has no imaginary update, so there it is
-    the sampled reading's run (alpha0.5/case1) exactly."""
-    trials = min(cfg.readings_trials, cfg.trials)
-    base = dict(
-        runs=min(cfg.readings_runs, cfg.runs),
-        trials=trials,
-        seed=cfg.seed,
-        device=cfg.device,
-        step_cap=cfg.step_cap,
-        engine=cfg.engine,
-        q_snapshot_trials=reading_snapshots(trials),
-    )
-    out = {}
-    for name, (_, fields) in READINGS.items():
-        for case in READING_CASES:
-            if fields.get("backup") == "expected" and case == 1:
-                continue
-            out[f"{name}/case{case}"] = TrainConfig(case=case, **base, **fields).resolved()
-    return out
-
-
-def run_readings(cfg: ReproduceConfig, out: Path, workers: int) -> int:
-    """Train the readings study's missing folders under out/readings (one `train_many`
-    call), then write its table (`readings.csv`: V_pi/V* per reading, case, run, agent and
-    snapshot trial, `kshare_torch.analysis.optimality.snapshot_value_ratios`) and `readings.json`
-    (sizes and the readings' words). Returns how many folders it trained."""
-    import pandas as pd
-
-    from kshare_torch.analysis.optimality import snapshot_value_ratios
-    from kshare_torch.report import READINGS_CSV
-    from kshare_torch.runs import load_run
-
-    root = out / READINGS_DIR
-    folders = reading_configs(cfg)
-    todo = _train_missing(folders, root, cfg, "readings", workers)
-    if todo or not (root / READINGS_CSV).is_file():
-        parts = []
-        for f in folders:
-            reading, case = f.split("/")
-            parts.append(
-                snapshot_value_ratios(load_run(root / f)).assign(reading=reading, case=case)
-            )
-        table = pd.concat(parts, ignore_index=True)
-        first = ["reading", "case"]
-        table = table[first + [c for c in table.columns if c not in first]]
-        table.to_csv(root / READINGS_CSV, index=False)
-    any_cfg = next(iter(folders.values()))
-    (root / READINGS_JSON).write_text(
-        json.dumps(
-            {
-                "readings": {k: v[0] for k, v in READINGS.items()},
-                "cases": [f"case{c}" for c in READING_CASES],
-                "runs": any_cfg.runs,
-                "trials": any_cfg.trials,
-                "step_cap": any_cfg.step_cap,
-                "snapshot_trials": list(any_cfg.q_snapshot_trials),
-                "engines": {f: c.engine for f, c in folders.items()},
-            },
-            indent=2,
-        )
-        + "\n"
-    )
-    return len(todo)
-
-
-def _studies() -> list[tuple[str, Callable, str, str]]:
-    """The studies after the cases, in order: (the ReproduceConfig flag that runs it, its
-    function (cfg, out, workers) -> folders trained, what an interruption keeps, its
-    timings.json label with {n} for the folders trained)."""
-    from trainers.studies.share_delay import run_share_delay
-
-    return [
-        ("sensitivity", run_sensitivity, "sensitivity points",
-         "sensitivity study, training {n} run folders, wall clock"),
-        ("readings", run_readings, "readings folders",
-         "readings study (claim 5), training {n} run folders and scoring their Q snapshots, "
-         "wall clock"),
-        ("share_delay", run_share_delay, "share-delay folders",
-         "share-delay study (issue 14), training {n} run folders, wall clock"),
-    ]  # fmt: skip
 
 
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
-    from kshare_torch.report import OPTIMALITY_CSV, TIMINGS_JSON, render_report
-    from trainers.tracking import check_logger, log_reproduction
-
     check_logger(cfg.logger)  # a missing extra fails before any case is trained
     cfg = cfg.sized()
     out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
+    check_folder_path(out)
     make_folder(out)
     configs = case_configs(cfg)
     todo = {n: c for n, c in configs.items() if cfg.force or not is_complete(out / n)}
@@ -398,27 +196,21 @@ def reproduce(cfg: ReproduceConfig) -> Path:
                 workers=workers,
             )
         except KeyboardInterrupt:
-            raise Interrupted(
-                "interrupted; finished cases and the last checkpoint are kept: "
-                "run the same kshare reproduce command to continue"
-            ) from None
+            raise _interrupted("cases") from None
         timings[f"training {len(names)} cases, wall clock ({workers} workers)"] = round(
             time.perf_counter() - t_train, 1
         )
         (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
-    for flag, run_study, kept, label in _studies():
-        if not getattr(cfg, flag):
+    for study in STUDIES:
+        if not getattr(cfg, study.flag):
             continue
         t_study = time.perf_counter()
         try:
-            trained = run_study(cfg, out, workers)
+            trained = study.run(cfg, out, workers)
         except KeyboardInterrupt:
-            raise Interrupted(
-                f"interrupted; finished {kept} and the last checkpoint are kept: "
-                "run the same kshare reproduce command to continue"
-            ) from None
+            raise _interrupted(study.kept) from None
         if trained:
-            timings[label.format(n=trained)] = round(time.perf_counter() - t_study, 1)
+            timings[study.label.format(n=trained)] = round(time.perf_counter() - t_study, 1)
     t0 = time.perf_counter()
     timings_path.write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
     path = render_report(out, episodes=cfg.optimality_episodes)

@@ -1,4 +1,4 @@
-"""The share-delay study (issue 14): knowledge that arrives late.
+"""The share-delay study: knowledge that arrives late.
 
 The proposed method's group model is exchanged every K ticks (`share_every`,
 kshare_torch/model/delay.py): an agent's own real observations enter its own view at once, the
@@ -17,46 +17,56 @@ OUT/share_delay gets:
                                     trials_to_plateau, plateau_censored, steps_to_plateau
     share_delay.json                cases, periods, runs, trials, step cap, plateau rule
     share_delay.png, SHARE_DELAY.md (`kshare share-delay` only; the report draws
-                                    figures/share_delay.png and the same section)
+                                    figures/share_delay.png and the same section,
+                                    `kshare_torch.report.share_delay`)
 
-Measures (`trainers.studies.sweep.point_measures`): early and final gain are means over agents per
-run; trials and real steps to plateau are summed over agents, censored agents counting all
-their trials. Unlike a sweep, every arm of a case is measured against ONE plateau level per
-agent, the K = 1 arm's (`stats.plateau_levels` of its gains: 90% of its final gain, mean over
-runs), so the arms are compared against the same bar. Run i of every arm uses the same random
-streams, so differences are paired by run.
+Measures (`kshare_torch.analysis.stats.point_measures`): early and final gain are means over
+agents per run; trials and real steps to plateau are summed over agents, censored agents
+counting all their trials. Unlike a sweep, every arm of a case is measured against ONE
+plateau level per agent, the K = 1 arm's (`stats.plateau_levels` of its gains: 90% of its
+final gain, mean over runs), so the arms are compared against the same bar. Run i of every
+arm uses the same random streams, so differences are paired by run.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
 
 from kshare_torch.analysis import stats
-from kshare_torch.report import (
+from kshare_torch.analysis.share_delay import NEVER
+from kshare_torch.report.layout import (
     SHARE_DELAY_CSV,
     SHARE_DELAY_DIR,
     SHARE_DELAY_JSON,
     SHARE_DELAY_MD,
 )
+from kshare_torch.report.share_delay import (
+    load_share_delay,
+    save_share_delay_figure,
+    share_delay_reading,
+    share_delay_section,
+)
 from kshare_torch.runs import load_run
-from trainers.config import ConfigError, ResolvedConfig, TrainConfig
-from trainers.run import Interrupted, make_folder
-from trainers.studies.sweep import point_measures
+from trainers.config import ConfigError, ResolvedConfig
+from trainers.folders import check_folder_path, make_folder
+from trainers.run import Interrupted
+from trainers.studies.common import study_base, train_missing
 
 SHARE_DELAY_CASES = (6, 5)
 """Case 6 (all 8 agents in one group) and, for contrast, case 5 (two groups of 4)."""
 SHARE_DELAY_PERIODS = (1, 10, 100, 1000, 10_000, 100_000)
 """The sharing periods K (ticks between exchanges); 1 is the paper's reading. Each case also
-gets the arm "never" (groups none). The issue asked for K up to 1000; the first 50 trials of
-case 6 span about 276,000 ticks (mean over agents, 16 runs x 300 trials), so K = 10^4 and
+gets the arm "never" (groups none). K up to 1000 alone would stop short: the first 50 trials
+of case 6 span about 276,000 ticks (mean over agents, 16 runs x 300 trials), so K = 10^4 and
 10^5 are where a delay could start to matter. K = 10^5 holds about 0.5 GB of pending rows
 for 128 agents (and is the slowest arm: a view walks its own entries on the pair)."""
-NEVER = "never"
 PLATEAU_RULE = (
     f"per case and agent, {stats.PLATEAU_FRACTION:.0%} of the K = 1 arm's final gain (mean over "
     f"runs), the same level for every arm of the case; first trial whose trailing "
@@ -82,25 +92,21 @@ def _periods(periods: Sequence[int] | None) -> tuple[int, ...]:
 
 
 def share_delay_configs(
-    cfg, cases: Sequence[int] | None = None, periods: Sequence[int] | None = None
+    job, cases: Sequence[int] | None = None, periods: Sequence[int] | None = None
 ) -> dict[str, ResolvedConfig]:
-    """Folder (relative to --out/share_delay) -> resolved config: `case{c}/K{k}` with
-    share_every k and `case{c}/never` with groups none, sized by cfg's share_delay_runs and
-    share_delay_trials (at most its runs and trials). `cfg`: a ReproduceConfig (or anything
-    with its fields). Default cases and periods: SHARE_DELAY_CASES, SHARE_DELAY_PERIODS."""
-    base = dict(
-        runs=min(cfg.share_delay_runs, cfg.runs),
-        trials=min(cfg.share_delay_trials, cfg.trials),
-        seed=cfg.seed,
-        device=cfg.device,
-        step_cap=cfg.step_cap,
-        engine=cfg.engine,
-    )
+    """Folder (relative to OUT/share_delay) -> resolved config: `case{c}/K{k}` with
+    share_every k and `case{c}/never` with groups none, sized by the job's share_delay_runs
+    and share_delay_trials (at most its runs and trials). `job`: a ReproduceConfig (or
+    anything with its fields). Default cases and periods: SHARE_DELAY_CASES,
+    SHARE_DELAY_PERIODS."""
+    base = study_base(job, job.share_delay_runs, job.share_delay_trials)
     out = {}
     for case in _cases(cases):
         for k in _periods(periods):
-            out[f"case{case}/K{k}"] = TrainConfig(case=case, share_every=k, **base).resolved()
-        out[f"case{case}/{NEVER}"] = TrainConfig(case=case, groups="none", **base).resolved()
+            cfg = dataclasses.replace(base, case=case, share_every=k)
+            out[f"case{case}/K{k}"] = cfg.resolved()
+        cfg = dataclasses.replace(base, case=case, groups="none")
+        out[f"case{case}/{NEVER}"] = cfg.resolved()
     return out
 
 
@@ -113,7 +119,7 @@ def share_delay_table(
         levels = stats.plateau_levels(stats.gain_matrix(load_run(root / f"case{case}/K1").trials))
         arms = [(str(k), float(k), f"K{k}") for k in _periods(periods)]
         for arm, k, folder in [*arms, (NEVER, math.nan, NEVER)]:
-            m = point_measures(root / f"case{case}" / folder, levels)
+            m = stats.point_measures(load_run(root / f"case{case}" / folder), levels)
             m.insert(0, "K", k)
             m.insert(0, "arm", arm)
             m.insert(0, "case", f"case{case}")
@@ -122,20 +128,18 @@ def share_delay_table(
 
 
 def run_share_delay(
-    cfg,
+    job,
     out: Path,
     workers: int,
     cases: Sequence[int] | None = None,
     periods: Sequence[int] | None = None,
 ) -> int:
     """Train the share-delay study's missing folders under out/share_delay (one `train_many`
-    call, through reproduce's `_train_missing`), then write `share_delay.csv` and
-    `share_delay.json`. Returns how many folders it trained."""
-    from trainers.studies.reproduce import _train_missing
-
+    call), then write `share_delay.csv` and `share_delay.json`. Returns how many folders it
+    trained."""
     root = Path(out) / SHARE_DELAY_DIR
-    folders = share_delay_configs(cfg, cases, periods)
-    todo = _train_missing(folders, root, cfg, "share-delay", workers)
+    folders = share_delay_configs(job, cases, periods)
+    todo = train_missing(folders, root, job, "share-delay", workers)
     make_folder(root)
     share_delay_table(root, cases, periods).to_csv(root / SHARE_DELAY_CSV, index=False)
     any_cfg = next(iter(folders.values()))
@@ -159,7 +163,7 @@ def run_share_delay(
 
 
 def share_delay(
-    cfg,
+    job,
     out: Path,
     workers: int = 0,
     cases: Sequence[int] | None = None,
@@ -168,24 +172,18 @@ def share_delay(
     """`kshare share-delay`: train the study into out/share_delay, write its table, its
     figure (share_delay.png) and SHARE_DELAY.md (the report's section). Returns the path of
     SHARE_DELAY.md and the verdict lines."""
-    import os
-
-    from kshare_torch import report
-
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
+    check_folder_path(out)
     try:
-        run_share_delay(cfg, out, workers or min(os.cpu_count() or 1, 4), cases, periods)
+        run_share_delay(job, out, workers or min(os.cpu_count() or 1, 4), cases, periods)
     except KeyboardInterrupt:
         raise Interrupted(
             "interrupted; finished share-delay folders and the last checkpoint are kept: "
             "run the same kshare share-delay command to continue"
         ) from None
-    table, settings = report.load_share_delay(out)
+    table, settings = load_share_delay(out)
     root = out / SHARE_DELAY_DIR
-    figs = report._share_delay_figures(table, settings, root)
+    figs = save_share_delay_figure(table, settings, root)
     path = root / SHARE_DELAY_MD
-    text = report.share_delay_section(table, settings, figs, ".")
-    path.write_text(text + "\n", encoding="utf-8")
-    return path, report.share_delay_reading(table)
+    path.write_text(share_delay_section(table, settings, figs, ".") + "\n", encoding="utf-8")
+    return path, share_delay_reading(table)

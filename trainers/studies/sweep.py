@@ -18,7 +18,8 @@ DIR gets:
                                        mean with a 95% bootstrap band over runs, one line per
                                        combination of the other swept fields
 
-Measures per run (kshare_torch.analysis.stats): early_gain and final_gain are the means over agents;
+Measures per run (`kshare_torch.analysis.stats.point_measures`): early_gain and final_gain
+are the means over agents;
 trials_to_plateau (and steps_to_plateau, in real steps) are summed over agents, with
 plateau_censored the agents that never reach their level (they count all their trials).
 A sweep has no case 1 reference, so each point's plateau level is its own: per agent 90% of
@@ -44,19 +45,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import pandas as pd
 
 from envs.maps import MapError
-from kshare_torch.analysis import stats
+from kshare_torch.analysis.stats import point_measures
 from kshare_torch.runs import FILES, is_complete, load_run
 from trainers.checkpoint import Checkpointing
-from trainers.config import ConfigError, ResolvedConfig, TrainConfig, config_dict
-from trainers.run import check_world, make_folder, train_many
+from trainers.config import ConfigError, ResolvedConfig, TrainConfig
+from trainers.folders import check_folder_path, check_world, make_folder
+from trainers.run import train_many
+from trainers.studies.common import matches
+from trainers.tracking import check_logger, log_run
 
 CSV = "sweep.csv"
-MEASURES = ("early_gain", "final_gain", "trials_to_plateau")
-"""The measures each figure shows (sweep.csv also has plateau_censored, steps_to_plateau)."""
 REFUSED = {
     "snapshot_trials": "a tuple of trials; give it as --snapshot-trials for every point",
     "dqn": "the DQN settings; the sweep trains the tabular learners only",
@@ -139,7 +140,6 @@ def _resolve(base: TrainConfig, values: dict[str, Any], where: str) -> ResolvedC
 def grid(base: TrainConfig, sets: Sequence[str]) -> list[Point]:
     """Every point of the grid, resolved and checked (a bad value: ConfigError naming it)."""
     parsed = parse_sets(sets)
-    base = base if type(base) is TrainConfig else _train_config(base)
     for name, options in parsed.items():  # name the one bad value, before the combinations
         for text, value in options:
             _resolve(base, {name: value}, f"{name}={text}")
@@ -149,12 +149,6 @@ def grid(base: TrainConfig, sets: Sequence[str]) -> list[Point]:
         where = ",".join(f"{n}={t}" for n, (t, _) in zip(parsed, combo, strict=True))
         points.append((values, _resolve(base, values, where)))
     return points
-
-
-def _train_config(cfg: TrainConfig) -> TrainConfig:
-    """The TrainConfig part of a subclass (such as the CLI's SweepCommand)."""
-    names = [f.name for f in dataclasses.fields(TrainConfig)]
-    return TrainConfig(**{n: getattr(cfg, n) for n in names})
 
 
 def _safe(text: str) -> str:
@@ -173,44 +167,6 @@ def folder_names(points: Sequence[Point]) -> list[str]:
             text = json.dumps(points[i][0], sort_keys=True, default=str)
             names[i] = f"{name}-{hashlib.sha1(text.encode()).hexdigest()[:8]}"
     return names
-
-
-def _expected(cfg: ResolvedConfig) -> dict:
-    """The config.json fields a run folder of this config holds (JSON-normalised)."""
-    out = config_dict(cfg)
-    out["agents"] = [[*s, *g] for s, g in cfg.specs]
-    out["groups"] = list(cfg.group_ids)
-    return json.loads(json.dumps(out))
-
-
-def _matches(folder: Path, cfg: ResolvedConfig) -> bool:
-    try:
-        stored = json.loads((folder / "config.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return all(stored.get(k) == v for k, v in _expected(cfg).items())
-
-
-def point_measures(folder: str | Path, levels: np.ndarray | None = None) -> pd.DataFrame:
-    """The per-run measures of one point's run folder (the columns of sweep.csv after the
-    swept fields). The plateau levels [agents] are the point's own (90% of its final gains,
-    see the module doc) unless `levels` is given (the share-delay study gives every arm of a
-    case the K = 1 arm's)."""
-    run = load_run(folder)
-    g = stats.gain_matrix(run.trials)
-    levels = stats.plateau_levels(g) if levels is None else levels
-    n, censored = stats.trials_to_plateau(g, levels)
-    steps = stats.steps_to_plateau(g, stats.metric_matrix(run.trials, "steps"), levels)[0]
-    return pd.DataFrame(
-        {
-            "run": np.sort(run.trials["run"].unique()),
-            "early_gain": stats.early_gain(g).mean(axis=1),
-            "final_gain": stats.final_gain(g).mean(axis=1),
-            "trials_to_plateau": n.sum(axis=1),
-            "plateau_censored": censored.sum(axis=1),
-            "steps_to_plateau": steps.sum(axis=1),
-        }
-    )
 
 
 def sweep(
@@ -232,18 +188,15 @@ def sweep(
         >>> sweep(TrainConfig(case=6, runs=4, trials=50), ["p=0.05,0.2", "eta=0.5,0.9"],
         ...       "/tmp/sweep", progress=False)  # doctest: +SKIP
     """
-    from trainers.tracking import check_logger, log_run
-
     check_logger(logger)
     out = Path(out)
     points = grid(base, sets)
     names = folder_names(points)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder; choose another path")
+    check_folder_path(out)
     folders = [out / name for name in names]
     done = [not force and is_complete(f) for f in folders]
     for folder, kept, (_, cfg) in zip(folders, done, points, strict=True):
-        if kept and not _matches(folder, cfg):
+        if kept and not matches(folder, cfg):
             raise ConfigError(
                 f"{folder}: holds a finished run with other settings; pass --force to "
                 "retrain it or choose another --out"
@@ -266,25 +219,17 @@ def sweep(
         )
     table = write_table(points, folders, out / CSV)
     for field in points[0][0]:
-        fig = sweep_figure(table, field, list(points[0][0]))
-        fig.savefig(out / f"sweep_{field}.png", dpi=110)
-        plt_close(fig)
+        save_figure(table, field, list(points[0][0]), out / f"sweep_{field}.png")
     for folder in folders:
         log_run(folder, logger, logger_dir, folder.name)
     return out
-
-
-def plt_close(fig) -> None:
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
 
 
 def write_table(points: Sequence[Point], folders: Sequence[Path], path: Path) -> pd.DataFrame:
     """sweep.csv: one row per point and run (swept fields first, then run and measures)."""
     frames = []
     for (values, _), folder in zip(points, folders, strict=True):
-        m = point_measures(folder)
+        m = point_measures(load_run(folder))
         for i, (k, v) in enumerate(values.items()):
             m.insert(i, k, "none" if v is None else v)
         m["folder"] = folder.name
@@ -294,10 +239,15 @@ def write_table(points: Sequence[Point], folders: Sequence[Path], path: Path) ->
     return table
 
 
-def sweep_figure(table: pd.DataFrame, field: str, swept: Sequence[str]):
-    """The three measures against `field`'s value: mean over runs with a 95% bootstrap band,
-    one line per combination of the other swept fields (`kshare_torch.report.figures.sweep_figure`,
-    which the report's sensitivity study shares)."""
-    from kshare_torch.report.figures import sweep_figure as draw
+def save_figure(table: pd.DataFrame, field: str, swept: Sequence[str], path: Path) -> None:
+    """sweep_{field}.png: the three measures against `field`'s value, mean over runs with a
+    95% bootstrap band, one line per combination of the other swept fields
+    (`kshare_torch.report.figures.sweep_figure`, which the sensitivity study shares)."""
+    # matplotlib loads only when a figure is drawn
+    import matplotlib.pyplot as plt
 
-    return draw(table, field, swept)
+    from kshare_torch.report.figures import sweep_figure
+
+    fig = sweep_figure(table, field, swept)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
