@@ -20,11 +20,13 @@ from kshare_torch.analysis.claims import case1_levels
 
 PLATEAU_CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
 """The cases of Fig. 8 (trials and real steps to plateau)."""
-FIG6_TRIAL_CASES = ("case3_trial", "case6_trial")
+TRIAL_MODE_CASES = (3, 6)
+"""The cases `kshare reproduce` also runs in trial mode."""
+MODE_PAIRS = tuple((f"case{c}", f"case{c}_trial") for c in TRIAL_MODE_CASES)
+"""The folders of the cases run in both modes: (step mode, trial mode)."""
+FIG6_TRIAL_CASES = tuple(trial for _, trial in MODE_PAIRS)
 """Fig. 6 is drawn from these trial-mode runs, where the imaginary steps are the learner's
 choice; in step mode their ratio to real steps is fixed near (1 - p) / p by construction."""
-MODE_PAIRS = (("case3", "case3_trial"), ("case6", "case6_trial"))
-"""The cases run in both modes: (step mode, trial mode)."""
 EARLY_SNAPSHOTS = (1, 3, 10)
 """Visit snapshots early enough that Fig. 13 shows the model being built from one, two or
 four sides, before the visits saturate: `kshare reproduce` records them on top of the usual

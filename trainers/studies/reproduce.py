@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from kshare_torch.analysis.cases import EARLY_SNAPSHOTS
+from kshare_torch.analysis.cases import EARLY_SNAPSHOTS, MODE_PAIRS, TRIAL_MODE_CASES
 from kshare_torch.report import render_report
 from kshare_torch.report.layout import OPTIMALITY_CSV, TIMINGS_JSON
 from kshare_torch.runs import is_complete
@@ -132,8 +132,8 @@ def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     base = study_base(cfg, cfg.runs, cfg.trials, snapshot_trials=reproduce_snapshots(cfg.trials))
     cases = {f"case{c}": dataclasses.replace(base, case=c) for c in range(1, 10)}
     if cfg.trial_mode:
-        for c in (3, 6):
-            cases[f"case{c}_trial"] = dataclasses.replace(base, case=c, mode="trial")
+        for c, (_, folder) in zip(TRIAL_MODE_CASES, MODE_PAIRS, strict=True):
+            cases[folder] = dataclasses.replace(base, case=c, mode="trial")
     return {name: c.resolved() for name, c in cases.items()}
 
 
