@@ -1,5 +1,5 @@
-"""The benchmark of issues 5 and 13: throughput, baselines, memory and scaling of the tabular
-trainer, and the fused CPU engine.
+"""The benchmark of the tabular learners: throughput, baselines, memory and scaling of the
+torch engine, and the fused CPU engine.
 
     python benchmarks/bench.py            # the full bench (a few minutes on the 2-core box)
     python benchmarks/bench.py --quick    # fewer R values, world sizes and ticks (~1 min)
@@ -24,7 +24,7 @@ Baselines:
 - B, `EnvBatch` below: the library's trainer with its real step driven through
   `PuddleWorldEnv.step` (TorchRL EnvBase) instead of the kernel; bitwise the same results.
 
-The fused engine (`trainers/fused/`, numba, CPU only; issue 13), section "fused": every
+The fused engine (`trainers/fused/`, numba, CPU only), section "fused": every
 tabular learner at each R, one thread, on the same window of ticks as the torch rows (the
 same warm-up, the same ticks). One window of the fused engine takes about a millisecond at
 R = 1, so it is repeated on fresh batches (seeds seed, seed + 1, ...) until the fused time
@@ -512,7 +512,7 @@ def report(res: dict[str, list[dict]], quick: bool, wall: float, device: str = "
     plain_best = {}
     for r in res["plain"]:
         plain_best[r["case"]] = max(plain_best.get(r["case"], 0.0), r["ups"])
-    add("## The issue-5 benchmark (`benchmarks/bench.py" + (" --quick" if quick else "") + "`)")
+    add("## The benchmark (`benchmarks/bench.py" + (" --quick" if quick else "") + "`)")
     add("")
     add(
         f"torch {torch.__version__}, 1 intra-op thread, {os.cpu_count()} cores shared with "
@@ -651,7 +651,7 @@ def report(res: dict[str, list[dict]], quick: bool, wall: float, device: str = "
 def report_fused(
     res: dict[str, list[dict]], plain_best: dict, quick: bool, device: str = "cpu"
 ) -> list[str]:
-    """The fused engine's section: its rows, threads, and the issue-13 targets."""
+    """The fused engine's section: its rows, threads, and its targets."""
     lines = ["", "### Fused engine (`trainers/fused/`, numba, CPU)", ""]
     add = lines.append
     if device != "cpu":
@@ -721,7 +721,7 @@ def report_fused(
                 f"{_fmt(two['ns_per_update'])} | {two['ups'] / one['ups']:.2f}x |"
             )
     add("")
-    add("### Fused engine against the targets (issue 13)")
+    add("### Fused engine against the targets")
     add("")
     add("| measure | value | target | met |")
     add("|---|---|---|---|")

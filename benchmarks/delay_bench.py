@@ -1,4 +1,4 @@
-"""The cost of sharing every K ticks (issue 14) in the fused and torch engines, as ratios
+"""The cost of sharing every K ticks in the fused and torch engines, as ratios
 measured in one run.
 
     python benchmarks/delay_bench.py [--runs 16] [--ticks 20000] [--torch-ticks 1500]

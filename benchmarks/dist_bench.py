@@ -1,4 +1,4 @@
-"""The cost of sharing across processes (issue 14), as ratios measured in one run.
+"""The cost of sharing the model across processes, as ratios measured in one run.
 
     python benchmarks/dist_bench.py [--rows 64] [--repeat 300]
 

@@ -1,11 +1,11 @@
-"""The DQN tick, today's code path against the new ones, in the same process (issue 17).
+"""The DQN tick of the first DQN trainer against today's paths, in the same process.
 
-Paths: today (the code before issue 17, its settings), new (the torch engine now, today's
-defaults), the fused engine with the settings before issue 17 (--dqn.optimizer adam
---dqn.target soft --dqn.n-step 1) and fused (today's defaults: the kernel ticks, the
-gradient steps run in torch).
+Paths: "today" (the first DQN trainer, the baseline below, with its settings), "new" (the
+torch engine now, today's defaults), the fused engine with the first trainer's settings
+(--dqn.optimizer adam --dqn.target soft --dqn.n-step 1) and "fused" (today's defaults: the
+kernel ticks, the gradient steps run in torch).
 
-    python benchmarks/dqn_bench.py                      # case 6, 4 runs (the issue's setting)
+    python benchmarks/dqn_bench.py                      # case 6, 4 runs (the case-6 DQN run)
     python benchmarks/dqn_bench.py --runs 1 --compile   # also time the compiled loss
     python benchmarks/dqn_bench.py --tail --runs 2 --trials 6 --step-cap 150
         # whole runs: finished agents dropped (compaction) against every network to the end
@@ -13,7 +13,7 @@ gradient steps run in torch).
         # the gradient step of adam / lazy-adam x soft / hard target, and the tick of
         # the defaults against lazy-adam (--dqn.optimizer lazy-adam)
 
-The baseline is the code as it was before issue 17 (`--baseline-rev`, default abdd9f9):
+The baseline is the first DQN trainer's code (`--baseline-rev`, default abdd9f9):
 kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
 as modules of their own, so every path runs side by side on one config. The batches start
 from the same config and walk nearly the same trajectory (the fused engine's exactly the
@@ -47,7 +47,8 @@ from trainers.engine import Batch  # noqa: E402
 from trainers.fused import FusedEngine  # noqa: E402
 
 BASELINE_REV = "abdd9f9"
-"""The last commit before issue 17's DQN changes."""
+"""The last commit of the first DQN trainer (before the lean gradient step and the fused engine's
+DQN path)."""
 
 
 def load_baseline(rev: str) -> types.ModuleType:
@@ -131,7 +132,7 @@ def update_parts(learner, sample, rounds: int, sync, calls: int = 50) -> dict[st
 
 
 UPDATE_VARIANTS = {
-    "adam, soft target (before issue 17)": dict(optimizer="adam", target="soft"),
+    "adam, soft target (the first trainer's)": dict(optimizer="adam", target="soft"),
     "lazy-adam, soft target": dict(optimizer="lazy-adam", target="soft"),
     "adam, hard target": dict(optimizer="adam", target="hard"),
     "lazy-adam, hard target (the default)": dict(optimizer="lazy-adam", target="hard"),
@@ -324,13 +325,13 @@ def main(argv=None) -> None:
     compiled = dataclasses.replace(cfg.dqn, compile=True)
     old_mod = load_baseline(args.baseline_rev)
 
-    # The settings before issue 17 (Adam, soft target, TD(0)): today's path knows no others.
+    # The first trainer's settings (Adam, soft target, TD(0)): its code knows no others.
     before = dataclasses.replace(cfg.dqn, optimizer="adam", target="soft", n_step=1)
     cfg_before = dataclasses.replace(cfg, dqn=before)
     batches = {"today": old_mod.DQNBatch(cfg_before), "new": DQNBatch(cfg)}
     if args.compile:  # --dqn.compile: the same trajectory here, the last bits may differ
         batches["new+compile"] = DQNBatch(dataclasses.replace(cfg, dqn=compiled))
-    # The fused engine with the settings before issue 17's (Adam, soft target, TD(0)), and
+    # The fused engine with the first trainer's settings (Adam, soft target, TD(0)), and
     # on the same config as "new" (the same trajectory, byte for byte).
     batches["fused, adam + soft + TD(0)"] = DQNBatch(cfg_before)
     batches["fused"] = DQNBatch(cfg)

@@ -1,4 +1,4 @@
-"""Baseline A of issue 5: the plain per-agent loop a researcher would write.
+"""Baseline A of the benchmark: the plain per-agent loop a researcher would write.
 
 NumPy arrays per agent, a Python loop over ticks and agents, numpy's `default_rng` for every
 draw, and a dense model: counts[S, 4, S] and one R_hat[S, 4, S] per reward kind. It runs the

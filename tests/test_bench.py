@@ -157,7 +157,7 @@ def test_fused_rows_are_produced_on_a_tiny_size():
             {"fused": rows + [duo], "plain": plain}, {6: plain[0]["ups"]}, quick=True
         )
     )
-    assert "### Fused engine against the targets (issue 13)" in text
+    assert "### Fused engine against the targets\n" in text
     assert "| case 6 at R = 1, fused vs the plain loop |" in text
     assert "| fused 2 threads vs 1 thread, case 6, R = 2 |" in text
     assert "| proposed, no sharing (3) | 1 | 8 | 20 | 2 |" in text
