@@ -2,7 +2,8 @@
 
 Every rule of the world lives in this file: how a move slips, what a wall or the edge does,
 what a puddle pays and when a trial ends. `transition` is the kernel; `PuddleWorldEnv._step`,
-the trainers and the true-MDP tools (`envs.mdp`) all read their rules from here.
+the trainers and the true-MDP tools (`envs.mdp`) all read their rules from here, and the
+fused engine compiles `world_step`, its twin of one agent, on the same tables.
 
 Coordinates: cell (x, y), 0-based, x to the right and y up; state index s = y * width + x.
 Actions: 0 up (+y), 1 down (-y), 2 left (-x), 3 right (+x).
@@ -11,6 +12,7 @@ Actions: 0 up (+y), 1 down (-y), 2 left (-x), 3 right (+x).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -171,18 +173,29 @@ def transition(
     return s_next, rewards, terminated
 
 
-def kernel_tables(world: World) -> tuple:
-    """`transition`'s tables for compiled code (trainers.fused), as numpy arrays on the CPU.
+class WorldTables(NamedTuple):
+    """`transition`'s tables for compiled code (`kernel_tables`), numpy arrays on the CPU."""
 
-    Returns (next_state [S, 4] int64, moved_direction [4, 3] int64, is_puddle [S] bool,
-    puddle_values [3] float32, thresholds [4] float32, goal_reward float32). The thresholds
-    are the ones `transition` compares a float32 uniform with (the comparison runs in
-    float32): intended / first side / second side for the slip, and the puddle levels.
-    """
+    next_state: np.ndarray
+    """[S, 4] int64, World.next_state."""
+    moved: np.ndarray
+    """[4, 3] int64, World.moved_direction: the direction of each action's three branches."""
+    is_puddle: np.ndarray
+    """[S] bool."""
+    puddle_values: np.ndarray
+    """[3] float32, PUDDLE_REWARDS."""
+    thresholds: np.ndarray
+    """[4] float32: the uniforms `transition` compares in float32: intended, intended plus
+    first side (the slip), then the two puddle levels."""
+    goal_reward: np.float32
+
+
+def kernel_tables(world: World) -> WorldTables:
+    """`transition`'s tables for `world_step` (the fused engine's world)."""
     p_intended, p_side, _ = world.slip_probs()
     low, mid, _ = PUDDLE_PROBS
     thresholds = np.array([p_intended, p_intended + p_side, low, low + mid], dtype=np.float32)
-    return (
+    return WorldTables(
         world.next_state.cpu().numpy().astype(np.int64),
         world.moved_direction.cpu().numpy().astype(np.int64),
         world.is_puddle.cpu().numpy().astype(np.bool_),
@@ -190,3 +203,23 @@ def kernel_tables(world: World) -> tuple:
         thresholds,
         np.float32(GOAL_REWARD),
     )
+
+
+def world_step(tables: WorldTables, x, a, goal, u_slip, u_puddle):
+    """`transition` for one agent on `kernel_tables(world)`: its twin, which the fused engine
+    compiles (`kshare_torch.compiled.world_step`). The same comparisons in float32 and the
+    same tables, so both give the same step for the same uniforms (tested).
+
+    Returns (s_next, goal reward, puddle reward, terminated): the rewards in REWARD_KINDS
+    order.
+    """
+    th = tables.thresholds
+    branch = (1 if u_slip >= th[0] else 0) + (1 if u_slip >= th[1] else 0)
+    s_next = tables.next_state[x, tables.moved[a, branch]]
+    terminated = s_next == goal
+    r_goal = tables.goal_reward if terminated else np.float32(0.0)
+    r_puddle = np.float32(0.0)
+    if tables.is_puddle[s_next]:
+        level = (1 if u_puddle >= th[2] else 0) + (1 if u_puddle >= th[3] else 0)
+        r_puddle = tables.puddle_values[level]
+    return s_next, r_goal, r_puddle, terminated

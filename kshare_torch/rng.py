@@ -20,29 +20,37 @@ from envs.world import N_DRAWS
 U_CHOICE, U_EXPLORE, U_ACTION, U_TIE, U_WORLD, U_MODEL = 0, 1, 2, 3, 4, 4 + N_DRAWS
 U_PLAN = U_MODEL + 1
 
-_MASK = 0xFFFFFFFF
-_MULT = 0x45D9F3B
-_TICK_SALT = 0x2545F491
-_PURPOSE_SALT = 0x68E31DA4
+MASK = 0xFFFFFFFF
+MULT = 0x45D9F3B
+TICK_SALT = 0x2545F491
+PURPOSE_SALT = 0x68E31DA4
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:
-    """Hash int64 values in [0, 2**32) to int64 values in [0, 2**32)."""
+    """Hash int64 values in [0, 2**32) to int64 values in [0, 2**32). Its twin of one value is
+    `mix32_int` (compiled: `kshare_torch.compiled.mix32_one`)."""
     x = x ^ (x >> 16)
-    x = (x * _MULT) & _MASK
+    x = (x * MULT) & MASK
     x = x ^ (x >> 16)
-    x = (x * _MULT) & _MASK
+    x = (x * MULT) & MASK
     return x ^ (x >> 16)
 
 
-def _mix_int(x: int) -> int:
-    """mix32 on a Python int, for scalars such as the tick (no tensor op per tick)."""
-    x &= _MASK
+def mix32_int(x: int) -> int:
+    """`mix32` of one integer: scalars such as the tick (no tensor op per tick), and, compiled,
+    every draw of the fused engine (`kshare_torch.compiled.mix32_one`)."""
+    x &= MASK
     x ^= x >> 16
-    x = (x * _MULT) & _MASK
+    x = (x * MULT) & MASK
     x ^= x >> 16
-    x = (x * _MULT) & _MASK
+    x = (x * MULT) & MASK
     return x ^ (x >> 16)
+
+
+def tick_salt(tick: int) -> int:
+    """The hash of a tick that every row's draws of that tick mix in (compiled twin:
+    `kshare_torch.compiled.tick_salt`)."""
+    return mix32_int(tick * TICK_SALT + 7)
 
 
 class Streams:
@@ -62,10 +70,10 @@ class Streams:
     """
 
     def __init__(self, seed: int, run: torch.Tensor, agent: torch.Tensor, n_purposes: int):
-        key = mix32(torch.full_like(run, _mix_int(seed)) ^ (run & _MASK))
-        self.key = mix32(key ^ (agent & _MASK))  # [N]
+        key = mix32(torch.full_like(run, mix32_int(seed)) ^ (run & MASK))
+        self.key = mix32(key ^ (agent & MASK))  # [N]
         purposes = torch.arange(n_purposes, device=run.device)
-        self.purpose_key = mix32((purposes * _PURPOSE_SALT + 1) & _MASK)  # [P]
+        self.purpose_key = mix32((purposes * PURPOSE_SALT + 1) & MASK)  # [P]
         self.n_purposes = n_purposes
 
     def uniforms(self, tick: int) -> torch.Tensor:
@@ -78,14 +86,13 @@ class Streams:
         """[n_ticks, n, P] uniforms of ticks tick..tick+n_ticks-1; block[i] == uniforms(tick+i).
 
         One call per block instead of per tick: the hash is ~25 tensor ops, so the trainer
-        draws many ticks at once (the values are the same element by element).
+        draws many ticks at once (the values are the same element by element; compiled twin:
+        `kshare_torch.compiled.uniforms_block`).
         key: [n] the rows' keys (a subset of `self.key`, which the trainer keeps per row);
         default every row's.
         """
         key = self.key if key is None else key
-        salts = torch.tensor(
-            [_mix_int((tick + i) * _TICK_SALT + 7) for i in range(n_ticks)], device=key.device
-        )
+        salts = torch.tensor([tick_salt(tick + i) for i in range(n_ticks)], device=key.device)
         base = mix32(key[None, :] ^ salts[:, None])  # [T, N]
         bits = mix32(base[:, :, None] ^ self.purpose_key)  # [T, N, P]
         return (bits >> 8).float() * (1.0 / (1 << 24))

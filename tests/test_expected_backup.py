@@ -6,7 +6,7 @@ import torch
 
 from envs.mdp import build_mdp, greedy_route, value_iteration
 from envs.world import World
-from kshare_torch.learners.registry import REGISTRY, plugin_name
+from kshare_torch.learners.registry import REGISTRY, name_of
 from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
 
@@ -25,7 +25,7 @@ def _pair(world, **kw):
 
 def test_the_expected_backup_is_registered_and_selected_by_the_config():
     cfg = TrainConfig(case=6, backup="expected").resolved()
-    assert plugin_name(cfg) == "kshare-expected" and cfg.engine == "fused"
+    assert name_of(cfg) == "kshare-expected" and cfg.engine == "fused"
     assert REGISTRY["kshare-expected"].engines == ("torch", "fused")
     assert type(Batch([cfg]).learner).__name__ == "ExpectedKShare"
 

@@ -286,7 +286,7 @@ def test_the_kernels_minibatches_equal_the_torch_engines(n_step):
         got = learner.sample_batch()
         learner.sampler = None
         expected = learner.sample_batch()
-        learner.sampler = engine._dqn_sample_batch
+        learner.sampler = learner.sample_in_kernel
         for name, a, b in zip("s a r s_next stop weight imaginary discount".split(), got,
                               expected, strict=True):  # fmt: skip
             assert torch.equal(a, b.expand_as(a)), (ticks, name)

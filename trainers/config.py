@@ -13,6 +13,9 @@ import kshare_torch
 from envs.agents import AgentSpec, parse_agents
 from kshare_torch.learners import registry
 
+LearnerName = Literal[registry.selectable()]
+"""The names `--learner` takes: the registry's (kshare_torch.learners.registry.REGISTRY)."""
+
 
 class ConfigError(ValueError):
     """A config value that cannot work; the message names the field and the fix."""
@@ -186,10 +189,11 @@ class TrainConfig:
 
     case: int | None = None
     """A paper case 1-9 (SPEC 2): sets learner, agents and groups unless those are given."""
-    learner: Literal["q", "dyna", "kshare", "dqn"] | None = None
-    """q: Q-learning; dyna: Dyna-Q; kshare: the proposed method (default: the case's, or kshare);
-    dqn: a Q-network per agent in place of the Q-table (docs/dqn.md): with case 1 neural
-    Q-learning (p = 1, no model), with cases 3-9 the proposed method's model and groups."""
+    learner: LearnerName | None = None
+    """The learner (default: the case's, or kshare): q Q-learning, dyna Dyna-Q, kshare the
+    proposed method, dqn a Q-network per agent in place of the Q-table (docs/dqn.md; with case
+    1 neural Q-learning without a model, with cases 3-9 the proposed method's model and
+    groups); every name of kshare_torch.learners.registry.REGISTRY."""
     agents: str | None = None
     """Agent set (table1, case7, case8, case9) or 'sx,sy:gx,gy;...' (default: the case's)."""
     groups: str | None = None
@@ -225,14 +229,14 @@ class TrainConfig:
     planning_steps: int = 10
     """Dyna-Q's planning updates per real step."""
     share_every: int = 1
-    """K: ticks between the exchanges of a group's model (issue 14). An agent's own real
+    """K: ticks between the exchanges of a group's model. An agent's own real
     observations enter its view at once, the other members' at the next exchange, every K
     ticks (kshare_torch/model/delay.py); 1 is the paper's reading (every tick). K > 1 needs the
     slot model; both engines run it, byte-identically."""
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
-    paper's wording) or expected (the expectation over P_hat; kshare_torch/learners/expected.py;
-    both engines with the slot model, the torch engine with the dense one)."""
+    paper's wording) or expected (the expectation over P_hat; kshare_torch/learners/
+    expected.py; both engines with the slot model, the torch engine with the dense one)."""
     alpha_schedule: Literal["constant", "visits"] = "constant"
     """The step size of the Q updates of Q-learning and the proposed method (real and
     imaginary; SPEC 3 leaves it open, Table 3 gives alpha = 0.5): constant (alpha, the
@@ -260,8 +264,8 @@ class TrainConfig:
     """Torch device: cpu or cuda."""
     engine: Literal["auto", "torch", "fused"] = "auto"
     """fused: the compiled CPU engine (trainers/fused/; bitwise the same results as torch,
-    many ticks per call); torch: the tensor engine (CUDA, DQN); auto: fused for the tabular
-    learners on the CPU, else torch."""
+    many ticks per call); torch: the tensor engine (CUDA, every learner); auto: fused wherever
+    it runs the config (on the CPU), else torch."""
     dqn: DQNSettings = DQNSettings()
     """The Q-network learner's own settings; used with --learner dqn only."""
 
@@ -274,17 +278,22 @@ class TrainConfig:
                 raise ConfigError(f"--case {self.case}: unknown case; choose one of 1-9")
             preset = CASES[self.case]
         learner = self.learner or preset.get("learner", "kshare")
+        if learner not in registry.REGISTRY:
+            raise ConfigError(
+                f"--learner {learner}: unknown; choose one of {', '.join(registry.selectable())}"
+            )
         p = self.p
-        if learner == "dqn":
-            base = preset.get("learner", "kshare")
-            if base == "dyna":
+        stands_in_for = registry.info_of(learner).stands_in_for
+        if stands_in_for and self.case is not None:
+            base = preset["learner"]
+            if base not in stands_in_for:
+                info = registry.info_of(learner)
                 raise ConfigError(
-                    f"--case {self.case} --learner dqn: Dyna-Q has no DQN variant here (the "
-                    "network learns from replay, not from planning sweeps); use --case 1 for "
-                    "neural Q-learning without a model, or a case 3-9 for the shared model"
+                    f"--case {self.case} --learner {learner}: {registry.info_of(base).description}"
+                    f" has no {info.description} variant here ({info.stands_in_hint})"
                 )
-            if base == "q":
-                p = 1.0  # case 1: Q-learning, real steps only, no model
+            if not registry.info_of(base).imagines:
+                p = 1.0  # the case's learner has no model: real steps only
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
         fields.update(
             learner=learner,
@@ -297,7 +306,8 @@ class TrainConfig:
     def label(self) -> str:
         if self.case is None:
             return f"{self.learner}"
-        return f"case{self.case}" + ("-dqn" if self.learner == "dqn" else "")
+        suffix = registry.info_of(self.learner).label if self.learner else ""
+        return f"case{self.case}{suffix}"
 
 
 @dataclass(frozen=True)
@@ -312,7 +322,7 @@ class ResolvedConfig(TrainConfig):
     TrainConfig and resolve that for one).
     """
 
-    learner: Literal["q", "dyna", "kshare", "dqn"] = "kshare"
+    learner: LearnerName = "kshare"
     """As TrainConfig's, never None here."""
     agents: str = "table1"
     """As TrainConfig's, never None here (`specs` holds them parsed)."""
@@ -326,48 +336,52 @@ class ResolvedConfig(TrainConfig):
     def __post_init__(self) -> None:
         if self.backup not in ("sample", "expected"):
             raise ConfigError(f"--backup {self.backup!r}: choose sample or expected")
-        if self.backup == "expected" and self.learner != "kshare":
+        if self.backup != "sample" and (self.learner, self.backup) not in registry.READINGS:
+            takes = [k for k, b in registry.READINGS if b == self.backup]
             raise ConfigError(
-                f"--backup expected --learner {self.learner}: the expected backup is a reading "
-                "of the proposed method's imaginary update; use --learner kshare"
+                f"--backup {self.backup} --learner {self.learner}: the {self.backup} backup is a "
+                "reading of the proposed method's imaginary update; use --learner "
+                + " or ".join(takes)
             )
+        info = registry.info(self)
         if self.alpha_schedule not in ("constant", "visits"):
             raise ConfigError(
                 f"--alpha-schedule {self.alpha_schedule!r}: choose constant or visits"
             )
-        if self.alpha_schedule == "visits" and self.learner not in ("q", "kshare"):
+        if self.alpha_schedule not in info.step_sizes:
+            takes = [k for k in registry.selectable()
+                     if self.alpha_schedule in registry.info_of(k).step_sizes]  # fmt: skip
             raise ConfigError(
-                f"--alpha-schedule visits --learner {self.learner}: the decaying step size is "
-                "a reading of Q-learning's and the proposed method's update; use --learner "
-                "q or kshare"
+                f"--alpha-schedule {self.alpha_schedule} --learner {self.learner}: the decaying "
+                "step size is a reading of Q-learning's and the proposed method's update; use "
+                "--learner " + " or ".join(takes)
             )
         if not 0 < self.alpha_power <= 1:
             raise ConfigError(f"--alpha-power {self.alpha_power}: must be in (0, 1]")
-        if self.q_snapshot_trials and self.learner == "dqn":
+        if self.q_snapshot_trials and not info.snapshots:
             raise ConfigError(
                 "--q-snapshot-trials: Q snapshots are of the tabular learners' tables; "
-                "leave it empty with --learner dqn"
+                f"leave it empty with --learner {self.learner}"
             )
         if not all(1 <= t <= self.trials for t in self.q_snapshot_trials):
             raise ConfigError(
                 f"--q-snapshot-trials {self.q_snapshot_trials}: each must be in 1..{self.trials}"
             )
         object.__setattr__(self, "q_snapshot_trials", tuple(sorted(set(self.q_snapshot_trials))))
-        name = registry.plugin_name(self)
-        engine = self.engine
         if self.share_every != 1:
             raise_failed(
                 [
                     (self.share_every >= 1, f"--share-every {self.share_every}: must be >= 1"),
                     (
-                        self.learner == "kshare",
+                        registry.info_of(self.learner).shares_late,
                         f"--share-every {self.share_every} --learner {self.learner}: the period "
                         "applies to the proposed method's shared model (--learner kshare)",
                     ),
                     (
-                        self.backup == "sample",
-                        f"--share-every {self.share_every} --backup expected: the expected "
-                        "backup reads the exchanged model only; use --backup sample",
+                        info.shares_late,
+                        f"--share-every {self.share_every} --backup {self.backup}: the "
+                        f"{self.backup} backup reads the exchanged model only; use --backup "
+                        "sample",
                     ),
                     (
                         self.model == "slot",
@@ -376,23 +390,18 @@ class ResolvedConfig(TrainConfig):
                     ),
                 ]
             )
-        if name == "kshare-expected" and self.model == "dense":
-            if engine == "fused":
-                raise ConfigError(
-                    "--engine fused --backup expected --model dense: the fused engine runs the "
-                    "expected backup with the slot model; use --model slot or --engine torch"
-                )
-            engine = "torch" if engine == "auto" else engine
-        why = dqn_fused_reason(self.dqn) if name == "dqn" else None
-        if why:
-            if engine == "fused":
-                raise ConfigError(f"--engine fused --learner dqn: {why}; use --engine torch")
-            engine = "torch" if engine == "auto" else engine
-        object.__setattr__(self, "engine", resolve_engine(engine, name, self.device))
-        if self.mode not in registry.REGISTRY[name].modes:
+        if self.model not in info.models:
+            raise ConfigError(
+                f"--model {self.model}: the {self.learner} learner uses the "
+                f"{' or '.join(info.models)} model; use --model {info.models[0]}"
+            )
+        if info.settings:
+            getattr(self, info.settings).validate()
+        object.__setattr__(self, "engine", self._engine())
+        if self.mode not in info.modes:
             raise ConfigError(
                 f"--mode {self.mode}: the {self.learner} learner runs "
-                f"{' or '.join(registry.REGISTRY[name].modes)} mode only; use --mode step"
+                f"{' or '.join(info.modes)} mode only; use --mode step"
             )
         if not self.snapshot_trials:
             object.__setattr__(self, "snapshot_trials", default_snapshots(self.trials))
@@ -403,19 +412,22 @@ class ResolvedConfig(TrainConfig):
                 (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
             ]
         )
-        if self.learner == "dqn":
-            raise_failed(
-                [
-                    (
-                        self.model == "slot",
-                        f"--model {self.model}: the DQN learner uses the slot "
-                        "model; use --model slot",
-                    ),
-                ]
-            )
-            self.dqn.validate()
         object.__setattr__(self, "specs", specs)
         object.__setattr__(self, "group_ids", group_ids)
+
+    def _engine(self) -> str:
+        """The engine that runs: `auto` is the fused engine wherever it runs the config
+        (`registry.fused_reason`), else torch."""
+        if self.engine not in ("auto", "torch", "fused"):
+            raise ConfigError(f"--engine {self.engine!r}: choose auto, torch or fused")
+        if self.engine == "torch":
+            return "torch"
+        why = registry.fused_reason(self)
+        if why and self.engine == "fused":
+            on_cpu = self.device.startswith("cpu")
+            flag = f"--learner {self.learner}" if on_cpu else f"--device {self.device}"
+            raise ConfigError(f"--engine fused {flag}: {why}; use --engine torch")
+        return "torch" if why else "fused"
 
     def resolved(self) -> ResolvedConfig:
         return self
@@ -451,39 +463,6 @@ def dqn_config(**fields) -> ResolvedConfig:
     if net:
         fields["dqn"] = dataclasses.replace(fields.get("dqn", DQNSettings()), **net)
     return TrainConfig(**{"learner": "dqn", **fields}).resolved()
-
-
-def dqn_fused_reason(d: DQNSettings) -> str | None:
-    """Why the fused engine cannot run these DQN settings, or None: it runs one-hot networks
-    with at most one hidden layer, trained from replay."""
-    if d.encoding != "onehot" or len(d.hidden) > 1:
-        return "the fused engine runs one-hot DQN networks with at most one hidden layer"
-    if d.train != "replay":
-        return "the fused engine runs DQN trained from replay (--dqn.train replay)"
-    return None
-
-
-def resolve_engine(engine: str, learner: str, device: str) -> str:
-    """The engine that runs: auto is fused for the learners it runs (kshare_torch.learners.registry.REGISTRY)
-    on the CPU, else torch. learner: the registry name (`registry.plugin_name`)."""
-    on_cpu = device == "cpu"
-    fused = "fused" in registry.REGISTRY[learner].engines
-    if engine not in ("auto", "torch", "fused"):
-        raise ConfigError(f"--engine {engine!r}: choose auto, torch or fused")
-    if engine == "auto":
-        return "fused" if on_cpu and fused else "torch"
-    if engine == "fused" and not fused:
-        names = ", ".join(k for k, v in registry.REGISTRY.items() if "fused" in v.engines)
-        raise ConfigError(
-            f"--engine fused --learner {learner}: the fused engine runs the tabular learners "
-            f"({names}); use --engine torch or auto"
-        )
-    if engine == "fused" and not on_cpu:
-        raise ConfigError(
-            f"--engine fused --device {device}: the fused engine runs on the "
-            "CPU; use --engine torch (or auto) on CUDA"
-        )
-    return engine
 
 
 def raise_failed(checks: list[tuple[bool, str]]) -> None:
@@ -580,9 +559,9 @@ def config_dict(cfg: TrainConfig) -> dict:
     out["dqn"] = dataclasses.asdict(cfg.dqn)
     out["snapshot_trials"] = list(cfg.snapshot_trials)
     out["q_snapshot_trials"] = list(cfg.q_snapshot_trials)
-    if cfg.learner == "dqn":
+    if registry.info(cfg).settings == "dqn":
         out["dqn"]["hidden"] = list(cfg.dqn.hidden)
-    else:
+    else:  # the other learners ignore them
         del out["dqn"]
     return out
 

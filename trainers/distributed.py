@@ -58,7 +58,7 @@ def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
 
 def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
     """ConfigError unless `cfg` can run in `nprocs` processes."""
-    name = registry.plugin_name(cfg)
+    name = registry.name_of(cfg)
     if nprocs < 1:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
     if name not in DISTRIBUTABLE:

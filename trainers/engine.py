@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDict
 
 from envs import World, agent_tensors, load_map, transition, validate_agents
-from envs.world import N_DRAWS
+from envs.world import N_DRAWS, REWARD_KINDS
 from kshare_torch.learners import registry
 from kshare_torch.learners.base import Step, epsilon_greedy
 from kshare_torch.model.exchange import Local
@@ -45,6 +45,9 @@ from trainers.config import ConfigError, ResolvedConfig
 
 METRICS = ("steps", "return", "puddle_hits", "reached_goal", "imaginary_steps", "coverage")
 """Columns of the per-trial record, in trials.csv order after run, agent, trial."""
+STEPS, RETURN, PUDDLE_HITS, REACHED_GOAL, IMAGINARY_STEPS, COVERAGE = range(len(METRICS))
+"""The columns' indices (both engines write the record by these names)."""
+_PUDDLE = REWARD_KINDS.index("puddle")
 
 BATCH_FIELDS = (
     "learner",
@@ -66,8 +69,8 @@ BATCH_FIELDS = (
     "engine",
 )
 """Fields that must agree for configs to share one batch; the others may differ per row.
-"learner" agrees by family (kshare_torch.learners.registry.REGISTRY): Q-learning rows join the proposed
-method's batch as rows that never imagine."""
+"learner" agrees by family (kshare_torch.learners.registry.REGISTRY): Q-learning rows join
+the proposed method's batch as rows that never imagine."""
 
 ROW_KEYS = (
     # What a row is (constant): batch row, config-given settings, indices into the tables.
@@ -116,10 +119,12 @@ CHECKPOINT_FORMAT = 2
 
 
 def batch_key(cfg: ResolvedConfig) -> tuple:
-    family = registry.info(cfg).family
-    key = (family,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
-    # A DQN config trains alone: its networks' settings and its runs are one batch.
-    return key + ((cfg.dqn, cfg.first_run, cfg.runs, cfg.agents, cfg.p) if family == "dqn" else ())
+    """Configs with equal keys share one batch (one tensor program)."""
+    info = registry.info(cfg)
+    key = (info.family,) + tuple(getattr(cfg, f) for f in BATCH_FIELDS[1:])
+    # A learner that trains alone (the DQN learner: its networks' settings and its runs are
+    # one stack of networks) batches a config only with its equals.
+    return key + ((cfg,) if info.trains_alone else ())
 
 
 @dataclass
@@ -215,6 +220,8 @@ class Batch:
         self.visit_bases = ((row[:, None] * self.n_bands + band) * S).reshape(-1)
         self._one = torch.ones((), dtype=torch.long, device=dev)
 
+        self.info = registry.info(base)
+        """The batch's learner in the registry (kshare_torch.learners.registry.LearnerInfo)."""
         self.learner = registry.make(self)
         n_purposes = U_PLAN + self.learner.extra_purposes
         self.streams = Streams(base.seed, t["run"], t["agent"], n_purposes)
@@ -360,12 +367,15 @@ class Batch:
         return self._u_block[1][self.tick - t0]
 
     def step(self) -> None:
-        """Advance every active agent by one step (real or imaginary)."""
+        """Advance every active agent by one step (real or imaginary): parts 1-7 of the module
+        docstring, numbered as in the fused engine's kernel (trainers/fused/kernel.py)."""
         cfg, st, learner = self.cfg, self.state, self.learner
+        # 1. the rows' draws of this tick
         u = self._uniforms()
         self.tick += 1
         active, s, row_base = st["active"], st["s"], st["row_base"]
         trial_mode = st["trial_mode"]
+        # 2. real or imaginary
         if learner.imagines:
             # p is 1 for rows without a model (u < 1 always), so they are always real.
             choice = u[:, U_CHOICE] < st["p"]
@@ -377,6 +387,7 @@ class Batch:
             real_act = active & real
         else:
             real, x, real_act = None, s, active
+        # 3. epsilon-greedy on the learner's values
         rx = row_base + x  # the row-state index into the learner's [N * S, 4] values
         a = epsilon_greedy(
             learner.values(st, x, rx),
@@ -386,34 +397,39 @@ class Batch:
             learner.epsilon(st),
         )
         qi = rx * 4 + a  # the flat index of Q(x, a) in each row's table
+        # 4. the world's step (every row; the imaginary rows' results go unused) ...
         s_real, rewards, term = self.world_step(x, a, u[:, U_WORLD : U_WORLD + N_DRAWS])
         r_real = rewards.sum(1)
         own_u = u[:, U_PLAN:]
         acc = st["trial_acc"]
         if learner.imagines:
             imag = active & ~real
+            # ... and the model's
             dream = learner.imagine(st, qi, u[:, U_MODEL])
             sample = dream[0]
             stop_im = self.known_goal[row_base + sample.s_next]
             imag_ok = imag & sample.observed
             step = Step(x, a, qi, real, real_act, s_real, rewards, r_real, term, own_u,
                         imag_ok, dream, stop_im)  # fmt: skip
+            # 5. the learner's updates; 6. the real transitions, for the model
             learner.learn(st, step)
             learner.observe(st, step)
-            # Rollouts end at a known own goal, an unobserved pair, or after the horizon.
+            # 7. rollouts end at a known own goal, an unobserved pair, or after the horizon
             length = torch.where(imag_ok, im_len + 1, 0)
             rollout_end = imag & (~sample.observed | stop_im | (length >= st["horizon"]))
             st["im_len"] = torch.where(imag, torch.where(rollout_end, 0, length), im_len)
             st["im_s"] = torch.where(imag_ok, sample.s_next, im_s)
-            acc[:, 4] += imag_ok
+            acc[:, IMAGINARY_STEPS] += imag_ok
             st["imag_steps"] += imag_ok
         else:
             step = Step(x, a, qi, real, real_act, s_real, rewards, r_real, term, own_u)
+            # 5. the learner's updates (and its planning); 6. the real transitions
             planned = learner.learn(st, step)
             learner.observe(st, step)
             if planned is not None:
-                acc[:, 4] += planned
+                acc[:, IMAGINARY_STEPS] += planned
                 st["imag_steps"] += planned
+        # 7. known goals, visits, the trials' records
         self.known_goal[
             torch.where(real_act & term, row_base + s_real, self.known_goal.shape[0] - 1)
         ] = True
@@ -425,12 +441,12 @@ class Batch:
         )
         st["real_steps"] += real_act
 
-        acc[:, 0] += real_act
-        acc[:, 1] += torch.where(real_act, r_real, 0.0)
-        acc[:, 2] += real_act & (rewards[:, 1] != 0)
-        acc[:, 3] = term
-        acc[:, 5] = learner.coverage(st)
-        ended = real_act & (term | (acc[:, 0] >= cfg.step_cap))
+        acc[:, STEPS] += real_act
+        acc[:, RETURN] += torch.where(real_act, r_real, 0.0)
+        acc[:, PUDDLE_HITS] += real_act & (rewards[:, _PUDDLE] != 0)
+        acc[:, REACHED_GOAL] = term
+        acc[:, COVERAGE] = learner.coverage(st)
+        ended = real_act & (term | (acc[:, STEPS] >= cfg.step_cap))
         # Every row writes its record; rows whose trial goes on write to the dummy column.
         row_trials, trials_done = st["row_trials"], st["trials_done"]
         self.metrics.view(-1, len(METRICS)).index_copy_(
@@ -484,7 +500,7 @@ class Batch:
         learner's. The random streams are counter based, so the tick is their whole state."""
         return {
             "format": CHECKPOINT_FORMAT,
-            "learner": registry.plugin_name(self.cfg),
+            "learner": registry.name_of(self.cfg),
             "tick": self.tick,
             "rows": {k: v.cpu() for k, v in self._every_row().items()},  # every row
             "tables": {
@@ -498,7 +514,7 @@ class Batch:
     def load_state_dict(self, state: dict) -> None:
         """Load `state_dict` output into a batch built from the same configs; ConfigError
         (one line) when it was written by another version or does not fit."""
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != registry.plugin_name(
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("learner") != registry.name_of(
             self.cfg
         ):
             raise ConfigError("was written by another version or learner of kshare_torch")

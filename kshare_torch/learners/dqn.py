@@ -1,4 +1,4 @@
-"""The DQN learner (issue #7): neural Q-learning with the shared environment model.
+"""The DQN learner: neural Q-learning with the shared environment model.
 
 The engine's tick with a Q-network per agent in place of the table (step mode):
 - acting: epsilon-greedy on the agent's own network (epsilon falls from 1 over the first
@@ -22,12 +22,31 @@ have in the whole stack: the results are those of training every network to the 
 
 from __future__ import annotations
 
-import torch
+from typing import NamedTuple
 
+import numpy as np
+import torch
+from numba import njit
+
+from kshare_torch.compiled import numpy_view, piece, uniforms_block
+from kshare_torch.learners import base, kshare
 from kshare_torch.learners.base import Learner, Step
 from kshare_torch.learners.kshare import KShare
 from kshare_torch.model.counts import load_tables
-from kshare_torch.nets.qnet import AgentRing, BatchedQNet, DQNLearner, keep_layout
+from kshare_torch.nets.qnet import (
+    AgentRing,
+    BatchedQNet,
+    DQNLearner,
+    NetTables,
+    RingTables,
+    fixed_order,
+    keep_layout,
+    net_tables,
+    net_values,
+    ring_add,
+    ring_take,
+    ring_tables,
+)
 from kshare_torch.rng import Streams
 
 # The minibatch streams are keyed by the gradient step; a salted seed keeps them apart.
@@ -38,6 +57,7 @@ RING_TABLES = ("s", "a", "s_next", "r", "stop", "count")
 class DQN(KShare):
     def __init__(self, batch):
         Learner.__init__(self, batch)  # no Q-table: the networks are the values
+        self.n_rows = batch.n_rows
         cfg, dev, net_cfg = batch.cfg, batch.device, batch.cfg.dqn
         self.n_states = batch.n_states
         N, S = batch.n_rows, batch.n_states
@@ -80,8 +100,9 @@ class DQN(KShare):
         self.p_row = torch.full((N,), float(cfg.p), device=dev)  # every DQN row's p (one config)
         self.dropped_warm = False  # a dropped network held `warmup` transitions (see train_step)
         self.done = torch.zeros(N, dtype=torch.bool, device=dev)  # rows that finished
-        # The fused engine draws the minibatches in its kernel (the same values).
+        # The fused engine draws the minibatches in compiled code (`sample_in_kernel`).
         self.sampler = None
+        self._rings = None
 
     def _all_rows(self, state) -> bool:
         """Every row acts and every network is held: row i is network i (no indexing)."""
@@ -213,10 +234,6 @@ class DQN(KShare):
         weight = enough & (use_imag | (real_size[:, None] > 0))
         return s, a, r, s_next, stop, weight, use_imag, discount
 
-    @property
-    def n_rows(self) -> int:
-        return self.slot.shape[0] - 1
-
     def train_step(self) -> None:
         if not self.held.shape[0]:
             self.dqn.steps += 1
@@ -316,3 +333,150 @@ class DQN(KShare):
 
     def summary(self) -> dict:
         return {"gradient_steps": self.dqn.steps}
+
+    # --- the fused engine: the kernel acts and fills the rings, the gradient steps run here
+
+    @staticmethod
+    def fused_reason(cfg) -> str | None:
+        d = cfg.dqn
+        if not fixed_order(d.encoding, len(d.hidden)):
+            return "the fused engine runs one-hot DQN networks with at most one hidden layer"
+        if d.train != "replay":
+            return "the fused engine runs DQN trained from replay (--dqn.train replay)"
+        return None
+
+    def kernel_tables(self, state, tick: int) -> DQNTables:
+        cfg = self.cfg
+        self._rings = ring_tables(self.real_ring), ring_tables(self.imag_ring)
+        self.sampler = self.sample_in_kernel
+        return DQNTables(
+            net_tables(self.dqn.net, self.slot),
+            *self._rings,
+            self.model_tables(state, tick),
+            numpy_view(state["uses_model"]),
+            np.float32(1 - cfg.epsilon),
+            np.float32(cfg.dqn.explore_trials),
+            np.float32(cfg.dqn.reward_scale),
+        )
+
+    def kernel_ticks(self, tick: int, n_ticks: int) -> int:
+        # Up to the next training tick: the gradient steps run between kernel calls.
+        every = self.cfg.dqn.train_every
+        return min(n_ticks, every - tick % every)
+
+    def after_kernel(self, state, call) -> bool:
+        """`after_tick` for a kernel call: the networks of the rows that did their last trial
+        are frozen and dropped (none of them changed since: no gradient step runs inside a
+        call), then the gradient steps if the call ended on a training tick in which a row
+        acted, as the torch engine's tick does. True: the stack was copied."""
+        rows = call.finished.nonzero()[:, 0]
+        copied = False
+        if rows.numel():
+            held = self.held.shape[0]
+            self._freeze(rows)
+            self._drop(rows)
+            copied = self.held.shape[0] != held
+        every = self.cfg.dqn.train_every
+        if call.tick % every == 0 and call.acted_at_end:
+            for _ in range(self.cfg.dqn.updates):
+                self.train_step()
+        return copied
+
+    def sample_in_kernel(self) -> tuple[torch.Tensor, ...]:
+        """`sample_batch`, computed in compiled code (the same values; tests/test_fused.py):
+        the uniforms by `uniforms_block`, the ring entries and n-step sums by
+        `sample_minibatch`."""
+        d = self.cfg.dqn
+        held = self.held.numpy()
+        streams = self.batch_streams
+        u = uniforms_block(streams.key.numpy()[held], streams.purpose_key.numpy(), self.dqn.steps, 1)
+        M, B = held.shape[0], d.batch_size
+        out = (
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.float32),
+            np.empty((M, B), np.int64),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.bool_),
+            np.empty((M, B), np.float32),
+        )
+        gamma = np.float32(self.dqn.gamma.item())
+        sample_minibatch(
+            held, u[0], numpy_view(self.p_row), B, d.warmup, d.n_step, gamma, *self._rings, out
+        )
+        return tuple(torch.from_numpy(x) for x in out)
+
+
+# --- the compiled pieces (the fused engine's kernel, trainers/fused/kernel.py) ---------------
+
+
+class DQNTables(NamedTuple):
+    """`DQN.kernel_tables()`: the networks, the replay rings and the group model."""
+
+    net: NetTables
+    real_ring: RingTables
+    imag_ring: RingTables
+    model: NamedTuple
+    """NoModel (p = 1) or SlotTables."""
+    uses_model: np.ndarray
+    eps_fall: np.float32
+    """1 - epsilon: epsilon's fall over the first trials."""
+    explore: np.float32
+    """`--dqn.explore-trials`."""
+    scale: np.float32
+    """`--dqn.reward-scale`."""
+
+
+base.imagines.register(DQNTables)(kshare.group_model_imagines)
+base.imagine.register(DQNTables)(kshare.group_model_imagine)
+base.observe.register(DQNTables)(kshare.group_model_observe)
+base.tick_end.register(DQNTables)(kshare.group_model_tick_end)
+base.coverage.register(DQNTables)(kshare.group_model_coverage)
+base.scratch.register(DQNTables)(kshare.group_model_scratch)
+
+
+@base.values.register(DQNTables)
+@piece
+def _values(L, n, x, out):
+    net_values(L.net, n, x, out)
+
+
+@base.epsilon.register(DQNTables)
+@piece
+def _epsilon(L, n, trials_done, eps):
+    """`DQN.epsilon`: from 1 down to epsilon over the first explore_trials trials."""
+    if L.explore > 0:
+        return max(np.float32(1.0) - L.eps_fall * np.float32(trials_done) / L.explore, eps)
+    return eps
+
+
+@base.learn.register(DQNTables)
+@piece
+def _learn(L, n, real, x, a, qi, reward, s_next, stop, base_hash, purpose_key, known_goal):
+    """`DQN.learn` of row n: its transition into the real or the imaginary ring."""
+    ring = L.real_ring if real else L.imag_ring
+    ring_add(ring, n, x, a, reward * L.scale, s_next, stop)
+    return 0
+
+
+@njit(cache=True)
+def sample_minibatch(held, u, p_row, batch, warmup, steps, gamma, real_ring, imag_ring, out):
+    """`DQN.sample_batch` of the held networks (rows `held`) from this step's uniforms
+    u [M, 2B] (`Streams.uniforms_block`): the ring entries, imaginary w.p. 1 - p."""
+    real_cap, imag_cap = real_ring.capacity, imag_ring.capacity
+    for i in range(held.shape[0]):
+        n = held[i]
+        real_size = min(real_ring.count[n], real_cap)
+        imag_size = min(imag_ring.count[n], imag_cap)
+        enough = real_size + imag_size >= max(warmup, 1)
+        for b in range(batch):
+            imag = u[i, batch + b] >= p_row[n] and imag_size > 0
+            if imag:
+                k = min(int(u[i, b] * np.float32(imag_size)), imag_cap - 1)
+                ring_take(imag_ring, n, k, steps, gamma, out, i, b)
+            else:
+                k = min(int(u[i, b] * np.float32(real_size)), real_cap - 1)
+                ring_take(real_ring, n, k, steps, gamma, out, i, b)
+            out[5][i, b] = enough and (imag or real_size > 0)
+            out[6][i, b] = imag

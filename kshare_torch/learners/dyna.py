@@ -1,12 +1,21 @@
 """Dyna-Q (the paper's baseline, SPEC 3): Q-learning plus n planning updates per real step,
-drawn uniformly from the agent's own visited pairs (its last observation of each)."""
+drawn uniformly from the agent's own visited pairs (its last observation of each).
+
+Both engines: `DynaQ` (torch) and the compiled pieces for `DynaTables` below."""
 
 from __future__ import annotations
 
-import torch
+from typing import NamedTuple
 
-from kshare_torch.learners.base import N_ACTIONS, QTable, Step, q_update_flat
+import numpy as np
+import torch
+from numba import njit
+
+from kshare_torch.compiled import numpy_view, piece, uniform
+from kshare_torch.learners import base
+from kshare_torch.learners.base import N_ACTIONS, QTable, QTables, Step
 from kshare_torch.model.counts import load_tables
+from kshare_torch.rng import U_PLAN
 
 
 class DynaQ(QTable):
@@ -17,36 +26,24 @@ class DynaQ(QTable):
         self.model = LastObservationModel(batch.n_rows, batch.n_states, batch.device)
 
     def learn(self, state, step: Step) -> torch.Tensor:
-        """The real update, then n planning updates from visited pairs.
+        """The real update, then n planning updates from visited pairs (compiled twin:
+        `_learn`).
 
         Only acting rows plan, and each has at least the pair just observed, so every
         planning update of an acting row is valid: the counters move by n at once.
         The draws of all n updates depend on u only, so they are gathered together; the
         Q updates themselves stay sequential.
         """
-        cfg, n = self.cfg, self.cfg.planning_steps
-        row_base, real_act = state["row_base"], step.real_act
-        q_update_flat(
-            self.q,
-            step.qi,
-            step.r_real,
-            row_base + step.s_real,
-            step.term,
-            real_act,
-            cfg.alpha,
-            cfg.gamma,
-        )
+        n, real_act = self.cfg.planning_steps, step.real_act
+        self.update(step.qi, self.target(state, step.r_real, step.s_real, step.term, step), real_act)
         rows = state["row"]
         self.model.observe(rows, step.x, step.a, step.s_real, step.r_real, step.term, real_act)
         if n == 0:
             return real_act * n
-        idx, ps_next, pr, pterm = self.model.draw_flat(rows, step.u[:, :n])
-        rs_next = row_base[:, None] + ps_next
+        idx, s_next, reward, stop = self.model.draw_flat(rows, step.u[:, :n])
         for i in range(n):
-            q_update_flat(
-                self.q, idx[:, i], pr[:, i], rs_next[:, i], pterm[:, i], real_act,
-                cfg.alpha, cfg.gamma,
-            )  # fmt: skip
+            target = self.target(state, reward[:, i], s_next[:, i], stop[:, i], step)
+            self.update(idx[:, i], target, real_act)
         return real_act * n
 
     def coverage(self, state):
@@ -72,6 +69,20 @@ class DynaQ(QTable):
     def load_state_dict(self, state: dict) -> None:
         self.load_q(state)
         self.model.load_state_dict(state["model"])
+
+    def kernel_tables(self, state, tick: int) -> DynaTables:
+        d = self.model
+        return DynaTables(
+            self.q_tables(),
+            numpy_view(d.next_state),
+            numpy_view(d.reward),
+            numpy_view(d.terminal),
+            numpy_view(d.seen),
+            numpy_view(d.visited),
+            numpy_view(d.n_visited),
+            self.cfg.planning_steps,
+            np.float32(self.valid_pairs),
+        )
 
 
 class LastObservationModel:
@@ -146,3 +157,89 @@ class LastObservationModel:
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         load_tables(self.state_dict(), state)
+
+
+# --- the compiled pieces (the fused engine's kernel, trainers/fused/kernel.py) ---------------
+
+
+class DynaTables(NamedTuple):
+    """`DynaQ.kernel_tables()`: the Q-table and `LastObservationModel`'s tables."""
+
+    q: QTables
+    next_state: np.ndarray
+    reward: np.ndarray
+    terminal: np.ndarray
+    seen: np.ndarray
+    visited: np.ndarray
+    n_visited: np.ndarray
+    n_plan: int
+    valid_pairs: np.float32
+
+
+@base.imagines.register(DynaTables)
+@piece
+def _imagines(L):
+    return False
+
+
+base.values.register(DynaTables)(base.tabular_values)
+base.target.register(DynaTables)(base.tabular_target)
+base.state_value.register(DynaTables)(base.tabular_state_value)
+base.trial_end.register(DynaTables)(base.tabular_trial_end)
+
+
+@base.learn.register(DynaTables)
+@piece
+def _learn(L, n, real, x, a, qi, reward, s_next, stop, base_hash, purpose_key, known_goal):
+    """`DynaQ.learn` of row n: the real update, the model's record
+    (`LastObservationModel.observe`), then n planning updates (`draw_flat`)."""
+    base.tabular_learn(L, n, real, x, a, qi, reward, s_next, stop, base_hash, purpose_key,
+                       known_goal)  # fmt: skip
+    S = L.q.n_states
+    pair = x * 4 + a
+    idx = n * S * 4 + pair
+    if not L.seen[idx]:
+        L.visited[n, L.n_visited[n]] = pair
+        L.n_visited[n] += 1
+    L.seen[idx] = True
+    L.next_state[idx], L.reward[idx], L.terminal[idx] = s_next, reward, stop
+    nv = L.n_visited[n]
+    for i in range(L.n_plan):
+        u = uniform(base_hash, purpose_key[U_PLAN + i])
+        k = min(int(u * np.float32(nv)), max(nv - 1, 0))
+        j = n * S * 4 + L.visited[n, k]
+        p_next = L.next_state[j]
+        p_target = base.target(L, n, True, x, a, j, L.reward[j], p_next, L.terminal[j], known_goal)
+        base.q_learn(L, n, j, p_target)
+    return L.n_plan
+
+
+@base.imagine.register(DynaTables)
+@piece
+def _imagine(L, W, n, tick, x, a, qi, u):
+    return False, 0, np.float32(0.0)
+
+
+@base.observe.register(DynaTables)
+@piece
+def _observe(L, W, n, tick, x, a, qi, s_next, rewards):
+    pass  # its model records in `learn`, as `DynaQ.learn` does
+
+
+@base.tick_end.register(DynaTables)
+@piece
+def _tick_end(L, W, rows, tick):
+    pass
+
+
+@base.coverage.register(DynaTables)
+@piece
+def _coverage(L, W, n, tick):
+    """`LastObservationModel.coverage` of row n."""
+    return np.float32(L.n_visited[n]) / L.valid_pairs
+
+
+@base.scratch.register(DynaTables)
+@njit
+def _scratch(L, n_rows):
+    return np.zeros(1, np.int64)

@@ -2,21 +2,44 @@
 
 Q-values: one table [N, S, 4]. Real rows update it with the real reward (eq. 1); imaginary
 rows with a sample of their group's model (eq. 16: s' ~ P_hat, reward sum_k R_hat_k). The
-model (kshare_torch.model.counts) is shared by the members of a group and learns from real steps
-only. A batch may mix Q-learning configs in: their rows have p = 1 (always real) and never
-write the model. The step size is alpha, or alpha_n(s, a) under `--alpha-schedule visits`
-(kshare_torch/learners/schedule.py).
+model (kshare_torch.model.counts) is shared by the members of a group and learns from real
+steps only. A batch may mix Q-learning configs in: their rows have p = 1 (always real) and
+never write the model. The step size is alpha, or alpha_n(s, a) under `--alpha-schedule
+visits` (kshare_torch/learners/schedule.py).
+
+Both engines: the torch methods of `KShare`, and the compiled pieces registered for
+`KShareTables` below (the fused engine's kernel calls them at the same parts of the tick).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import numpy as np
 import torch
 
+from numba import njit
+
 from envs.world import COMMON_KINDS
-from kshare_torch.learners.base import QTable, Step, q_update_flat
-from kshare_torch.learners.schedule import Schedule
-from kshare_torch.model.counts import DenseModel, SlotModel, load_tables
-from kshare_torch.model.delay import Pending
+from kshare_torch.compiled import numpy_view, piece
+from kshare_torch.learners import base, registry
+from kshare_torch.learners.base import QTable, QTables, Step
+from kshare_torch.learners.schedule import VisitsStepSize
+from kshare_torch.model.counts import (
+    DenseModel,
+    NoModel,
+    SlotModel,
+    count_tables,
+    has_model,
+    load_tables,
+    model_apply,
+    model_coverage,
+    model_record,
+    model_sample,
+    model_scratch,
+    pair_index,
+)
+from kshare_torch.model.delay import CatchUp, Pending, delayed_tables
 
 
 def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,18 +53,11 @@ class KShare(QTable):
     def __init__(self, batch):
         super().__init__(batch)
         self._init_model(batch, batch.any_uses_model)
-        self.schedule = None
-        if batch.cfg.alpha_schedule == "visits":
-            self.schedule = Schedule(batch.cfg, self.q.numel(), batch.device)
-
-    def _update(self, idx, reward, rs_next, stop, valid) -> None:
-        """The Q update of real and imaginary steps: eq. 1 / 16 with the constant alpha, or
-        with the visits schedule's alpha_n (kshare_torch/learners/schedule.py)."""
-        cfg = self.cfg
-        if self.schedule is None:
-            q_update_flat(self.q, idx, reward, rs_next, stop, valid, cfg.alpha, cfg.gamma)
-        else:
-            self.schedule.update(self.q, idx, reward, rs_next, stop, valid, cfg.gamma)
+        cfg = batch.cfg
+        if cfg.alpha_schedule == "visits":
+            self.step_size = VisitsStepSize(
+                cfg.alpha, cfg.alpha_power, self.q.numel(), batch.device
+            )
 
     def _init_model(self, batch, wanted: bool) -> None:
         """The group model (when `wanted`), the reward kinds it splits, and `imagines`."""
@@ -65,6 +81,7 @@ class KShare(QTable):
             )
         self.imagines = self.model is not None
         self.pending = None  # sharing every K > 1 ticks: each agent's rows since the exchange
+        self.catch_up = None  # the fused engine's exchanges for groups that have finished
         self.cur = 0
         """Entries each agent has pending (the ticks since the last exchange)."""
         if self.model is not None and cfg.share_every > 1:
@@ -89,24 +106,17 @@ class KShare(QTable):
         return self.model.sample_pairs(pair, qi, u), pair
 
     def learn(self, state, step: Step):
+        """Eq. 1 on real rows, eq. 16 on imaginary ones (the model's sample), both by the
+        target rule (`target`) and the step size (compiled twin: `_learn`)."""
         if step.dream is None:  # no model: every acting row is real
-            self._update(
-                step.qi,
-                step.r_real,
-                state["row_base"] + step.s_real,
-                step.term,
-                step.real_act,
-            )
-            return None
-        sample, _ = step.dream
-        real = step.real
-        self._update(
-            step.qi,
-            torch.where(real, step.r_real, sample.reward),
-            state["row_base"] + torch.where(real, step.s_real, sample.s_next),
-            torch.where(real, step.term, step.stop_im),
-            step.real_act | step.imag_ok,
-        )
+            reward, s_next, stop, valid = step.r_real, step.s_real, step.term, step.real_act
+        else:
+            sample, real = step.dream[0], step.real
+            reward = torch.where(real, step.r_real, sample.reward)
+            s_next = torch.where(real, step.s_real, sample.s_next)
+            stop = torch.where(real, step.term, step.stop_im)
+            valid = step.real_act | step.imag_ok
+        self.update(step.qi, self.target(state, reward, s_next, stop, step), valid)
         return None
 
     def observe(self, state, step: Step) -> None:
@@ -171,7 +181,8 @@ class KShare(QTable):
             self.model.check()
 
     def export(self, m, state) -> dict:
-        model = self._member_model(m) if m.cfg.learner == "kshare" else {}
+        # Q-learning configs batched with the proposed method's have rows, not a model.
+        model = self._member_model(m) if registry.info(m.cfg).imagines else {}
         return {"q": self.member_q(m), **self.member_snapshots(m), "model": model}
 
     def _member_model(self, m) -> dict[str, torch.Tensor]:
@@ -203,8 +214,6 @@ class KShare(QTable):
             out["model"] = self.model.state_dict()
         if self.pending is not None:
             out["pending"] = {**self.pending.state_dict(), "cur": torch.tensor(self.cur)}
-        if self.schedule is not None:
-            out["alpha_count"] = self.schedule.count
         return out
 
     def load_state_dict(self, state: dict) -> None:
@@ -214,5 +223,110 @@ class KShare(QTable):
         if self.pending is not None:
             load_tables(self.pending.state_dict(), state["pending"])
             self.cur = int(state["pending"]["cur"])
-        if self.schedule is not None:
-            load_tables({"alpha_count": self.schedule.count}, state)
+
+    # --- the fused engine --------------------------------------------------------------
+
+    def model_tables(self, state, tick: int):
+        """The kernel's view of the group model: none, the slot or dense tables, or the
+        slot model shared every K ticks (its pending rows)."""
+        if self.model is None:
+            return NoModel(np.float32(0.0))
+        if self.pending is not None:
+            return delayed_tables(self.pending, self.model, state["alone"], tick)
+        return count_tables(self.model)
+
+    def kernel_tables(self, state, tick: int) -> KShareTables:
+        return KShareTables(
+            self.q_tables(), self.model_tables(state, tick), numpy_view(state["uses_model"])
+        )
+
+    def kernel_blocks(self) -> np.ndarray:
+        if self.model is None:
+            return np.arange(self.n_rows)
+        return self.group.numpy()  # a group's rows share its model: one block
+
+    def after_kernel(self, state, call) -> bool:
+        if self.pending is not None:
+            if self.catch_up is None:
+                self.catch_up = CatchUp(self.pending, call.block_rows, call.tick0)
+            self.cur = self.catch_up(self.model, state["active"], call)
+        return False
+
+
+# --- the compiled pieces (the fused engine's kernel, trainers/fused/kernel.py) ---------------
+
+COMMON_KIND = COMMON_KINDS.index(True)
+TASK_KIND = COMMON_KINDS.index(False)
+"""The world's reward kinds (envs.world.REWARD_KINDS order) the group model shares, and the
+task's own (one of each: `reward_kinds` has the torch engine's columns)."""
+
+
+class KShareTables(NamedTuple):
+    """`KShare.kernel_tables()`."""
+
+    q: QTables
+    model: NamedTuple
+    """NoModel, SlotTables, DenseTables or DelayedTables (kshare_torch.model)."""
+    uses_model: np.ndarray
+    """[N] bool: the row writes its group's model (Q-learning rows in the batch do not)."""
+
+
+@piece
+def pair_of(L, n, x, a):
+    """Row n's pair index (x, a) in its group's model (`KShare.imagine`'s `pair`)."""
+    return pair_index(L.model, n, x, a)
+
+
+base.values.register(KShareTables)(base.tabular_values)
+base.learn.register(KShareTables)(base.tabular_learn)
+base.target.register(KShareTables)(base.tabular_target)
+base.state_value.register(KShareTables)(base.tabular_state_value)
+base.trial_end.register(KShareTables)(base.tabular_trial_end)
+
+
+# The group model's parts, for any tables with `model` and `uses_model` fields (the DQN
+# learner's too).
+
+
+@piece
+def group_model_imagine(L, W, n, tick, x, a, qi, u):
+    """`KShare.imagine` of row n."""
+    return model_sample(L.model, W, n, tick, pair_of(L, n, x, a), qi, u)
+
+
+@piece
+def group_model_observe(L, W, n, tick, x, a, qi, s_next, rewards):
+    """`KShare.observe` of row n (the model's part waits for the tick's end)."""
+    if has_model(L.model) and L.uses_model[n]:
+        pair = pair_of(L, n, x, a)
+        r_common, r_task = rewards[COMMON_KIND], rewards[TASK_KIND]
+        model_record(L.model, W, n, tick, pair, qi, s_next, r_common, r_task)
+
+
+@piece
+def group_model_tick_end(L, W, rows, tick):
+    model_apply(L.model, W, rows, tick)
+
+
+@piece
+def group_model_coverage(L, W, n, tick):
+    """`KShare.coverage` of row n."""
+    return model_coverage(L.model, W, n, tick)
+
+
+@njit
+def group_model_scratch(L, n_rows):
+    return model_scratch(L.model, n_rows)
+
+
+@piece
+def group_model_imagines(L):
+    return has_model(L.model)
+
+
+base.imagines.register(KShareTables)(group_model_imagines)
+base.imagine.register(KShareTables)(group_model_imagine)
+base.observe.register(KShareTables)(group_model_observe)
+base.tick_end.register(KShareTables)(group_model_tick_end)
+base.coverage.register(KShareTables)(group_model_coverage)
+base.scratch.register(KShareTables)(group_model_scratch)

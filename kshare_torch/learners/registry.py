@@ -1,23 +1,14 @@
-"""Learners as plug-ins of the one engine (trainers/engine.py).
+"""Every learner, once: its module and what it is. The one place a learner is named.
 
-The engine owns the tick (SPEC 4): the uniforms, the real/imaginary choice and the rollouts,
-the world kernel, known goals, visits and the trial records, compaction, checkpoints and the
-results. A learner owns its value function and its model, and fills in five steps of the tick:
+The rest of the house asks the registry what a config's learner is (does it imagine, which
+family batches it, which engines run it, may its agents live in separate processes, which
+options apply to it), never tests a learner's name itself. A new learner is one module in
+this package (its `Learner` subclass with its torch methods and its compiled pieces, see
+`kshare_torch.learners.base`) and one line in `REGISTRY`.
 
-    values(state, x, rx)     [n, 4] the action values epsilon-greedy acts on (x: the states,
-                             rx = row * S + x)
-    imagine(state, qi, u)    an imaginary step of the rows' models (learners that imagine)
-    learn(state, step)       the value updates of one tick; returns the planning updates per row
-    observe(state, step)     the model updates from the real rows
-    coverage(state)          [n] share of (s, a) pairs in each row's model
-
-plus `export(member, state)` (its part of final.pt: "q", "model" and any other entries),
-`state_dict` / `load_state_dict` (its part of a checkpoint), `check()` (at syncs),
-`summary()` (its entries of summary.json) and `row_state()` (per-row vectors the engine keeps
-in its state, so that compaction moves them with the rows). `state` is the engine's per-row
-TensorDict of the rows that act (see engine.ROW_KEYS), and `step` a `Step`.
-
-A new learner is one module with a `Learner` subclass and one line in `REGISTRY`.
+Examples:
+    >>> info_of("kshare").imagines, info_of("q").imagines
+    (True, False)
 """
 
 from __future__ import annotations
@@ -29,52 +20,124 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class LearnerInfo:
-    """One registered learner: where its plug-in lives and how the rest of the house treats
-    it (cases, batches, the cost estimate, validation)."""
+    """One registered learner: where it lives and how the rest of the house treats it."""
 
     plugin: str
-    """module:Class of the plug-in."""
+    """module:Class of its `Learner` subclass."""
     family: str
-    """Configs of one family (and equal engine.BATCH_FIELDS) share one batch."""
-    engines: tuple[str, ...]
-    """Engines that run it: "torch" (trainers/engine.py), "fused" (trainers/fused/)."""
-    modes: tuple[str, ...]
-    """Trial choices it supports (SPEC 4: "step", "trial")."""
+    """Configs of one family (and equal trainers.engine.BATCH_FIELDS) share one batch."""
+    description: str
+    """What it is, in a few words (messages name it so)."""
     cost_per_step: Callable
-    """cfg -> relative cost of one real step (planning guess for balancing lanes)."""
+    """cfg -> relative cost of one real step (a planning guess for balancing lanes)."""
     imagines: bool = False
-    """Its rows imagine with probability 1 - p (so p applies to it)."""
+    """Its rows imagine with probability 1 - p from a group model (so p applies to it)."""
+    engines: tuple[str, ...] = ("torch", "fused")
+    """Engines that run it: "torch" (trainers/engine.py), "fused" (trainers/fused/)."""
+    modes: tuple[str, ...] = ("step", "trial")
+    """Trial choices it supports (SPEC 4)."""
+    selectable: bool = True
+    """`--learner NAME` picks it (else a reading of another learner's does: `name_of`)."""
+    step_sizes: tuple[str, ...] = ("constant",)
+    """`--alpha-schedule` values it takes."""
+    snapshots: bool = True
+    """It keeps a Q-table that `--q-snapshot-trials` can copy."""
+    shares_late: bool = False
+    """Its group model can be exchanged every K > 1 ticks (`--share-every`)."""
+    models: tuple[str, ...] = ("slot", "dense")
+    """`--model` storages it runs with."""
+    distributable: bool = False
+    """Its agents may live in separate processes (`--nprocs`, torchrun)."""
+    trains_alone: bool = False
+    """A config of it is a batch of its own (its settings and runs are one tensor program)."""
+    stands_in_for: tuple[str, ...] = ()
+    """Case learners it may replace (`--case 6 --learner dqn`): the case keeps its agents and
+    groups, and a case learner that does not imagine leaves it without a model (p = 1)."""
+    stands_in_hint: str = ""
+    """What to do instead when a case's learner is not one it stands in for."""
+    settings: str = ""
+    """The TrainConfig field that holds its own settings (validated with the config)."""
+    label: str = ""
+    """Suffix of a case's run-folder label (`case6-dqn`)."""
 
 
 REGISTRY: dict[str, LearnerInfo] = {
-    "q": LearnerInfo("kshare_torch.learners.kshare:KShare", "tabular", ("torch", "fused"),
-                     ("step", "trial"), lambda cfg: 1.0),
-    "kshare": LearnerInfo("kshare_torch.learners.kshare:KShare", "tabular", ("torch", "fused"),
-                          ("step", "trial"), lambda cfg: 1 / cfg.p, imagines=True),
-    "kshare-expected": LearnerInfo("kshare_torch.learners.expected:ExpectedKShare", "expected",
-                                   ("torch", "fused"), ("step", "trial"), lambda cfg: 2 / cfg.p,
-                                   imagines=True),
-    "dyna": LearnerInfo("kshare_torch.learners.dyna:DynaQ", "dyna", ("torch", "fused"),
-                        ("step", "trial"), lambda cfg: 1.0 + cfg.planning_steps / 4),
-    "dqn": LearnerInfo("kshare_torch.learners.dqn:DQN", "dqn", ("torch", "fused"), ("step",),
-                       lambda cfg: 50.0 / cfg.p, imagines=True),
+    "q": LearnerInfo(
+        "kshare_torch.learners.kshare:KShare", "tabular", "Q-learning",
+        lambda cfg: 1.0, step_sizes=("constant", "visits"), distributable=True,
+    ),
+    "kshare": LearnerInfo(
+        "kshare_torch.learners.kshare:KShare", "tabular", "the proposed method",
+        lambda cfg: 1 / cfg.p, imagines=True, step_sizes=("constant", "visits"),
+        shares_late=True, distributable=True,
+    ),
+    "kshare-expected": LearnerInfo(
+        "kshare_torch.learners.expected:ExpectedKShare", "expected",
+        "the proposed method with the expected backup",
+        lambda cfg: 2 / cfg.p, imagines=True, selectable=False,
+        step_sizes=("constant", "visits"),
+    ),
+    "expected-sarsa": LearnerInfo(
+        "kshare_torch.learners.expected_sarsa:ExpectedSarsa", "expected-sarsa",
+        "expected SARSA with the proposed method's model", lambda cfg: 1 / cfg.p,
+        imagines=True, step_sizes=("constant", "visits"), shares_late=True,
+    ),
+    "dyna": LearnerInfo(
+        "kshare_torch.learners.dyna:DynaQ", "dyna", "Dyna-Q",
+        lambda cfg: 1.0 + cfg.planning_steps / 4,
+    ),
+    "dqn": LearnerInfo(
+        "kshare_torch.learners.dqn:DQN", "dqn", "DQN", lambda cfg: 50.0 / cfg.p,
+        imagines=True, modes=("step",), snapshots=False, models=("slot",), trains_alone=True,
+        stands_in_for=("q", "kshare"), label="-dqn", settings="dqn",
+        stands_in_hint="the network learns from replay, not from planning sweeps; use --case "
+        "1 for neural Q-learning without a model, or a case 3-9 for the shared model",
+    ),
 }  # fmt: skip
-"""Every learner, by the name `plugin_name(cfg)` gives it."""
+"""Every learner, by the name `name_of(cfg)` gives it."""
+
+READINGS = {("kshare", "expected"): "kshare-expected"}
+"""(learner, --backup) pairs that name another registry entry."""
 
 
-def plugin_name(cfg) -> str:
-    """The registry name of a config's learner: its `learner`, with the backup reading of the
-    proposed method (`backup = "expected"`: kshare_torch/learners/expected.py)."""
-    if cfg.learner == "kshare" and getattr(cfg, "backup", "sample") == "expected":
-        return "kshare-expected"
-    return cfg.learner
+def name_of(cfg) -> str:
+    """The registry name of a config's learner: its `learner`, or the entry its reading of the
+    update names (`backup = "expected"`: kshare-expected)."""
+    return READINGS.get((cfg.learner, getattr(cfg, "backup", "sample")), cfg.learner)
 
 
 def info(cfg) -> LearnerInfo:
-    return REGISTRY[plugin_name(cfg)]
+    """The registry entry of a config's learner."""
+    return REGISTRY[name_of(cfg)]
+
+
+def info_of(name: str) -> LearnerInfo:
+    return REGISTRY[name]
+
+
+def selectable() -> tuple[str, ...]:
+    """The names `--learner` takes."""
+    return tuple(k for k, v in REGISTRY.items() if v.selectable)
+
+
+def learner_class(name: str):
+    """The `Learner` subclass of a registry name (its module is imported here, on demand)."""
+    module, cls = REGISTRY[name].plugin.split(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def make(batch):
-    """The plug-in of a batch (all its configs are of one family)."""
-    module, name = info(batch.cfg).plugin.split(":")
-    return getattr(importlib.import_module(module), name)(batch)
+    """The learner of a batch (all its configs are of one family)."""
+    return learner_class(name_of(batch.cfg))(batch)
+
+
+def fused_reason(cfg) -> str | None:
+    """Why the fused engine cannot run a config, or None when it can: the one answer that the
+    config's engine choice (`--engine auto`, `--engine fused`) and the fused engine use."""
+    name = name_of(cfg)
+    if "fused" not in REGISTRY[name].engines:
+        runs = ", ".join(k for k, v in REGISTRY.items() if "fused" in v.engines)
+        return f"the fused engine runs the learners {runs}"
+    if not str(cfg.device).startswith("cpu"):
+        return "the fused engine runs on the CPU"
+    return learner_class(name).fused_reason(cfg)

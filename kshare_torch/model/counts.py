@@ -27,8 +27,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
+from numba import njit
 
+from kshare_torch.compiled import generic, numpy_view, piece
 from kshare_torch.model.sharing import CombinedRows, _arange, apply_ema, combine_rows
 
 N_ACTIONS = 4
@@ -424,3 +427,389 @@ def load_tables(tables: dict[str, torch.Tensor], state: dict[str, torch.Tensor])
             found = "missing" if value is None else tuple(value.shape)
             raise ValueError(f"{name}: {found} against {tuple(current.shape)}")
         current.copy_(value)
+
+
+# --- the compiled twins (the fused engine, trainers/fused/kernel.py) -------------------------
+# A model hands the kernel its tables as a `CountTables` (numpy views of its tensors, so the
+# kernel writes the model in place): `SlotTables` or `DenseTables` by storage, `NoModel` for
+# learners without one. The generics below are what a learner's pieces call on them. They
+# keep the torch storages' float32 operation order, so both engines stay bitwise equal. One
+# common and one task reward kind (the world's): column 0 of `common` and `task`.
+
+
+class NoModel(NamedTuple):
+    """The tables of a learner without a group model (Q-learning, Dyna-Q's own model aside)."""
+
+    valid_pairs: np.float32
+
+
+class CountTables(NamedTuple):
+    """A group model's tables (`_ModelBase`; the slot storage's `successor` and `used` are
+    [1, 1] / [1] dummies in the dense one)."""
+
+    successor: np.ndarray
+    count: np.ndarray
+    used: np.ndarray
+    pair_count: np.ndarray
+    pairs_seen: np.ndarray
+    common: np.ndarray
+    task: np.ndarray
+    eta_powers: np.ndarray
+    group: np.ndarray
+    """[N] every batch row's group."""
+    n_states: int
+    valid_pairs: np.float32
+    eta: np.float32
+    one_minus_eta: np.float32
+    overflowed: np.ndarray
+    """[1] bool, `SlotModel.overflowed` (a fourth successor: `check` raises at the sync)."""
+
+
+class SlotTables(CountTables):
+    """`SlotModel`'s tables."""
+
+
+class DenseTables(CountTables):
+    """`DenseModel`'s tables."""
+
+
+class Observations(NamedTuple):
+    """A block's real transitions of one tick, in agent order, before they enter the model
+    (scratch of one kernel call; `record` appends, `apply` empties)."""
+
+    row: np.ndarray
+    pair: np.ndarray
+    agent_pair: np.ndarray
+    s_next: np.ndarray
+    slot: np.ndarray
+    ok: np.ndarray
+    common: np.ndarray
+    task: np.ndarray
+    size: np.ndarray
+    """[1] int64, how many are held."""
+
+
+@njit
+def observations(n_rows):
+    """Empty scratch for a block of n_rows agents (allocated once per kernel call)."""
+    i64 = np.empty(n_rows, dtype=np.int64)
+    return Observations(
+        np.empty_like(i64),
+        np.empty_like(i64),
+        np.empty_like(i64),
+        np.empty_like(i64),
+        np.empty_like(i64),
+        np.empty(n_rows, dtype=np.bool_),
+        np.empty(n_rows, dtype=np.float32),
+        np.empty(n_rows, dtype=np.float32),
+        np.zeros(1, dtype=np.int64),
+    )
+
+
+def count_tables(model: _ModelBase) -> CountTables:
+    """The kernel's view of a SlotModel or DenseModel (one reward kind of each sort)."""
+    assert model.common.shape[1] == 1 and model.task.shape[1] == 1, "one kind of each sort"
+    slot = isinstance(model, SlotModel)
+    none = np.zeros((1, 1), np.int64)
+    return (SlotTables if slot else DenseTables)(
+        numpy_view(model.successor) if slot else none,
+        numpy_view(model.count),
+        numpy_view(model.used) if slot else none[0],
+        numpy_view(model.pair_count),
+        numpy_view(model.pairs_seen),
+        numpy_view(model.common),
+        numpy_view(model.task),
+        numpy_view(model.eta_powers),
+        numpy_view(model.group),
+        model.n_states,
+        np.float32(model.valid_pairs),
+        np.float32(model.eta),
+        np.float32(1 - model.eta),
+        numpy_view(model.overflowed.view(1)) if slot else np.zeros(1, np.bool_),
+    )
+
+
+has_model = generic("has_model", "(tables) -> whether rows imagine from a group model")
+model_sample = generic(
+    "model_sample",
+    "(tables, scratch, n, tick, pair, agent_pair, u) -> (observed, s_next, reward): an "
+    "imaginary step of row n from `pair` (its group's) and `agent_pair` (its own task "
+    "kinds' index), u the model's uniform",
+)
+model_record = generic(
+    "model_record",
+    "(tables, scratch, n, tick, pair, agent_pair, s_next, r_common, r_task): row n's real "
+    "transition of this tick, held until the tick's end",
+)
+model_apply = generic(
+    "model_apply", "(tables, scratch, rows, tick): the tick's real transitions enter the model"
+)
+model_coverage = generic(
+    "model_coverage", "(tables, scratch, n, tick) -> float32 share of pairs row n has seen"
+)
+model_scratch = generic("model_scratch", "(tables, n_rows) -> the scratch of one block")
+
+
+pair_index = generic(
+    "pair_index", "(tables, n, x, a) -> row n's pair index of (x, a) in its group's model"
+)
+
+
+@pair_index.register(NoModel)
+@piece
+def _no_pair(M, n, x, a):
+    return 0
+
+
+@pair_index.register(CountTables)
+@piece
+def _pair(M, n, x, a):
+    """`_ModelBase.pair_index` of row n: (group * S + x) * 4 + a."""
+    return (M.group[n] * M.n_states + x) * 4 + a
+
+
+@has_model.register(NoModel)
+@piece
+def _no_model(M):
+    return False
+
+
+@has_model.register(CountTables)
+@piece
+def _count_model(M):
+    return True
+
+
+@model_scratch.register(NoModel, CountTables)
+@njit
+def _observations(M, n_rows):
+    return observations(n_rows)
+
+
+cells_per_pair = generic("cells_per_pair", "(tables) -> successor cells held per pair")
+
+
+@cells_per_pair.register(SlotTables)
+@piece
+def _slots(M):
+    return M.successor.shape[1]
+
+
+@cells_per_pair.register(DenseTables)
+@piece
+def _states(M):
+    return M.n_states
+
+
+@model_sample.register(NoModel)
+@piece
+def _sample_nothing(M, scratch, n, tick, pair, agent_pair, u):
+    return False, 0, np.float32(0.0)
+
+
+@model_record.register(NoModel)
+@piece
+def _record_nothing(M, scratch, n, tick, pair, agent_pair, s_next, r_common, r_task):
+    pass
+
+
+@model_apply.register(NoModel)
+@piece
+def _apply_nothing(M, scratch, rows, tick):
+    pass
+
+
+@model_coverage.register(NoModel)
+@piece
+def _cover_nothing(M, scratch, n, tick):
+    return np.float32(0.0)
+
+
+@model_sample.register(SlotTables)
+@piece
+def slot_sample(M, scratch, n, tick, pair, agent_pair, u):
+    """`SlotModel.sample_pairs` for one row: the used slots walked in increasing s' (a few
+    slots: a selection, no sort), the first whose cumulative count exceeds floor(u * total)."""
+    if M.pair_count[pair] == 0:  # an unobserved pair ends the rollout: no draw needed
+        return False, 0, np.float32(0.0)
+    successor, count = M.successor, M.count
+    width = successor.shape[1]
+    total = 0
+    for k in range(width):
+        if successor[pair, k] >= 0:
+            total += count[pair * width + k]
+    target = min(int(u * np.float32(total)), max(total - 1, 0))
+    cumulative, previous, slot = 0, -1, 0
+    while True:
+        slot = -1
+        for k in range(width):
+            sk = successor[pair, k]
+            if sk > previous and (slot < 0 or sk < successor[pair, slot]):
+                slot = k
+        if slot < 0:  # counts and successors disagree: never with the model's own writes
+            return False, 0, np.float32(0.0)
+        cumulative += count[pair * width + slot]
+        if cumulative > target:
+            break
+        previous = successor[pair, slot]
+    reward = M.common[pair * width + slot, 0] + M.task[agent_pair * width + slot, 0]
+    return True, successor[pair, slot], reward
+
+
+@model_sample.register(DenseTables)
+@piece
+def dense_sample(M, scratch, n, tick, pair, agent_pair, u):
+    """`DenseModel.sample_pairs` for one row: one cell per successor, walked in increasing s'."""
+    if M.pair_count[pair] == 0:
+        return False, 0, np.float32(0.0)
+    S, count = M.n_states, M.count
+    total = 0
+    for k in range(S):
+        total += count[pair * S + k]
+    target = min(int(u * np.float32(total)), max(total - 1, 0))
+    cumulative, s_next = 0, S - 1
+    for k in range(S):
+        cumulative += count[pair * S + k]
+        if cumulative > target:
+            s_next = k
+            break
+    reward = M.common[pair * S + s_next, 0] + M.task[agent_pair * S + s_next, 0]
+    return True, s_next, reward
+
+
+@model_record.register(CountTables)
+@piece
+def record_observation(M, scratch, n, tick, pair, agent_pair, s_next, r_common, r_task):
+    """Hold row n's real transition until the tick's end (`observe_pairs` takes a tick's
+    rows at once, in agent order)."""
+    j = scratch.size[0]
+    scratch.row[j], scratch.pair[j], scratch.agent_pair[j] = n, pair, agent_pair
+    scratch.s_next[j], scratch.common[j], scratch.task[j] = s_next, r_common, r_task
+    scratch.size[0] = j + 1
+
+
+@model_apply.register(CountTables)
+@piece
+def _apply_tick(M, scratch, rows, tick):
+    apply_observations(M, scratch)
+
+
+@model_coverage.register(CountTables)
+@piece
+def _coverage(M, scratch, n, tick):
+    """`_ModelBase.coverage` of row n."""
+    return np.float32(M.pairs_seen[M.group[n]]) / M.valid_pairs
+
+
+slots_of = generic(
+    "slots_of", "(tables, scratch, n_obs): each held transition's cell in its pair (slot)"
+)
+
+
+@slots_of.register(DenseTables)
+@piece
+def _dense_slots(M, ob, n_obs):
+    for j in range(n_obs):
+        ob.ok[j] = True
+        ob.slot[j] = ob.s_next[j]
+
+
+@slots_of.register(SlotTables)
+@piece
+def _slot_slots(M, ob, n_obs):
+    """`SlotModel._slot_of`: a seen successor keeps its slot; new successors of a pair take
+    slots in increasing s' (the torch engine sorts the new (pair, s') keys), and rows with
+    the same new key share its slot."""
+    successor, used = M.successor, M.used
+    width = successor.shape[1]
+    for j in range(n_obs):
+        ob.ok[j] = True
+        ob.slot[j] = -1
+        for k in range(width):
+            if successor[ob.pair[j], k] == ob.s_next[j]:
+                ob.slot[j] = k
+    for j in range(n_obs):
+        if ob.slot[j] >= 0:
+            continue
+        pair, first_new = ob.pair[j], True
+        for i in range(j):
+            if ob.pair[i] == pair and ob.slot[i] < -1:
+                first_new = False
+        if not first_new:
+            continue  # this pair's new keys were ranked with an earlier row's
+        # rank the distinct new successors of this pair; mark them with -2 - rank
+        while True:
+            smallest = -1
+            for i in range(j, n_obs):
+                if ob.pair[i] == pair and ob.slot[i] == -1:
+                    if smallest < 0 or ob.s_next[i] < smallest:
+                        smallest = ob.s_next[i]
+            if smallest < 0:
+                break
+            k = used[pair]
+            for i in range(j, n_obs):
+                if ob.pair[i] == pair and ob.slot[i] == -1 and ob.s_next[i] == smallest:
+                    ob.slot[i] = -2 - k
+            if k < width:
+                successor[pair, k] = smallest
+                used[pair] += 1
+            else:
+                M.overflowed[0] = True
+    for j in range(n_obs):
+        if ob.slot[j] < -1:
+            ob.slot[j] = -2 - ob.slot[j]
+            if ob.slot[j] >= width:
+                ob.ok[j] = False  # dropped; `SlotModel.check` raises at the sync
+
+
+@piece
+def apply_observations(M, ob):
+    """`observe_pairs` (`_ModelBase._apply`) of the held transitions, then none are held:
+    counts by addition, eq. 4 per cell for the rows of one cell in agent order in the closed
+    form of `kshare_torch.model.sharing.combine_rows` (eta^m old + sum_j (1 - eta)
+    eta^(m-1-j) r_j), the task kinds per agent."""
+    n_obs = ob.size[0]
+    if n_obs == 0:
+        return
+    ob.size[0] = 0
+    slots_of(M, ob, n_obs)
+    width = cells_per_pair(M)
+    common, eta_powers, one_minus_eta = M.common, M.eta_powers, M.one_minus_eta
+    for j in range(n_obs):
+        if not ob.ok[j]:
+            continue
+        cell = ob.pair[j] * width + ob.slot[j]
+        first = True
+        m = 0
+        for i in range(n_obs):
+            if ob.ok[i] and ob.pair[i] * width + ob.slot[i] == cell:
+                if i < j:
+                    first = False
+                m += 1
+        if first:
+            ema_sum = np.float32(0.0)
+            pos = 0
+            for i in range(j, n_obs):
+                if ob.ok[i] and ob.pair[i] * width + ob.slot[i] == cell:
+                    weight = one_minus_eta * eta_powers[m - 1 - pos]
+                    ema_sum = ema_sum + weight * ob.common[i]
+                    pos += 1
+            common[cell, 0] = eta_powers[m] * common[cell, 0] + ema_sum
+    for j in range(n_obs):
+        if not ob.ok[j]:
+            continue
+        pair = ob.pair[j]
+        if M.pair_count[pair] == 0:  # before this tick's rows: count the pair once
+            first = True
+            for i in range(j):
+                if ob.ok[i] and ob.pair[i] == pair:
+                    first = False
+            if first:
+                M.pairs_seen[M.group[ob.row[j]]] += 1
+    for j in range(n_obs):
+        if not ob.ok[j]:
+            continue
+        M.pair_count[ob.pair[j]] += 1
+        M.count[ob.pair[j] * width + ob.slot[j]] += 1
+        tc = ob.agent_pair[j] * width + ob.slot[j]
+        M.task[tc, 0] = M.eta * M.task[tc, 0] + one_minus_eta * ob.task[j]

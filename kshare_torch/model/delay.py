@@ -16,9 +16,32 @@ matching rows: eta^c * R_base + sum_j (1 - eta) eta^(c-1-j) r_j.
 
 from __future__ import annotations
 
-import torch
+from typing import NamedTuple
 
-from kshare_torch.model.counts import PairSample, SlotModel, draw_successor
+import numpy as np
+import torch
+from numba import njit
+
+from kshare_torch.compiled import piece
+from kshare_torch.model.counts import (
+    Observations,
+    PairSample,
+    SlotModel,
+    SlotTables,
+    apply_observations,
+    count_tables,
+    draw_successor,
+    has_model,
+    model_apply,
+    model_coverage,
+    model_record,
+    model_sample,
+    model_scratch,
+    observations,
+    pair_index,
+    record_observation,
+    slot_sample,
+)
 
 
 class Pending:
@@ -167,3 +190,289 @@ class Pending:
         extra = first.sum(0)
         seen = model.pairs_seen.index_select(0, group) + extra
         return torch.where(extra > 0, seen.float() / model.valid_pairs, base)
+
+
+# --- the compiled twins (the fused engine, trainers/fused/kernel.py) -------------------------
+
+
+class DelayedTables(NamedTuple):
+    """The kernel's view of a slot model shared every K ticks: the base (the last exchange's
+    model) and the pending tables (`Pending`), plus an index of each row's own entries per
+    pair, so that a view reads only its matching entries (`link_pending`)."""
+
+    base: SlotTables
+    K: int
+    pair: np.ndarray
+    agent_pair: np.ndarray
+    s_next: np.ndarray
+    r_common: np.ndarray
+    r_task: np.ndarray
+    valid: np.ndarray
+    eta_powers: np.ndarray
+    """[K + 1] eta^0..eta^K."""
+    alone: np.ndarray
+    """[N] bool: the row is alone in its group (it shares with no one, so nothing waits)."""
+    link_head: np.ndarray
+    """[N * S * 4] the tick of row n's newest entry on its own (s, a) this period (else -1)."""
+    link_prev: np.ndarray
+    """[K, N] the tick of the entry before entry j of row n on the same pair (else -1)."""
+
+
+class DelayedScratch(NamedTuple):
+    observations: Observations
+    hits: np.ndarray
+    """[K] the entries of one view."""
+
+
+def delayed_tables(pending: Pending, model: SlotModel, alone: torch.Tensor, tick: int):
+    """The kernel's tables of `pending` on `model` at `tick` (its links built here)."""
+    S, N = model.n_states, pending.valid.shape[1]
+    M = DelayedTables(
+        count_tables(model),
+        pending.K,
+        pending.pair.numpy(),
+        pending.agent_pair.numpy(),
+        pending.s_next.numpy(),
+        pending.r_common.numpy(),
+        pending.r_task.numpy(),
+        pending.valid.numpy(),
+        pending.eta_powers.numpy(),
+        alone.numpy(),
+        np.full(N * S * 4, -1, np.int64),
+        np.full((pending.K, N), -1, np.int64),
+    )
+    link_pending(M, tick)
+    return M
+
+
+@njit(cache=True)
+def link_pending(M, tick):
+    """Build the index of the pending entries at `tick`: link_head[n * S * 4 + s * 4 + a] is
+    the tick of row n's newest entry on (s, a), link_prev[j, n] the tick of the entry before
+    entry j on the same pair (older than the period's start: none). The kernel keeps it up
+    to date as it records."""
+    K, S = M.K, M.base.n_states
+    period_start = tick - tick % K
+    M.link_head[:] = -1
+    for j in range(tick % K):
+        for n in range(M.pair.shape[1]):
+            if M.valid[j, n]:
+                local = n * S * 4 + M.pair[j, n] - M.base.group[n] * S * 4
+                M.link_prev[j, n] = M.link_head[local]
+                M.link_head[local] = period_start + j
+
+
+@pair_index.register(DelayedTables)
+@piece
+def _delayed_pair(M, n, x, a):
+    return (M.base.group[n] * M.base.n_states + x) * 4 + a
+
+
+@has_model.register(DelayedTables)
+@piece
+def _delayed_has_model(M):
+    return True
+
+
+@model_scratch.register(DelayedTables)
+@njit
+def _delayed_scratch(M, n_rows):
+    return DelayedScratch(observations(n_rows), np.empty(M.K, dtype=np.int64))
+
+
+@model_sample.register(DelayedTables)
+@piece
+def _delayed_sample(M, scratch, n, tick, pair, agent_pair, u):
+    if M.alone[n] or tick % M.K == 0:  # nothing of the row's own is pending
+        return slot_sample(M.base, scratch.observations, n, tick, pair, agent_pair, u)
+    return view_sample(M, scratch.hits, n, tick, pair, agent_pair, u)
+
+
+@piece
+def view_sample(M, hits, n, tick, pair, agent_pair, u):
+    """`Pending.sample` for one row: the model's imaginary step from the row's view, the base
+    (the last exchange) plus its own pending entries of this period. Returns (observed,
+    s_next, reward)."""
+    B = M.base
+    K, p_next = M.K, M.s_next
+    # The row's entries on this pair, newest first along the links, then in entry order.
+    period_start = tick - tick % K
+    n_match = 0
+    h = M.link_head[agent_pair]  # the row's own (s, a) index
+    while h >= period_start:
+        j = h % K
+        hits[n_match] = j
+        n_match += 1
+        h = M.link_prev[j, n]
+    for i in range(n_match // 2):
+        hits[i], hits[n_match - 1 - i] = hits[n_match - 1 - i], hits[i]
+    if n_match == 0:  # the base's sample exactly
+        return slot_sample(B, hits, n, tick, pair, agent_pair, u)
+    successor, count = B.successor, B.count
+    width = successor.shape[1]
+    total = n_match
+    for k in range(width):
+        total += count[pair * width + k]
+    target = min(int(u * np.float32(total)), max(total - 1, 0))
+    # The candidates (base successors and own pending successors) in increasing s'.
+    cumulative, previous, s_next = 0, -1, 0
+    while True:
+        v = -1
+        for k in range(width):
+            sk = successor[pair, k]
+            if sk > previous and (v < 0 or sk < v):
+                v = sk
+        for i in range(n_match):
+            sj = p_next[hits[i], n]
+            if sj > previous and (v < 0 or sj < v):
+                v = sj
+        if v < 0:  # counts and successors disagree: never with the model's own writes
+            return False, 0, np.float32(0.0)
+        for k in range(width):
+            if successor[pair, k] == v:
+                cumulative += count[pair * width + k]
+        for i in range(n_match):
+            if p_next[hits[i], n] == v:
+                cumulative += 1
+        if cumulative > target:
+            s_next = v
+            break
+        previous = v
+    # The view's averages of (pair, s_next): the base's slot (0 when new to the base) and the
+    # matching entries in their order, eq. 4 in closed form, summed left to right in double
+    # as the torch engine's cumsum does.
+    r_c, r_t = np.float32(0.0), np.float32(0.0)
+    for k in range(width):
+        if successor[pair, k] == s_next:
+            r_c = B.common[pair * width + k, 0]
+            r_t = B.task[agent_pair * width + k, 0]
+            break
+    c = 0
+    for i in range(n_match):
+        if p_next[hits[i], n] == s_next:
+            c += 1
+    sum_c, sum_t, pos = 0.0, 0.0, 0
+    p_eta = M.eta_powers
+    for i in range(n_match):
+        j = hits[i]
+        if p_next[j, n] == s_next:
+            weight = B.one_minus_eta * p_eta[c - 1 - pos]
+            sum_c += np.float64(weight * M.r_common[j, n, 0])
+            sum_t += np.float64(weight * M.r_task[j, n, 0])
+            pos += 1
+    view_c = p_eta[c] * r_c + np.float32(sum_c)
+    view_t = p_eta[c] * r_t + np.float32(sum_t)
+    return True, s_next, view_c + view_t
+
+
+@model_record.register(DelayedTables)
+@piece
+def _delayed_record(M, scratch, n, tick, pair, agent_pair, s_next, r_common, r_task):
+    """`Pending.record`: rows alone in their group enter the model at the tick's end as with
+    K = 1; the others' entries wait for the exchange after the K-th tick."""
+    if M.alone[n]:
+        record_observation(M.base, scratch.observations, n, tick, pair, agent_pair, s_next,
+                           r_common, r_task)  # fmt: skip
+        return
+    cur = tick % M.K
+    M.pair[cur, n], M.agent_pair[cur, n], M.s_next[cur, n] = pair, agent_pair, s_next
+    M.r_common[cur, n, 0], M.r_task[cur, n, 0] = r_common, r_task
+    M.valid[cur, n] = True
+    M.link_prev[cur, n] = M.link_head[agent_pair]
+    M.link_head[agent_pair] = tick
+
+
+@model_apply.register(DelayedTables)
+@piece
+def _delayed_apply(M, scratch, rows, tick):
+    """`Pending.flush` after the period's last tick: every pending entry enters the model,
+    tick by tick, in agent order (a group shares no rows with another block)."""
+    ob = scratch.observations
+    if M.alone[rows[0]]:
+        apply_observations(M.base, ob)
+        return
+    if (tick + 1) % M.K:
+        return
+    for j in range(M.K):
+        size = 0
+        for i in range(rows.shape[0]):
+            n = rows[i]
+            if M.valid[j, n]:
+                ob.row[size], ob.pair[size] = n, M.pair[j, n]
+                ob.agent_pair[size], ob.s_next[size] = M.agent_pair[j, n], M.s_next[j, n]
+                ob.common[size], ob.task[size] = M.r_common[j, n, 0], M.r_task[j, n, 0]
+                size += 1
+                M.valid[j, n] = False
+        ob.size[0] = size
+        apply_observations(M.base, ob)
+
+
+@model_coverage.register(DelayedTables)
+@piece
+def _delayed_coverage(M, scratch, n, tick):
+    """`Pending.coverage` of row n after tick `tick`: the base's pairs seen plus the row's own
+    pending pairs new to the base, each counted once."""
+    B = M.base
+    cur = (tick + 1) % M.K
+    if M.alone[n] or cur == 0:
+        return np.float32(B.pairs_seen[B.group[n]]) / B.valid_pairs
+    hits = scratch.hits
+    m = 0
+    for j in range(cur):
+        if M.valid[j, n] and B.pair_count[M.pair[j, n]] == 0:
+            hits[m] = M.pair[j, n]
+            m += 1
+    extra = 0
+    for i in range(m):
+        first = True
+        for k in range(i):
+            if hits[k] == hits[i]:
+                first = False
+                break
+        if first:
+            extra += 1
+    return np.float32(B.pairs_seen[B.group[n]] + extra) / B.valid_pairs
+
+
+class CatchUp:
+    """The fused engine's exchanges for groups whose agents have all finished: the kernel
+    stops ticking a finished group, but the torch engine still exchanges its last rows when
+    the period ends, so they are made up here at the batch's tick. Exact: blocks share no
+    tables, and a group with no active agent only changes its model here.
+
+    Args: the pending rows, each block's batch rows (agent order), the tick the fused engine
+    started at.
+    """
+
+    def __init__(self, pending: Pending, block_rows: list[torch.Tensor], tick_made: int):
+        self.pending, self.block_rows, self.tick_made = pending, block_rows, tick_made
+        self.last = np.full(len(block_rows), -1, np.int64)
+        self.due = np.zeros(len(block_rows), np.int64)
+
+    def __call__(self, model: SlotModel, active: torch.Tensor, call) -> int:
+        """After a kernel call (call.tick0, call.tick, call.last: each block's 1 + last
+        acting tick): make up the due exchanges; returns the tick's place in the period."""
+        acted = call.last > call.tick0
+        self.last[acted] = call.last[acted]
+        pend, K = self.pending, self.pending.K
+        valid = pend.valid
+        due_rows = []
+        for i, rows in enumerate(self.block_rows):
+            if bool(active[rows].any()) or not bool(valid[:, rows].any()):
+                continue
+            if self.due[i] == 0:
+                # Its rows wait for the end of the period of its last acting tick; a group
+                # that finished before this engine was made (a resume) is in the period of
+                # that tick, as every earlier period was caught up before the checkpoint.
+                last = self.last[i]
+                self.due[i] = -(-last // K) * K if last >= 0 else (self.tick_made // K + 1) * K
+            if self.due[i] <= call.tick:
+                due_rows.append(rows)
+                self.due[i] = 0
+        if due_rows:
+            rows = torch.cat(due_rows)
+            for j in range(K):
+                if bool(valid[j, rows].any()):
+                    pend.flush_rows(model, j, rows)
+            valid[:, rows] = False
+        return call.tick % K

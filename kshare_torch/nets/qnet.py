@@ -38,7 +38,9 @@ Examples:
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
@@ -47,6 +49,7 @@ from torchrl.data import Categorical
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
+from kshare_torch.compiled import numpy_view, piece
 from kshare_torch.nets.lazy_adam import LazyAdam, online_q
 
 N_ACTIONS = 4
@@ -88,10 +91,15 @@ def keep_layout(want: torch.Tensor, sizes: list[int]) -> torch.Tensor:
     return keep.nonzero()[:, 0]
 
 
-def acts_in_fixed_order(net: BatchedQNet) -> bool:
+def fixed_order(encoding: str, n_hidden: int) -> bool:
     """One-hot input and at most one hidden layer: `DQNLearner.q_values` sums in a fixed
-    order, and the fused engine can run the network (trainers/fused/)."""
-    return net.encoding == "onehot" and net.n_layers <= 2
+    order, and the fused engine can run the network (its twin `net_values`)."""
+    return encoding == "onehot" and n_hidden <= 1
+
+
+def acts_in_fixed_order(net: BatchedQNet) -> bool:
+    """`fixed_order` of a network."""
+    return fixed_order(net.encoding, net.n_layers - 1)
 
 
 def _init_generator(seed: int, run: int, agent: int) -> torch.Generator:
@@ -527,8 +535,8 @@ class DQNLearner:
         The values epsilon-greedy acts on. With one-hot input and at most one hidden layer
         (`acts_in_fixed_order`) they are summed in a fixed order: the hidden layer's products
         (each rounded to float32) added left to right in double, rounded once, then the bias;
-        the fused engine's kernel (trainers/fused/) repeats that order, so both engines
-        choose the same actions. A matmul's order of summation is not specified."""
+        its compiled twin `net_values` repeats that order, so both engines choose the same
+        actions. A matmul's order of summation is not specified."""
         net = self.net
         if not acts_in_fixed_order(net):
             if nets is None:
@@ -556,3 +564,131 @@ class DQNLearner:
         if params is None:
             params = dict(self.net.named_parameters())
         return {k: v.detach().clone() for k, v in params.items()}
+
+
+# --- the compiled twins (the fused engine) -----------------------------------------------
+
+
+class NetTables(NamedTuple):
+    """The kernel's view of a `BatchedQNet` stack (`net_tables`): flat parameters."""
+
+    w0: np.ndarray
+    b0: np.ndarray
+    w1: np.ndarray
+    b1: np.ndarray
+    slot: np.ndarray
+    """[N + 1] each batch row's network in the stack (`DQN.slot`)."""
+    n_states: int
+    H: int
+    """Hidden units (4 without a hidden layer)."""
+    hidden: bool
+    bias: bool
+
+
+def net_tables(net: BatchedQNet, slot: torch.Tensor) -> NetTables:
+    """Numpy views of the stack's parameters (the gradient steps between kernel calls are what
+    the kernel reads; a stack that `DQNLearner.keep` copied needs new tables)."""
+    p = {k: v.detach().view(-1).numpy() for k, v in net.named_parameters()}
+    hidden = net.n_layers == 2
+    none = np.zeros(1, np.float32)
+    return NetTables(
+        p["w0"],
+        p.get("b0", none),
+        p.get("w1", none),
+        p.get("b1", none),
+        numpy_view(slot),
+        net.n_states,
+        int(net.w0.shape[-1]) if hidden else 4,
+        hidden,
+        bool(net.bias),
+    )
+
+
+@piece
+def net_values(T, n, x, out):
+    """`DQNLearner.q_values` of batch row n's network at state x into out[0:4]: the one-hot
+    layer's row (plus bias); with a hidden layer, its ReLU times w1 summed left to right in
+    double (each product rounded to float32), rounded once, plus the bias."""
+    net, S, H = T.slot[n], T.n_states, T.H
+    if not T.hidden:
+        r0 = (net * S + x) * 4
+        for a in range(4):
+            out[a] = T.w0[r0 + a] + T.b0[net * 4 + a] if T.bias else T.w0[r0 + a]
+        return
+    r0 = (net * S + x) * H
+    acc0 = acc1 = acc2 = acc3 = 0.0
+    for j in range(H):
+        h = T.w0[r0 + j] + T.b0[net * H + j] if T.bias else T.w0[r0 + j]
+        if not h > 0:
+            h = np.float32(0.0)
+        k = (net * H + j) * 4
+        acc0 += np.float64(h * T.w1[k])
+        acc1 += np.float64(h * T.w1[k + 1])
+        acc2 += np.float64(h * T.w1[k + 2])
+        acc3 += np.float64(h * T.w1[k + 3])
+    out[0], out[1], out[2], out[3] = (
+        np.float32(acc0),
+        np.float32(acc1),
+        np.float32(acc2),
+        np.float32(acc3),
+    )
+    if T.bias:
+        for a in range(4):
+            out[a] = out[a] + T.b1[net * 4 + a]
+
+
+class RingTables(NamedTuple):
+    """The kernel's view of an `AgentRing` (`ring_tables`)."""
+
+    s: np.ndarray
+    a: np.ndarray
+    r: np.ndarray
+    s_next: np.ndarray
+    stop: np.ndarray
+    count: np.ndarray
+    base: np.ndarray
+    capacity: int
+
+
+def ring_tables(ring: AgentRing) -> RingTables:
+    return RingTables(
+        numpy_view(ring.s),
+        numpy_view(ring.a),
+        numpy_view(ring.r),
+        numpy_view(ring.s_next),
+        numpy_view(ring.stop),
+        numpy_view(ring.count),
+        numpy_view(ring.base),
+        int(ring.capacity),
+    )
+
+
+@piece
+def ring_add(ring, n, s, a, r, s_next, stop):
+    """`AgentRing.add` of one transition to row n's ring."""
+    i = ring.base[n] + ring.count[n] % ring.capacity
+    ring.s[i], ring.a[i], ring.r[i], ring.s_next[i], ring.stop[i] = s, a, r, s_next, stop
+    ring.count[n] += 1
+
+
+@piece
+def ring_take(ring, n, k, steps, gamma, out, i, b):
+    """`AgentRing.n_step` of entry k of row n's ring into out[...][i, b] (s, a, r, s_next,
+    stop, -, -, discount)."""
+    base, cap = ring.base[n], ring.capacity
+    newest = (ring.count[n] - 1) % cap
+    j = base + k
+    s_next, stop, r, disc = ring.s_next[j], ring.stop[j], ring.r[j], gamma
+    out[0][i, b], out[1][i, b] = ring.s[j], ring.a[j]
+    alive = not stop and k != newest
+    weight = gamma
+    for _ in range(steps - 1):
+        k = (k + 1) % cap
+        j = base + k
+        go = alive and ring.s[j] == s_next
+        if go:
+            r = r + weight * ring.r[j]
+            s_next, stop, disc = ring.s_next[j], ring.stop[j], disc * gamma
+        weight = weight * gamma
+        alive = go and not ring.stop[j] and k != newest
+    out[2][i, b], out[3][i, b], out[4][i, b], out[7][i, b] = r, s_next, stop, disc

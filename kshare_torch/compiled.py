@@ -1,0 +1,150 @@
+"""The compiled side of the library: generic functions that dispatch on a table's class, and
+the compiled twins of the random streams (`kshare_torch.rng`).
+
+The fused engine's kernel (trainers/fused/kernel.py) is written once, for every learner. At
+each part of the tick it calls a *generic* (`values`, `learn`, `observe`, ...) on the
+learner's tables, a `NamedTuple` of numpy arrays of the learner's own class. Each learner
+module registers its implementation of a generic for its tables' class, and numba picks the
+implementation by the tables' type when it compiles the kernel: no learner is named in the
+kernel, no branch on the learner runs per step, and the call is a direct call that LLVM
+inlines. A tables class inherits its parent's implementations (the class's method
+resolution order, as Python methods do), so a learner that changes one piece (its target
+rule, say) subclasses its parent's tables and registers that piece only.
+
+Examples:
+    >>> from typing import NamedTuple
+    >>> scale = generic("scale", "(tables, x) -> x times the tables' factor")
+    >>> class Twice(NamedTuple):
+    ...     factor: float
+    >>> @scale.register(Twice)
+    ... @piece
+    ... def _twice(tables, x):
+    ...     return tables.factor * x
+    >>> @njit
+    ... def call(tables, x):
+    ...     return scale(tables, x)
+    >>> call(Twice(2.0), 3.0)
+    6.0
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+from numba.extending import overload
+
+from kshare_torch import rng
+
+piece = njit(_nrt=False)
+"""The decorator of a learner's compiled pieces. They never allocate, so numba's reference
+counts are left out: with them, each call of a piece that takes a tables tuple of ~20 arrays
+pays an increment and a decrement per array (measured: about 10% of a tick)."""
+
+
+def generic(name: str, doc: str):
+    """A compiled generic function `name(tables, *args)`; `.register(cls)` adds the
+    implementation for a tables class (and its subclasses that register none of their own).
+
+    Outside compiled code it cannot be called (it has no Python implementation).
+    """
+    impls: dict[type, object] = {}
+
+    def stub(tables, *args):
+        raise TypeError(f"{name} is a compiled generic: call it from numba-compiled code")
+
+    stub.__name__ = stub.__qualname__ = name
+    stub.__doc__ = doc
+
+    @overload(stub)
+    def _dispatch(tables, *args):
+        cls = getattr(tables, "instance_class", None)
+        for base in getattr(cls, "__mro__", ()):
+            impl = impls.get(base)
+            if impl is not None:
+
+                def call(tables, *args):
+                    return impl(tables, *args)
+
+                return call
+        return None  # numba then reports "no implementation" for these types
+
+    def register(*classes: type):
+        def add(fn):
+            for cls in classes:
+                impls[cls] = fn
+            return fn
+
+        return add
+
+    stub.register = register
+    stub.implementations = impls
+    return stub
+
+
+def numpy_view(t):
+    """A numpy view of a contiguous CPU tensor's storage (no copy: the kernel writes the
+    tensor in place)."""
+    assert t.is_contiguous(), "the fused engine works in place on contiguous tensors"
+    return t.numpy()
+
+
+def stamp_with_sources(dispatcher, paths) -> None:
+    """Make a cached kernel stale when any of the files `paths` changes, not only its own.
+
+    numba checks a cached function against the source of its own file, but a kernel composed
+    from pieces compiles their code into itself: after an edit to a learner module the cache
+    would still hand out the old kernel. The cache's stamp becomes a hash of the kernel's
+    own stamp and of every file whose pieces it may call (numba's private cache attributes:
+    numba is pinned below 0.70).
+    """
+    cache = getattr(dispatcher, "_cache", None)
+    cache_file = getattr(cache, "_cache_file", None)
+    if cache_file is None:  # caching is off (NUMBA_DISABLE_JIT, no writable folder)
+        return
+    digest = hashlib.sha256(repr(cache_file._source_stamp).encode())
+    for path in paths:
+        digest.update(Path(path).read_bytes())
+    cache_file._source_stamp = digest.hexdigest()
+
+
+# --- the random streams, element by element (kshare_torch.rng) ------------------------------
+
+mix32_one = njit(inline="always")(rng.mix32_int)
+"""`rng.mix32` of one value (`rng.mix32_int`, compiled)."""
+
+
+@njit(inline="always")
+def tick_salt(tick):
+    """`rng.tick_salt` compiled: the hash of tick `tick` that every row's draws mix in."""
+    return mix32_one((tick * rng.TICK_SALT + 7) & rng.MASK)
+
+
+@njit(inline="always")
+def uniform(base, purpose_key):
+    """One uniform of `Streams.uniforms_block`: row base `mix32(key ^ tick_salt)` and the
+    purpose's key -> float32 in [0, 1) (24 bits)."""
+    return np.float32(mix32_one(base ^ purpose_key) >> 8) * np.float32(1.0 / (1 << 24))
+
+
+@njit(cache=True)
+def uniforms_block(key, purpose_key, tick, n_ticks):
+    """[n_ticks, N, P] float32: `Streams.uniforms_block` computed element by element (tested
+    equal)."""
+    out = np.empty((n_ticks, key.shape[0], purpose_key.shape[0]), dtype=np.float32)
+    for t in range(n_ticks):
+        salt = tick_salt(tick + t)
+        for n in range(key.shape[0]):
+            base = mix32_one(key[n] ^ salt)
+            for p in range(purpose_key.shape[0]):
+                out[t, n, p] = uniform(base, purpose_key[p])
+    return out
+
+
+@njit(inline="always")
+def max4(q, i):
+    """max(q[i], .., q[i + 3]), in the order torch's amax over 4 values gives (every order
+    gives the same bits: max is exact)."""
+    return max(max(q[i], q[i + 1]), max(q[i + 2], q[i + 3]))

@@ -1,0 +1,200 @@
+"""The fused engine's host: runs a `Batch` in compiled calls of many ticks (trainers/fused/
+kernel.py), in place on the batch's own tensors, bitwise equal to the torch engine.
+
+Per call it hands the kernel numpy views of the batch's per-row state and tables (`Rows`,
+`Ticking`), the world's tables and the learner's (`Learner.kernel_tables`), deals the blocks
+of rows to threads, and gives the learner its turn between calls (`Learner.after_kernel`:
+the DQN learner's gradient steps, the exchanges of groups that have finished when the model
+is shared every K ticks). Calls are sized to about CHUNK_SECONDS, in whole syncs
+(engine.SYNC_EVERY), so the progress bar, checkpoints and Ctrl-C act between them, and both
+engines end (and checkpoint) on the same ticks.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from envs.world import kernel_tables
+from kshare_torch.compiled import numpy_view
+from kshare_torch.learners import registry
+from trainers.engine import SYNC_EVERY, Batch
+from trainers.fused.kernel import Constants, Rows, Ticking, run_blocks
+
+CHUNK_SECONDS = 1.0
+"""Wall time a kernel call aims at: progress, checkpoints and Ctrl-C happen between calls."""
+
+TASKS_PER_THREAD = 4
+"""Blocks are dealt to the threads in this many tasks per thread (blocks finish at different
+ticks: smaller tasks balance better, each costs a call)."""
+
+
+@dataclass
+class KernelCall:
+    """What one kernel call did, for `Learner.after_kernel`."""
+
+    tick0: int
+    """The batch's tick before the call."""
+    tick: int
+    """Its tick after the call."""
+    last: np.ndarray
+    """[blocks] 1 + the last tick a row of each block acted in (tick0: none did)."""
+    block_rows: list[torch.Tensor]
+    """Each block's batch rows, in agent order."""
+    finished: torch.Tensor
+    """[N] bool: the rows whose last trial ended in the call."""
+    acted_at_end: bool
+    """Some row acted in the call's last tick."""
+
+
+def supports(batch: Batch) -> str | None:
+    """Why the fused engine cannot run this batch, or None when it can."""
+    if batch.world.device.type != "cpu":
+        return "the fused engine runs on the CPU; use --engine torch for CUDA"
+    why = registry.fused_reason(batch.cfg)
+    return f"{why}; use --engine torch" if why else None
+
+
+class FusedEngine:
+    """Runs a `Batch` in compiled chunks of ticks; the batch's tensors are the state.
+
+    Args:
+        batch: a batch built by `Batch(cfgs)` on the CPU, not compacted.
+        threads: threads over the blocks (0: one per core).
+
+    Examples:
+        >>> from trainers.config import TrainConfig
+        >>> batch = Batch([TrainConfig(case=6, runs=2, trials=5).resolved()])
+        >>> FusedEngine(batch, threads=1).run()  # doctest: +SKIP
+    """
+
+    def __init__(self, batch: Batch, threads: int = 0):
+        why = supports(batch)
+        if why:
+            raise ValueError(why)
+        batch.expand()  # the kernel skips finished rows itself; it needs every row
+        self.batch, self.threads = batch, threads or os.cpu_count() or 1
+        learner, st, n = batch.learner, batch.state, batch.n_rows
+        # Blocks are the rows that share tables (a group's); in agent order inside a block.
+        block = learner.kernel_blocks()
+        self.order = np.lexsort((np.arange(n), block)).astype(np.int64)
+        starts = np.flatnonzero(np.diff(block[self.order])) + 1
+        self.blocks = np.concatenate([[0], starts, [n]]).astype(np.int64)
+        self.block_rows = [
+            torch.from_numpy(self.order[a:b]) for a, b in zip(self.blocks[:-1], self.blocks[1:])
+        ]
+        v = numpy_view
+        self.R = Rows(
+            v(st["stream_key"]),
+            v(st["start"]),
+            v(st["goal"]),
+            v(st["p"]),
+            v(st["trial_mode"]),
+            v(st["horizon"]),
+            v(st["budget"]),
+            v(batch.visit_bases),
+            v(batch.streams.purpose_key),
+        )
+        self.X = Ticking(
+            v(st["s"]),
+            v(st["im_s"]),
+            v(st["im_len"]),
+            v(st["trial_real"]),
+            v(st["trial_acc"]),
+            v(st["trials_done"]),
+            v(st["active"]),
+            v(st["real_steps"]),
+            v(st["imag_steps"]),
+            v(batch.known_goal),
+            v(batch.metrics),
+            v(batch.visits),
+        )
+        cfg = batch.cfg
+        self.C = Constants(batch.n_states, batch.max_trials + 1, cfg.step_cap, np.float32(cfg.epsilon))
+        self.W = kernel_tables(batch.world)
+        self.L = learner.kernel_tables(st, batch.tick)
+        n_blocks = len(self.block_rows)
+        n_tasks = min(n_blocks, TASKS_PER_THREAD * self.threads)
+        # Interleaved, so that each task holds blocks of every config and run.
+        self.tasks = [np.arange(i, n_blocks, n_tasks, dtype=np.int64) for i in range(n_tasks)]
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _kernel(self, n_ticks: int) -> np.ndarray:
+        """One kernel call of n_ticks ticks over every block: [blocks] 1 + each block's last
+        acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
+        b = self.batch
+        args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L)
+        if self.threads == 1 or len(self.tasks) == 1:
+            last = run_blocks(self.order, self.blocks, np.arange(len(self.block_rows)), *args)
+        else:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fused")
+            last = np.empty(len(self.block_rows), np.int64)
+            done = self._pool.map(
+                lambda which: (which, run_blocks(self.order, self.blocks, which, *args)),
+                self.tasks,
+            )
+            for which, got in done:
+                last[which] = got
+        b.tick += n_ticks
+        return last
+
+    def _advance(self, n_ticks: int, align: bool) -> int:
+        """n_ticks ticks, in the kernel calls the learner allows, with its turn after each;
+        returns 1 + the last tick any row acted in. align: when the last row finished, the
+        batch's tick moves to the sync after it, where the torch engine stops."""
+        b, st = self.batch, self.batch.state
+        active = st["active"]
+        start, end, last_any = b.tick, b.tick + n_ticks, b.tick
+        while b.tick < end:
+            tick0, was = b.tick, active.clone()
+            last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
+            last_any = max(last_any, int(last.max()))
+            self._after(tick0, last, was & ~active)
+            if align and not bool(active.any()):
+                # The ticks up to the sync are ticks in which no row acts: an idle call.
+                tick0 = b.tick
+                b.tick = start + SYNC_EVERY * math.ceil((last_any - start) / SYNC_EVERY)
+                self._after(tick0, np.full(len(self.block_rows), tick0), torch.zeros_like(was))
+                break
+        # The next torch step reads visit_base (the visit band of each row's trial count).
+        st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
+        return last_any
+
+    def _after(self, tick0: int, last: np.ndarray, finished: torch.Tensor) -> None:
+        """The learner's turn after a call from tick0 to the batch's tick."""
+        b = self.batch
+        call = KernelCall(
+            tick0, b.tick, last, self.block_rows, finished, int(last.max()) == b.tick
+        )
+        if b.learner.after_kernel(b.state, call):
+            self.L = b.learner.kernel_tables(b.state, b.tick)
+
+    def ticks(self, n_ticks: int) -> int:
+        """Advance the batch by n_ticks ticks (as n_ticks torch steps would); returns 1 + the
+        last tick any row acted in."""
+        return self._advance(n_ticks, align=False)
+
+    def run(self, progress=None) -> None:
+        """Tick until every agent has its trials, as `Batch.run` does (the same final tick);
+        `progress(done, real, imag)` runs between chunks."""
+        b = self.batch
+        chunk = SYNC_EVERY
+        while b.any_active:
+            t0 = time.perf_counter()
+            self._advance(chunk, align=True)
+            b.learner.check()
+            if progress is not None:
+                progress(int(b.n_trials), int(b.n_real), int(b.n_imag))
+            seconds = time.perf_counter() - t0
+            # Aim at CHUNK_SECONDS per call, in whole syncs, growing at most 4x at a time.
+            scale = CHUNK_SECONDS / max(seconds, 1e-3)
+            chunk = SYNC_EVERY * max(
+                1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
+            )
