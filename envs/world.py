@@ -141,7 +141,8 @@ class World:
 def transition(
     world: World, s: torch.Tensor, a: torch.Tensor, goal: torch.Tensor, u: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step of the world for any batch of agents: the kernel.
+    """One step of the world for any batch of agents: the kernel (its twin of one agent,
+    compiled by the fused engine: `world_step`).
 
     Args:
         s, a, goal: [...] long, the current state, the action and each agent's own goal state.

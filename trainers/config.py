@@ -424,9 +424,13 @@ class ResolvedConfig(TrainConfig):
             return "torch"
         why = registry.fused_reason(self)
         if why and self.engine == "fused":
-            on_cpu = self.device.startswith("cpu")
-            flag = f"--learner {self.learner}" if on_cpu else f"--device {self.device}"
-            raise ConfigError(f"--engine fused {flag}: {why}; use --engine torch")
+            if not self.device.startswith("cpu"):
+                flags = f"--device {self.device}"
+            else:  # the flags that chose what the fused engine cannot run
+                flags = f"--learner {self.learner}"
+                flags += f" --backup {self.backup}" if self.backup != "sample" else ""
+                flags += f" --model {self.model}" if self.model != "slot" else ""
+            raise ConfigError(f"--engine fused {flags}: {why}; use --engine torch")
         return "torch" if why else "fused"
 
     def resolved(self) -> ResolvedConfig:

@@ -8,8 +8,10 @@ One tick = every agent that still has real trials to do takes one step (SPEC 4):
 5. the learner's updates (real: true reward; imaginary: the model's);
 6. the learner's model updates from the real rows only;
 7. known goals, visits and trial bookkeeping into preallocated tensors.
-Rows are agents, flat over (config, run, agent); no Python loop runs over them. Steps 5-6
-and the values of step 3 are the learner's (a plug-in, kshare_torch/learners); the rest is here.
+Rows are agents, flat over (config, run, agent); no Python loop runs over them. The learner
+fills in its share (the values of part 3, the model's step of part 4, parts 5 and 6;
+kshare_torch/learners/base.py lists its methods); the rest is here. The fused engine
+(trainers/fused/kernel.py) runs the same parts, with the same numbers, compiled.
 
 State as data: every per-row vector of the tick lives in one TensorDict, `state`, with batch
 size [n] (ROW_KEYS, plus the learner's `row_state`). `run` drops finished rows from it as they
@@ -368,7 +370,8 @@ class Batch:
 
     def step(self) -> None:
         """Advance every active agent by one step (real or imaginary): parts 1-7 of the module
-        docstring, numbered as in the fused engine's kernel (trainers/fused/kernel.py)."""
+        docstring, numbered as in its compiled twin, the fused engine's `run_block`
+        (trainers/fused/kernel.py)."""
         cfg, st, learner = self.cfg, self.state, self.learner
         # 1. the rows' draws of this tick
         u = self._uniforms()

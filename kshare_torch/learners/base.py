@@ -292,21 +292,23 @@ class QTable(Learner):
         self.q_at = torch.zeros(batch.n_rows * n_snap, batch.n_states, 4, device=batch.device)
 
     def values(self, state, x, rx):
+        """[n, 4] Q(x, .) of each row (compiled twin: `tabular_values`)."""
         return self.q.view(-1, 4).index_select(0, rx)
 
     def state_value(self, rs: torch.Tensor) -> torch.Tensor:
         """[n] the value a target bootstraps from at rows rs = row * S + s: max_a Q(s, a)
-        (compiled twin: `state_value`)."""
+        (compiled twin: `tabular_state_value`, by the rule of `rule_tables`)."""
         return best_values(self.q, rs)
 
     def target(self, state, reward, s_next, stop, step: Step) -> torch.Tensor:
         """The target rule, [n]: reward + gamma * V(s'), V = `state_value`, none where `stop`
-        (compiled twin: `target`). step: the tick (a rule may read more of it)."""
+        (compiled twin: `tabular_target`). step: the tick (a rule may read more of it)."""
         best = self.state_value(state["row_base"] + s_next)
         return reward + self.cfg.gamma * torch.where(stop, 0.0, best)
 
     def update(self, idx, target, valid) -> None:
-        """Move Q(idx) towards target by the step size (valid rows only)."""
+        """Move Q(idx) towards target by the step size (valid rows only; compiled twin:
+        `q_learn`)."""
         self.step_size.write(self.q, idx, target, valid)
 
     def row_tables(self) -> dict[str, torch.Tensor]:
@@ -402,7 +404,7 @@ rule_value = generic("rule_value", "(rule, Q, n, s) -> float32 the value row n b
 
 
 class ConstantStep(NamedTuple):
-    """`ConstantStepSize`'s tables."""
+    """`ConstantStepSize`'s tables (its `write` is `q_write`; compiled: `_constant_step`)."""
 
     one_minus_alpha: np.float32
     alpha: np.float32
@@ -489,7 +491,8 @@ def max_value(Q, n, s):
 
 @piece
 def q_learn(L, n, qi, target_value):
-    """`QTable.update` of entry qi of row n: the step size's (1 - alpha) Q + alpha target."""
+    """`QTable.update` of entry qi of row n: the step size's (1 - alpha) Q + alpha target
+    (`q_write`, `VisitsStepSize.write`)."""
     keep, step = step_size(L.q.step, qi)
     q = L.q.q
     q[qi] = keep * q[qi] + step * target_value

@@ -14,7 +14,7 @@ divided back, so they are in the units of the tabular Q-table. final.pt holds ea
 network as it was when the agent finished its last trial.
 
 The straggler tail: the engine compacts the rows (`state` holds the rows still acting, by
-`state["row"]`), and the plug-in drops finished agents from training: their networks, Adam's
+`state["row"]`), and the learner drops finished agents from training: their networks, Adam's
 moments and target weights go (`DQNLearner.keep`), their replay is no longer sampled. The
 kept stack is laid out by `keep_layout`, so every kept network trains bit for bit as it would
 have in the whole stack: the results are those of training every network to the end.
@@ -119,6 +119,7 @@ class DQN(KShare):
         return self.dqn.q_values(x, nets)
 
     def epsilon(self, state):
+        """Compiled twin: `_epsilon`."""
         eps, over = self.cfg.epsilon, self.cfg.dqn.explore_trials
         if not over:
             return eps
@@ -126,6 +127,8 @@ class DQN(KShare):
         return (1 - (1 - eps) * state["trials_done"] / over).clamp(min=eps)
 
     def learn(self, state, step: Step):
+        """The tick's transitions into the replay rings (compiled twin: `_learn`); online
+        training takes its gradient step here."""
         scale = self.cfg.dqn.reward_scale
         rows = state["row"]
         self.real_ring.add(step.x, step.a, step.r_real * scale, step.s_real, step.term,
@@ -207,6 +210,7 @@ class DQN(KShare):
         networks); weight is False for samples of an agent that holds fewer than `warmup`
         transitions (or none of the kind); with `--dqn.n-step` n > 1 the transitions are
         n-step ones (`AgentRing.n_step`) and discount the factor of each one's bootstrap.
+        Compiled twin: `sample_minibatch` (`sample_in_kernel`).
         """
         if self.sampler is not None:
             return self.sampler()

@@ -47,6 +47,7 @@ class DynaQ(QTable):
         return real_act * n
 
     def coverage(self, state):
+        """Compiled twin: the `coverage` piece of `DynaTables`."""
         return self.model.coverage(state["row"], self.valid_pairs)
 
     def export(self, m, state) -> dict:

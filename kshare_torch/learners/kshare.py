@@ -99,6 +99,8 @@ class KShare(QTable):
         return out
 
     def imagine(self, state, qi, u):
+        """The rows' imaginary steps from their group's model, or their own view of it when
+        it is shared every K ticks (compiled twin: `group_model_imagine`)."""
         # qi - row4 = s * 4 + a; the model's pair index of the row's group.
         pair = state["pair_base"] + (qi - state["row4"])
         if self.cur:  # the agent's view: the last exchange's model and its own rows since
@@ -120,6 +122,8 @@ class KShare(QTable):
         return None
 
     def observe(self, state, step: Step) -> None:
+        """The real rows' transitions into the group model, or its pending rows (compiled
+        twin: `group_model_observe`, with the model's `tick_end`)."""
         if self.model is None:
             return
         sample, pair = step.dream
@@ -170,6 +174,8 @@ class KShare(QTable):
         )
 
     def coverage(self, state):
+        """[n] the share of pairs each row's model has seen (compiled twin:
+        `group_model_coverage`)."""
         if self.model is None:
             return 0.0
         if self.cur:

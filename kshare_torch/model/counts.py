@@ -125,7 +125,8 @@ class _ModelBase:
         r_task: torch.Tensor,
         valid: torch.Tensor,
     ) -> None:
-        """Parts 2 and 3 of sharing, common to both storages (see kshare_torch.model.sharing)."""
+        """Parts 2 and 3 of sharing, common to both storages (see kshare_torch.model.sharing;
+        compiled twin: `apply_observations`)."""
         dummy_cell = self.common.shape[0] - 1
         cell = torch.where(valid, cell, dummy_cell)
         pair = torch.where(valid, pair, self.n_pairs)
@@ -162,7 +163,7 @@ class _ModelBase:
 
     def coverage(self, group: torch.Tensor | None = None) -> torch.Tensor:
         """[n] share of (s, a) pairs (s not a wall) observed in the models of `group` (default:
-        every agent's)."""
+        every agent's; compiled twin of one row: `model_coverage`)."""
         group = self.group if group is None else group
         return self.pairs_seen.index_select(0, group).float() / self.valid_pairs
 
@@ -245,7 +246,8 @@ class DenseModel(_ModelBase):
         )
 
     def sample_pairs(self, pair, agent_pair, u) -> PairSample:
-        """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample."""
+        """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample.
+        Compiled twin: `dense_sample`."""
         row = self.count[:-1].view(-1, self.n_states)[pair.clamp(max=self.n_pairs - 1)]
         s_next = draw_successor(row.cumsum(1), u).clamp(max=self.n_states - 1)
         reward = self.common[pair * self.n_states + s_next].sum(1) + self.task[
@@ -305,7 +307,8 @@ class SlotModel(_ModelBase):
         self.count.index_put_((cell,), valid.long(), accumulate=True)
 
     def _slot_of(self, pair, s_next, valid, succ=None):
-        """The slot of s_next in each row's pair, allocating new slots (duplicates agree).
+        """The slot of s_next in each row's pair, allocating new slots (duplicates agree;
+        compiled twin: the `slots_of` piece of `SlotTables`).
 
         succ: [N, slots] successor rows of the pairs if the caller has them; rows with valid
         False may carry any pair's row (their result is masked).
@@ -381,7 +384,8 @@ class SlotModel(_ModelBase):
     def sample_pairs(self, pair, agent_pair, u) -> PairSample:
         """`sample` from precomputed pair indices (all [N], pair < n_pairs); see PairSample.
 
-        Its `succ` is the [N, slots] successor rows, which `observe_pairs` reuses.
+        Its `succ` is the [N, slots] successor rows, which `observe_pairs` reuses. Compiled
+        twin: `slot_sample`.
         """
         succ = self.successor.index_select(0, pair)  # [N, slots]
         order = torch.argsort(torch.where(succ >= 0, succ, self.n_states), dim=1)

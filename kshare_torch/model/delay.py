@@ -71,7 +71,8 @@ class Pending:
         return {k: getattr(self, k) for k in self.TABLES}
 
     def record(self, j: int, rows, pair, agent_pair, s_next, r_common, r_task, valid) -> None:
-        """Entry j (the tick's place in the period) of `rows` (batch rows, [n])."""
+        """Entry j (the tick's place in the period) of `rows` (batch rows, [n]; compiled twin:
+        the `model_record` piece of `DelayedTables`)."""
         self.pair[j, rows], self.agent_pair[j, rows], self.s_next[j, rows] = (
             pair,
             agent_pair,
@@ -103,7 +104,8 @@ class Pending:
         self.r_task.copy_(every[..., 4 + kc :].float())
 
     def flush(self, model: SlotModel) -> None:
-        """Apply every row's entries to the base, tick by tick, then forget them."""
+        """Apply every row's entries to the base, tick by tick, then forget them (compiled
+        twin: the `model_apply` piece of `DelayedTables`)."""
         for j in range(self.K):
             model.observe_pairs(
                 self.pair[j], self.agent_pair[j], self.s_next[j], self.r_common[j],
@@ -127,7 +129,8 @@ class Pending:
 
     def sample(self, model: SlotModel, cur: int, rows, pair, agent_pair, u) -> PairSample:
         """`model.sample_pairs` from each row's view (its first `cur` pending entries on top
-        of the base). Rows without matching entries get the base's sample exactly."""
+        of the base). Rows without matching entries get the base's sample exactly. Compiled
+        twin: `view_sample`."""
         base = model.sample_pairs(pair, agent_pair, u)
         match = self._mine(cur, rows, pair)  # [cur, n]
         if not bool(match.any()):
@@ -175,7 +178,8 @@ class Pending:
 
     def coverage(self, model: SlotModel, cur: int, rows, group) -> torch.Tensor:
         """[n] the share of pairs seen in each row's view: the base's, and the row's own
-        pending pairs new to the base (each counted once)."""
+        pending pairs new to the base (each counted once; compiled twin: the `model_coverage`
+        piece of `DelayedTables`)."""
         base = model.coverage(group)
         if cur == 0:
             return base

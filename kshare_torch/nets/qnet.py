@@ -248,7 +248,7 @@ class AgentRing:
 
     def add(self, s, a, r, s_next, stop, valid, rows: torch.Tensor | None = None) -> None:
         """One transition per row (all [n]) where `valid`; rows [n]: the rings they go to
-        (default: row i to ring i, n = N)."""
+        (default: row i to ring i, n = N). Compiled twin: `ring_add`."""
         if rows is None or rows.shape[0] == self.n_rows:  # compaction keeps rows in order
             base, count = self.base, self.count
         else:
@@ -279,7 +279,7 @@ class AgentRing:
         ring while they continue it (the next entry starts where the last ended, the last is
         not a stop, and is not the ring's newest), s_next and stop of the last one taken, and
         the discount gamma^m of its successor's value (m: entries taken). n = 1: `gather`
-        and gamma."""
+        and gamma. Compiled twin: `ring_take`."""
         s, a, r, s_next, stop = self.gather(idx)
         disc = gamma.expand_as(r)
         if n == 1:

@@ -54,9 +54,8 @@ class KernelCall:
 
 
 def supports(batch: Batch) -> str | None:
-    """Why the fused engine cannot run this batch, or None when it can."""
-    if batch.world.device.type != "cpu":
-        return "the fused engine runs on the CPU; use --engine torch for CUDA"
+    """Why the fused engine cannot run this batch, or None when it can
+    (`registry.fused_reason` of its configs)."""
     why = registry.fused_reason(batch.cfg)
     return f"{why}; use --engine torch" if why else None
 

@@ -90,8 +90,9 @@ class Constants(NamedTuple):
 
 @njit
 def run_block(rows, tick0, salts, R, X, C, W, L):
-    """Ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows` in agent order;
-    returns 1 + the last tick in which a row of the block acted (tick0 if none did)."""
+    """`Batch.step` for ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows`
+    in agent order; returns 1 + the last tick in which a row of the block acted (tick0 if
+    none did)."""
     S, T1, step_cap = C.n_states, C.T1, C.step_cap
     purpose_key, active, acc = R.purpose_key, X.active, X.acc
     s, im_s, im_len, trial_real = X.s, X.im_s, X.im_len, X.trial_real
