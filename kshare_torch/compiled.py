@@ -43,33 +43,43 @@ piece = njit(_nrt=False)
 counts are left out: with them, each call of a piece that takes a tables tuple of ~20 arrays
 pays an increment and a decrement per array (measured: about 10% of a tick)."""
 
+inline_piece = njit(_nrt=False, inline="always")
+"""A piece that numba inlines into its caller: for the pieces on the hot path that LLVM does
+not inline itself (a call passes every array of a tables tuple as separate arguments)."""
 
-def generic(name: str, doc: str):
-    """A compiled generic function `name(tables, *args)`; `.register(cls)` adds the
-    implementation for a tables class (and its subclasses that register none of their own).
 
-    Outside compiled code it cannot be called (it has no Python implementation).
+def generic(name: str, doc: str, allocates: bool = False):
+    """A compiled generic function; `doc` starts with its parameters, "(tables, a, b) -> ...".
+    `.register(cls, ...)` adds a piece as its implementation for a tables class (and its
+    subclasses that register none of their own).
+
+    Outside compiled code it cannot be called (it has no Python implementation). Its
+    dispatch costs nothing at run time: numba compiles the piece's code into the caller
+    (inlined, with no reference counts unless it `allocates`, as a block's scratch does).
     """
+    params = doc[doc.index("(") + 1 : doc.index(")")]
     impls: dict[type, object] = {}
 
-    def stub(tables, *args):
-        raise TypeError(f"{name} is a compiled generic: call it from numba-compiled code")
-
-    stub.__name__ = stub.__qualname__ = name
-    stub.__doc__ = doc
-
-    @overload(stub)
-    def _dispatch(tables, *args):
+    def implementation(tables):
         cls = getattr(tables, "instance_class", None)
         for base in getattr(cls, "__mro__", ()):
-            impl = impls.get(base)
-            if impl is not None:
-
-                def call(tables, *args):
-                    return impl(tables, *args)
-
-                return call
+            if base in impls:
+                return impls[base].py_func  # the piece's code, compiled into the caller
         return None  # numba then reports "no implementation" for these types
+
+    space: dict = {"implementation": implementation, "name": name}
+    first = params.split(",")[0].strip()
+    exec(  # a stub and a typing function with the generic's own parameters
+        f"def {name}({params}):\n"
+        f"    raise TypeError(name + ' is a compiled generic: call it from compiled code')\n"
+        f"def typing({params}):\n"
+        f"    return implementation({first})\n",
+        space,
+    )
+    stub = space[name]
+    stub.__doc__ = doc
+    jit_options = {} if allocates else {"_nrt": False}
+    overload(stub, jit_options=jit_options, inline="always", strict=False)(space["typing"])
 
     def register(*classes: type):
         def add(fn):

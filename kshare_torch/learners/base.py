@@ -398,7 +398,9 @@ observe = generic(
 tick_end = generic("tick_end", "(L, W, rows, tick) -> None: the tick's transitions enter the model")
 coverage = generic("coverage", "(L, W, n, tick) -> float32: row n's model coverage after tick")
 trial_end = generic("trial_end", "(L, n, trials_done) -> None: row n's trial count just moved")
-scratch = generic("scratch", "(L, n_rows) -> the scratch of one block (allocated per call)")
+scratch = generic(
+    "scratch", "(L, n_rows) -> the scratch of one block (allocated per call)", allocates=True
+)
 step_size = generic("step_size", "(step, qi) -> (1 - alpha, alpha) of the update of Q entry qi")
 rule_value = generic("rule_value", "(rule, Q, n, s) -> float32 the value row n bootstraps from at s")
 

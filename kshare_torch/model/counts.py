@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import generic, numpy_view, piece
+from kshare_torch.compiled import generic, inline_piece, numpy_view, piece
 from kshare_torch.model.sharing import CombinedRows, _arange, apply_ema, combine_rows
 
 N_ACTIONS = 4
@@ -551,7 +551,9 @@ model_apply = generic(
 model_coverage = generic(
     "model_coverage", "(tables, scratch, n, tick) -> float32 share of pairs row n has seen"
 )
-model_scratch = generic("model_scratch", "(tables, n_rows) -> the scratch of one block")
+model_scratch = generic(
+    "model_scratch", "(tables, n_rows) -> the scratch of one block", allocates=True
+)
 
 
 pair_index = generic(
@@ -630,7 +632,7 @@ def _cover_nothing(M, scratch, n, tick):
 
 
 @model_sample.register(SlotTables)
-@piece
+@inline_piece
 def slot_sample(M, scratch, n, tick, pair, agent_pair, u):
     """`SlotModel.sample_pairs` for one row: the used slots walked in increasing s' (a few
     slots: a selection, no sort), the first whose cumulative count exceeds floor(u * total)."""
@@ -661,7 +663,7 @@ def slot_sample(M, scratch, n, tick, pair, agent_pair, u):
 
 
 @model_sample.register(DenseTables)
-@piece
+@inline_piece
 def dense_sample(M, scratch, n, tick, pair, agent_pair, u):
     """`DenseModel.sample_pairs` for one row: one cell per successor, walked in increasing s'."""
     if M.pair_count[pair] == 0:
@@ -695,7 +697,8 @@ def record_observation(M, scratch, n, tick, pair, agent_pair, s_next, r_common, 
 @model_apply.register(CountTables)
 @piece
 def _apply_tick(M, scratch, rows, tick):
-    apply_observations(M, scratch)
+    if scratch.size[0]:  # most ticks of a small block have no real step to apply
+        apply_observations(M, scratch)
 
 
 @model_coverage.register(CountTables)
@@ -766,7 +769,7 @@ def _slot_slots(M, ob, n_obs):
                 ob.ok[j] = False  # dropped; `SlotModel.check` raises at the sync
 
 
-@piece
+@inline_piece
 def apply_observations(M, ob):
     """`observe_pairs` (`_ModelBase._apply`) of the held transitions, then none are held:
     counts by addition, eq. 4 per cell for the rows of one cell in agent order in the closed

@@ -88,21 +88,18 @@ class Constants(NamedTuple):
     epsilon: np.float32
 
 
-@njit
-def run_block(rows, tick0, salts, R, X, C, W, L):
+@njit(_nrt=False)
+def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, new_trial_choice):
     """`Batch.step` for ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows`
     in agent order; returns 1 + the last tick in which a row of the block acted (tick0 if
-    none did)."""
-    S, T1, step_cap = C.n_states, C.T1, C.step_cap
-    purpose_key, active, acc = R.purpose_key, X.active, X.acc
-    s, im_s, im_len, trial_real = X.s, X.im_s, X.im_len, X.trial_real
+    none did). block, q4 and the rest: scratch (`run_blocks` allocates it: this loop counts
+    no references, which would cost a count per array read out of a tuple)."""
+    S, T1, step_cap, eps0 = C.n_states, C.T1, C.step_cap, C.epsilon
+    key, start, goal, p, trial_mode, horizon, budget, visit_bases, purpose_key = R
+    s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps = X[:9]
+    known_goal, metrics, visits = X[9:]
     dreams = imagines(L)  # a constant of the learner: the imaginary branch compiles away
-    block = scratch(L, rows.shape[0])
-    q4 = np.empty(4, dtype=np.float32)
     n_rows = rows.shape[0]
-    ended = np.zeros(n_rows, dtype=np.bool_)
-    ended_term = np.zeros(n_rows, dtype=np.bool_)
-    new_trial_choice = np.zeros(n_rows, dtype=np.bool_)
     last = tick0
     for t in range(salts.shape[0]):
         tick = tick0 + t
@@ -115,21 +112,21 @@ def run_block(rows, tick0, salts, R, X, C, W, L):
                 continue
             any_active = True
             # 1. the row's draws of this tick (each uniform is drawn where it is read)
-            base = mix32_one(R.key[n] ^ salt)
+            base = mix32_one(key[n] ^ salt)
             # 2. real or imaginary; a fresh rollout starts from the real state (step mode)
             # or the start (trial mode)
             real, choice, ims = True, True, s[n]
             if dreams:
-                choice = uniform(base, purpose_key[U_CHOICE]) < R.p[n]
-                real = trial_real[n] if R.trial_mode[n] else choice
+                choice = uniform(base, purpose_key[U_CHOICE]) < p[n]
+                real = trial_real[n] if trial_mode[n] else choice
                 if im_len[n] == 0:
-                    ims = R.start[n] if R.trial_mode[n] else s[n]
+                    ims = start[n] if trial_mode[n] else s[n]
                 else:
                     ims = im_s[n]
             x = s[n] if real else ims
             # 3. epsilon-greedy on the learner's values
             values(L, n, x, q4)
-            eps = epsilon(L, n, X.trials_done[n], C.epsilon)
+            eps = epsilon(L, n, trials_done[n], eps0)
             a = epsilon_greedy_row(q4, 0, base, purpose_key, eps)
             qi = (n * S + x) * 4 + a
             if real:
@@ -138,26 +135,26 @@ def run_block(rows, tick0, salts, R, X, C, W, L):
                     W,
                     x,
                     a,
-                    R.goal[n],
+                    goal[n],
                     uniform(base, purpose_key[U_WORLD]),
                     uniform(base, purpose_key[U_WORLD + 1]),
                 )
                 r_real = r_goal + r_puddle
                 # 5. the learner's update (and its planning, if any)
                 planned = learn(
-                    L, n, True, x, a, qi, r_real, s_next, term, base, purpose_key, X.known_goal
+                    L, n, True, x, a, qi, r_real, s_next, term, base, purpose_key, known_goal
                 )
                 # 6. the real transition, for the model (it enters at the tick's end)
                 observe(L, block, n, tick, x, a, qi, s_next, (r_goal, r_puddle))
                 if dreams:
                     im_s[n] = ims
                 acc[n, IMAGINARY_STEPS] += planned
-                X.imag_steps[n] += planned
+                imag_steps[n] += planned
                 # 7. known goals, visits, the trial's record
                 if term:
-                    X.known_goal[n * S + s_next] = True
-                X.visits[R.visit_bases[n * T1 + X.trials_done[n]] + x] += 1
-                X.real_steps[n] += 1
+                    known_goal[n * S + s_next] = True
+                visits[visit_bases[n * T1 + trials_done[n]] + x] += 1
+                real_steps[n] += 1
                 acc[n, STEPS] += 1.0
                 acc[n, RETURN] += r_real
                 if r_puddle != 0:
@@ -173,22 +170,22 @@ def run_block(rows, tick0, salts, R, X, C, W, L):
                 observed, s_im, r_im = imagine(
                     L, block, n, tick, x, a, qi, uniform(base, purpose_key[U_MODEL])
                 )
-                stop_im = observed and X.known_goal[n * S + s_im]
+                stop_im = observed and known_goal[n * S + s_im]
                 length = 0
                 if observed:
                     # 5. the learner's update from the imaginary step
                     learn(L, n, False, x, a, qi, r_im, s_im, stop_im, base, purpose_key,
-                          X.known_goal)  # fmt: skip
+                          known_goal)  # fmt: skip
                     acc[n, IMAGINARY_STEPS] += 1.0
-                    X.imag_steps[n] += 1
+                    imag_steps[n] += 1
                     length = im_len[n] + 1
                     im_s[n] = s_im
                 else:
                     im_s[n] = ims
                 # 7. rollouts end at a known own goal, an unobserved pair, or after H steps
-                if not observed or stop_im or length >= R.horizon[n]:
+                if not observed or stop_im or length >= horizon[n]:
                     im_len[n] = 0
-                    if R.trial_mode[n]:  # the next trial is real w.p. p
+                    if trial_mode[n]:  # the next trial is real w.p. p
                         trial_real[n] = choice
                 else:
                     im_len[n] = length
@@ -205,14 +202,14 @@ def run_block(rows, tick0, salts, R, X, C, W, L):
             acc[n, REACHED_GOAL] = 1.0 if ended_term[i] else 0.0
             acc[n, COVERAGE] = coverage(L, block, n, tick)
             for f in range(acc.shape[1]):
-                X.metrics[n, X.trials_done[n], f] = acc[n, f]
+                metrics[n, trials_done[n], f] = acc[n, f]
                 acc[n, f] = 0.0
-            X.trials_done[n] += 1
-            trial_end(L, n, X.trials_done[n])
-            s[n] = R.start[n]
-            if dreams and R.trial_mode[n]:
+            trials_done[n] += 1
+            trial_end(L, n, trials_done[n])
+            s[n] = start[n]
+            if dreams and trial_mode[n]:
                 trial_real[n] = new_trial_choice[i]
-            active[n] = X.trials_done[n] < R.budget[n]
+            active[n] = trials_done[n] < budget[n]
     return last
 
 
@@ -225,9 +222,14 @@ def run_blocks(order, blocks, which, tick0, n_ticks, R, X, C, W, L):
     salts = np.empty(n_ticks, dtype=np.int64)  # once per call, not once per block
     for t in range(n_ticks):
         salts[t] = tick_salt(tick0 + t)
+    q4 = np.empty(4, dtype=np.float32)
     for i in range(which.shape[0]):
         b = which[i]
-        last[i] = run_block(order[blocks[b] : blocks[b + 1]], tick0, salts, R, X, C, W, L)
+        rows = order[blocks[b] : blocks[b + 1]]
+        n = rows.shape[0]
+        flags = np.zeros((3, n), dtype=np.bool_)  # ended, its terminal, its next trial's choice
+        last[i] = run_block(rows, tick0, salts, R, X, C, W, L, scratch(L, n), q4, flags[0],
+                            flags[1], flags[2])  # fmt: skip
     return last
 
 
