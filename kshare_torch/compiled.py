@@ -5,11 +5,13 @@ The fused engine's kernel (trainers/fused/kernel.py) is written once, for every 
 each part of the tick it calls a *generic* (`values`, `learn`, `observe`, ...) on the
 learner's tables, a `NamedTuple` of numpy arrays of the learner's own class. Each learner
 module registers its implementation of a generic for its tables' class, and numba picks the
-implementation by the tables' type when it compiles the kernel: no learner is named in the
-kernel, no branch on the learner runs per step, and the call is a direct call that LLVM
-inlines. A tables class inherits its parent's implementations (the class's method
-resolution order, as Python methods do), so a learner that changes one piece (its target
-rule, say) subclasses its parent's tables and registers that piece only.
+implementation by the tables' type when it compiles the kernel, into the kernel: no learner
+is named in the kernel, and no branch on the learner runs per step. A tables class inherits
+its parent's implementations (the class's method resolution order, as Python methods do),
+so a learner that changes one piece (its target rule, say) subclasses its parent's tables
+and registers that piece only. Each tables type compiles a kernel of its own (about 15-20 s
+on this 2-core machine; numba's cache keeps it: `python -m trainers.fused` compiles them
+all).
 
 Examples:
     >>> from typing import NamedTuple
@@ -30,22 +32,31 @@ Examples:
 from __future__ import annotations
 
 import hashlib
+import warnings
 from pathlib import Path
 
 import numpy as np
 from numba import njit
+from numba.core.errors import NumbaIRAssumptionWarning
 from numba.extending import overload
 
 from kshare_torch import rng
 
-piece = njit(_nrt=False)
-"""The decorator of a learner's compiled pieces. They never allocate, so numba's reference
-counts are left out: with them, each call of a piece that takes a tables tuple of ~20 arrays
-pays an increment and a decrement per array (measured: about 10% of a tick)."""
+piece = njit(_nrt=False, inline="always")
+"""The decorator of a learner's compiled pieces. A generic compiles its piece into the caller,
+and numba inlines a piece that another calls directly: a call would pass every array of a
+tables tuple as seven arguments each, and LLVM leaves such calls in place (measured: the
+proposed method's tick 4x slower). Pieces never allocate, so they count no references
+(which would cost a count per array read out of a tuple)."""
 
-inline_piece = njit(_nrt=False, inline="always")
-"""A piece that numba inlines into its caller: for the pieces on the hot path that LLVM does
-not inline itself (a call passes every array of a tables tuple as separate arguments)."""
+called_piece = njit(_nrt=False)
+"""A piece that stays a call of its own, on the few arrays it reads: the larger ones (a
+model's draw, a tick's update of the model), where inlining at every use would lengthen
+the compile more than the call costs."""
+
+# numba's inliner checks its own IR pedantically and warns about variables it renamed; the
+# warnings say nothing about this code.
+warnings.filterwarnings("ignore", category=NumbaIRAssumptionWarning)
 
 
 def generic(name: str, doc: str, allocates: bool = False):
@@ -54,10 +65,13 @@ def generic(name: str, doc: str, allocates: bool = False):
     subclasses that register none of their own).
 
     Outside compiled code it cannot be called (it has no Python implementation). Its
-    dispatch costs nothing at run time: numba compiles the piece's code into the caller
-    (inlined, with no reference counts unless it `allocates`, as a block's scratch does).
+    dispatch costs nothing at run time: numba compiles the piece's code into the caller (a
+    call would pass every array of the tables as separate arguments), with no reference
+    counts unless it `allocates`, as a block's scratch does. Its parameters are written out
+    (not *args), which numba's inliner needs.
     """
     params = doc[doc.index("(") + 1 : doc.index(")")]
+    first = params.split(",")[0].strip()
     impls: dict[type, object] = {}
 
     def implementation(tables):
@@ -68,7 +82,6 @@ def generic(name: str, doc: str, allocates: bool = False):
         return None  # numba then reports "no implementation" for these types
 
     space: dict = {"implementation": implementation, "name": name}
-    first = params.split(",")[0].strip()
     exec(  # a stub and a typing function with the generic's own parameters
         f"def {name}({params}):\n"
         f"    raise TypeError(name + ' is a compiled generic: call it from compiled code')\n"

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import generic, max4, numpy_view, piece, uniform
+from kshare_torch.compiled import called_piece, generic, max4, numpy_view, piece, uniform
 from kshare_torch.model.counts import load_tables
 from kshare_torch.model.exchange import Local
 from kshare_torch.rng import U_ACTION, U_EXPLORE, U_TIE
@@ -500,7 +500,7 @@ def q_learn(L, n, qi, target_value):
     q[qi] = keep * q[qi] + step * target_value
 
 
-@piece
+@called_piece
 def q_snapshot(Q, n, trials_done):
     """`QTable.after_tick`: copy row n's table when its trial count is a snapshot trial."""
     if Q.q_slot.shape[0] <= 1:

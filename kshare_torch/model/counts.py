@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import generic, inline_piece, numpy_view, piece
+from kshare_torch.compiled import called_piece, generic, numpy_view, piece
 from kshare_torch.model.sharing import CombinedRows, _arange, apply_ema, combine_rows
 
 N_ACTIONS = 4
@@ -632,13 +632,19 @@ def _cover_nothing(M, scratch, n, tick):
 
 
 @model_sample.register(SlotTables)
-@inline_piece
+@piece
 def slot_sample(M, scratch, n, tick, pair, agent_pair, u):
-    """`SlotModel.sample_pairs` for one row: the used slots walked in increasing s' (a few
-    slots: a selection, no sort), the first whose cumulative count exceeds floor(u * total)."""
+    """`SlotModel.sample_pairs` for one row (`slot_draw` on the model's arrays)."""
     if M.pair_count[pair] == 0:  # an unobserved pair ends the rollout: no draw needed
         return False, 0, np.float32(0.0)
-    successor, count = M.successor, M.count
+    return slot_draw(M.successor, M.count, M.common, M.task, pair, agent_pair, u)
+
+
+@called_piece
+def slot_draw(successor, count, common, task, pair, agent_pair, u):
+    """The draw of `slot_sample`: the used slots walked in increasing s' (a few slots: a
+    selection, no sort), the first whose cumulative count exceeds floor(u * total). A call
+    of its own, on the arrays it reads only (a call passes each array as seven arguments)."""
     width = successor.shape[1]
     total = 0
     for k in range(width):
@@ -658,17 +664,22 @@ def slot_sample(M, scratch, n, tick, pair, agent_pair, u):
         if cumulative > target:
             break
         previous = successor[pair, slot]
-    reward = M.common[pair * width + slot, 0] + M.task[agent_pair * width + slot, 0]
+    reward = common[pair * width + slot, 0] + task[agent_pair * width + slot, 0]
     return True, successor[pair, slot], reward
 
 
 @model_sample.register(DenseTables)
-@inline_piece
+@piece
 def dense_sample(M, scratch, n, tick, pair, agent_pair, u):
-    """`DenseModel.sample_pairs` for one row: one cell per successor, walked in increasing s'."""
+    """`DenseModel.sample_pairs` for one row (`dense_draw` on the model's arrays)."""
     if M.pair_count[pair] == 0:
         return False, 0, np.float32(0.0)
-    S, count = M.n_states, M.count
+    return dense_draw(M.count, M.common, M.task, M.n_states, pair, agent_pair, u)
+
+
+@called_piece
+def dense_draw(count, common, task, S, pair, agent_pair, u):
+    """The draw of `dense_sample`: one cell per successor, walked in increasing s'."""
     total = 0
     for k in range(S):
         total += count[pair * S + k]
@@ -679,7 +690,7 @@ def dense_sample(M, scratch, n, tick, pair, agent_pair, u):
         if cumulative > target:
             s_next = k
             break
-    reward = M.common[pair * S + s_next, 0] + M.task[agent_pair * S + s_next, 0]
+    reward = common[pair * S + s_next, 0] + task[agent_pair * S + s_next, 0]
     return True, s_next, reward
 
 
@@ -722,7 +733,7 @@ def _dense_slots(M, ob, n_obs):
 
 
 @slots_of.register(SlotTables)
-@piece
+@called_piece
 def _slot_slots(M, ob, n_obs):
     """`SlotModel._slot_of`: a seen successor keeps its slot; new successors of a pair take
     slots in increasing s' (the torch engine sorts the new (pair, s') keys), and rows with
@@ -769,7 +780,7 @@ def _slot_slots(M, ob, n_obs):
                 ob.ok[j] = False  # dropped; `SlotModel.check` raises at the sync
 
 
-@inline_piece
+@called_piece
 def apply_observations(M, ob):
     """`observe_pairs` (`_ModelBase._apply`) of the held transitions, then none are held:
     counts by addition, eq. 4 per cell for the rows of one cell in agent order in the closed

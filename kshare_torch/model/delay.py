@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import piece
+from kshare_torch.compiled import called_piece, piece
 from kshare_torch.model.counts import (
     Observations,
     PairSample,
@@ -292,7 +292,7 @@ def _delayed_sample(M, scratch, n, tick, pair, agent_pair, u):
     return view_sample(M, scratch.hits, n, tick, pair, agent_pair, u)
 
 
-@piece
+@called_piece
 def view_sample(M, hits, n, tick, pair, agent_pair, u):
     """`Pending.sample` for one row: the model's imaginary step from the row's view, the base
     (the last exchange) plus its own pending entries of this period. Returns (observed,
@@ -412,7 +412,7 @@ def _delayed_apply(M, scratch, rows, tick):
 
 
 @model_coverage.register(DelayedTables)
-@piece
+@called_piece
 def _delayed_coverage(M, scratch, n, tick):
     """`Pending.coverage` of row n after tick `tick`: the base's pairs seen plus the row's own
     pending pairs new to the base, each counted once."""

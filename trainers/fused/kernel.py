@@ -129,9 +129,10 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
             eps = epsilon(L, n, trials_done[n], eps0)
             a = epsilon_greedy_row(q4, 0, base, purpose_key, eps)
             qi = (n * S + x) * 4 + a
+            # 4. the world's step, or the model's
+            r_goal, r_puddle = np.float32(0.0), np.float32(0.0)
             if real:
-                # 4. the world's step
-                s_next, r_goal, r_puddle, term = world_step(
+                s_next, r_goal, r_puddle, stop = world_step(
                     W,
                     x,
                     a,
@@ -139,11 +140,19 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
                     uniform(base, purpose_key[U_WORLD]),
                     uniform(base, purpose_key[U_WORLD + 1]),
                 )
-                r_real = r_goal + r_puddle
-                # 5. the learner's update (and its planning, if any)
+                reward, moved = r_goal + r_puddle, True
+            else:
+                moved, s_next, reward = imagine(
+                    L, block, n, tick, x, a, qi, uniform(base, purpose_key[U_MODEL])
+                )  # moved: the model had the pair (an unobserved one ends the rollout)
+                stop = moved and known_goal[n * S + s_next]
+            # 5. the learner's update (and its planning, if any)
+            planned = 0
+            if moved:
                 planned = learn(
-                    L, n, True, x, a, qi, r_real, s_next, term, base, purpose_key, known_goal
+                    L, n, real, x, a, qi, reward, s_next, stop, base, purpose_key, known_goal
                 )
+            if real:
                 # 6. the real transition, for the model (it enters at the tick's end)
                 observe(L, block, n, tick, x, a, qi, s_next, (r_goal, r_puddle))
                 if dreams:
@@ -151,39 +160,31 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
                 acc[n, IMAGINARY_STEPS] += planned
                 imag_steps[n] += planned
                 # 7. known goals, visits, the trial's record
-                if term:
+                if stop:
                     known_goal[n * S + s_next] = True
                 visits[visit_bases[n * T1 + trials_done[n]] + x] += 1
                 real_steps[n] += 1
                 acc[n, STEPS] += 1.0
-                acc[n, RETURN] += r_real
+                acc[n, RETURN] += reward
                 if r_puddle != 0:
                     acc[n, PUDDLE_HITS] += 1.0
-                if term or acc[n, STEPS] >= step_cap:
+                if stop or acc[n, STEPS] >= step_cap:
                     ended[i] = True
-                    ended_term[i] = term
+                    ended_term[i] = stop
                     new_trial_choice[i] = choice
                 else:
                     s[n] = s_next
             else:
-                # 4. the model's step
-                observed, s_im, r_im = imagine(
-                    L, block, n, tick, x, a, qi, uniform(base, purpose_key[U_MODEL])
-                )
-                stop_im = observed and known_goal[n * S + s_im]
                 length = 0
-                if observed:
-                    # 5. the learner's update from the imaginary step
-                    learn(L, n, False, x, a, qi, r_im, s_im, stop_im, base, purpose_key,
-                          known_goal)  # fmt: skip
+                if moved:
                     acc[n, IMAGINARY_STEPS] += 1.0
                     imag_steps[n] += 1
                     length = im_len[n] + 1
-                    im_s[n] = s_im
+                    im_s[n] = s_next
                 else:
                     im_s[n] = ims
                 # 7. rollouts end at a known own goal, an unobserved pair, or after H steps
-                if not observed or stop_im or length >= horizon[n]:
+                if not moved or stop or length >= horizon[n]:
                     im_len[n] = 0
                     if trial_mode[n]:  # the next trial is real w.p. p
                         trial_real[n] = choice
