@@ -20,7 +20,7 @@ from envs.maps import MapError, load_map, validate_agents
 from envs.mdp import optimal_routes
 from kshare_torch.report import render_report
 from kshare_torch.runs import RunFolderError
-from trainers.config import ConfigError, TrainConfig
+from trainers.config import ConfigError, LearnerName, TrainConfig
 from trainers.distributed import RankFailed, torchrun_rank
 from trainers.run import Interrupted, resume, train
 from trainers.studies.dqn_experiment import dqn_experiment
@@ -79,7 +79,7 @@ class RunCommand(TrainConfig):
 class DQNCommand(RunCommand):
     """kshare run with --learner dqn as the default: a Q-network per agent (docs/dqn.md)."""
 
-    learner: Literal["q", "dyna", "kshare", "dqn"] | None = "dqn"
+    learner: LearnerName | None = "dqn"
     """dqn (default here): a Q-network per agent; with --case 1 no model, with 3-9 the model."""
 
 

@@ -51,9 +51,6 @@ from trainers.progress import Progress
 INFO = "distributed.json"
 """The run folder's record of the process count, for --resume."""
 
-DISTRIBUTABLE = ("q", "kshare")
-"""Registry names of the learners that run in several processes (the model-sharing ones)."""
-
 
 def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
     """[n] the batch rows of `rank`: round robin, so a group's agents are spread over ranks."""
@@ -62,15 +59,15 @@ def shard_rows(n_rows: int, world: int, rank: int) -> torch.Tensor:
 
 def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
     """ConfigError unless `cfg` can run in `nprocs` processes (one process runs any)."""
-    name = registry.plugin_name(cfg)
     if nprocs < 1:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
     if nprocs == 1:
         return
-    if name not in DISTRIBUTABLE:
+    if not registry.info(cfg).distributable:
+        runs = [k for k, v in registry.REGISTRY.items() if v.distributable]
         raise ConfigError(
             f"--nprocs {nprocs} --learner {cfg.learner}: processes share through the group "
-            f"model; run {' or '.join(DISTRIBUTABLE)} (with the sampled backup) or --nprocs 1"
+            f"model; run {' or '.join(runs)} (with the sampled backup) or --nprocs 1"
         )
     if cfg.n_agents * cfg.runs < nprocs:
         raise ConfigError(

@@ -49,6 +49,7 @@ import pandas as pd
 
 from envs.maps import MapError
 from kshare_torch.analysis.stats import point_measures
+from kshare_torch.learners import registry
 from kshare_torch.runs import FILES, is_complete, load_run
 from trainers.checkpoint import Checkpointing
 from trainers.config import ConfigError, ResolvedConfig, TrainConfig
@@ -129,10 +130,11 @@ def _resolve(base: TrainConfig, values: dict[str, Any], where: str) -> ResolvedC
         check_world(cfg)
     except (ConfigError, MapError) as err:
         raise ConfigError(f"--set {where}: {err}") from None
-    if cfg.learner == "dqn":
+    if registry.info(cfg).trains_alone:
+        batched = [k for k in registry.selectable() if not registry.info_of(k).trains_alone]
         raise ConfigError(
-            f"--set {where}: --learner dqn: kshare sweep trains the tabular learners "
-            "(q, dyna, kshare); run DQN configs with kshare run"
+            f"--set {where}: --learner {cfg.learner}: kshare sweep trains the tabular learners "
+            f"({', '.join(batched)}); run {cfg.learner} configs with kshare run"
         )
     return cfg
 
