@@ -71,7 +71,7 @@ def ref_configs() -> dict[str, tuple[list[ResolvedConfig], int | None]]:
 
 def _parts(batch):
     """(q, shared model or None, Dyna-Q model or None, trials done) of a batch: the engine's
-    learner plug-in, or the attributes of the older TabularBatch (`--root` baselines)."""
+    learner, or the attributes of the older TabularBatch (`--root` baselines)."""
     learner = getattr(batch, "learner", None)
     if learner is None:
         return batch.q, batch.model, batch.dyna_model, batch.trials_done

@@ -41,7 +41,7 @@ loops over the same algorithms; they answer different questions.
 - This file checks correctness, exactly. It shares the engine's random streams and its float32
   rounding, so any difference in one bit is a bug. Its cost is of no interest (it calls the
   torch kernel once per agent and step) and it is never timed.
-- `benchmarks/plain_loop.py` (baseline A of issue 5) is the loop a researcher would write
+- `benchmarks/plain_loop.py` (the bench's baseline A) is the loop a researcher would write
   without this library: float64 numpy arrays, numpy's `default_rng` drawn as needed, ties
   broken at random, a dense model, step mode only, and a group member sees the transitions of
   the members before it in the same tick (one shared array per group). It exists to be timed

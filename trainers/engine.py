@@ -56,7 +56,7 @@ BATCH_FIELDS = (
     "map",
     "slip",
     "alpha",
-    "alpha_schedule",  # issue 15: the step-size reading (kshare_torch/learners/schedule.py)
+    "alpha_schedule",  # the step-size reading (kshare_torch/learners/schedule.py)
     "alpha_power",
     "gamma",
     "eta",
@@ -139,6 +139,8 @@ class Member:
     n_agents: int
     n_groups: int
     group_offset: int
+    imagines: bool
+    """Its rows imagine from the group model (the registry's word on its learner)."""
 
 
 class Batch:
@@ -188,7 +190,9 @@ class Batch:
                     rows["uses_model"].append(imagines)
                     snaps.append(list(cfg.snapshot_trials))
             size = cfg.runs * len(agents)
-            self.members.append(Member(cfg, n_rows, n_rows + size, len(agents), g_count, n_groups))
+            self.members.append(
+                Member(cfg, n_rows, n_rows + size, len(agents), g_count, n_groups, imagines)
+            )
             n_rows += size
             n_groups += cfg.runs * g_count
         t = {k: torch.tensor(v, device=dev) for k, v in rows.items()}

@@ -329,7 +329,7 @@ def train_dqn(
 ) -> Path:
     """Train one DQN config and write its run folder (docs/run_folder.md); returns the folder.
 
-    The one driver (`trainers.run.train_many`) with the DQN plug-in: a checkpoint in
+    The one driver (`trainers.run.train_many`) with the DQN learner: a checkpoint in
     `checkpoints.folder` is written while training and resumed when it is there.
 
     Examples:

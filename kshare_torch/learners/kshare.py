@@ -21,7 +21,7 @@ from numba import njit
 
 from envs.world import COMMON_KINDS
 from kshare_torch.compiled import numpy_view, piece
-from kshare_torch.learners import base, registry
+from kshare_torch.learners import base
 from kshare_torch.learners.base import QTable, QTables, Step
 from kshare_torch.learners.schedule import VisitsStepSize
 from kshare_torch.model.counts import (
@@ -187,7 +187,7 @@ class KShare(QTable):
 
     def export(self, m, state) -> dict:
         # Q-learning configs batched with the proposed method's have rows, not a model.
-        model = self._member_model(m) if registry.info(m.cfg).imagines else {}
+        model = self._member_model(m) if m.imagines else {}
         return {"q": self.member_q(m), **self.member_snapshots(m), "model": model}
 
     def _member_model(self, m) -> dict[str, torch.Tensor]:

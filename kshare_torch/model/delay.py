@@ -1,4 +1,4 @@
-"""Sharing every K ticks (issue 14's sharing period, `share_every`): what arrives late.
+"""Sharing every K ticks (the sharing period, `share_every`): what arrives late.
 
 Between two exchanges a group's model is the one of the last exchange (the base); each
 agent's own real observations since then are its pending rows, and enter its own view at

@@ -29,7 +29,6 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs import agent_tensors
-from kshare_torch.learners import registry
 from kshare_torch.model.counts import N_ACTIONS, DenseModel, SlotModel
 from kshare_torch.runs import Run, load_run
 
@@ -217,7 +216,7 @@ class ModelEnv(EnvBase):
         if model is None:
             raise ValueError("the batch keeps no shared model; a model env needs kshare")
         m = batch.members[member]
-        if not registry.info(m.cfg).imagines:
+        if not m.imagines:
             raise ValueError(f"member {member}: the {m.cfg.learner} learner keeps no model")
         if not 0 <= run < m.cfg.runs:
             raise ValueError(f"run {run}: out of range (member {member} has {m.cfg.runs})")

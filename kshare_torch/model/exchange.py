@@ -1,4 +1,4 @@
-"""How the rows of one batch meet when they live in several processes (issue 14).
+"""How the rows of one batch meet when they live in several processes.
 
 The engine asks its exchange two things:
 - `total(x)`: a count summed over every process (active rows, trials done), so that every
