@@ -34,6 +34,10 @@ TASKS_PER_THREAD = 4
 """Blocks are dealt to the threads in this many tasks per thread (blocks finish at different
 ticks: smaller tasks balance better, each costs a call)."""
 
+THREADS_FROM = 8192
+"""Row-ticks from which a call is dealt to threads: a shorter one (the DQN learner's calls
+run up to the next training tick) costs less in one thread than the dealing does."""
+
 
 @dataclass
 class KernelCall:
@@ -131,7 +135,7 @@ class FusedEngine:
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
         b = self.batch
         args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L)
-        if self.threads == 1 or len(self.tasks) == 1:
+        if self.threads == 1 or len(self.tasks) == 1 or n_ticks * b.n_rows < THREADS_FROM:
             last = run_blocks(self.order, self.blocks, np.arange(len(self.block_rows)), *args)
         else:
             if self._pool is None:
