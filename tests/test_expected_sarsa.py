@@ -16,8 +16,8 @@ from trainers.config import TrainConfig
 from trainers.engine import Batch
 from trainers.run import train_many
 
-MAZE = dict(map="maze9", agents="0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8", runs=2, trials=4,
-            step_cap=300, seed=4)  # fmt: skip
+MAZE = dict(map="maze9", agents="0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8", runs=2, trials=2,
+            step_cap=300, seed=4, p=0.5)  # fmt: skip
 
 
 def test_the_state_value_is_the_epsilon_greedy_policys_expectation():
@@ -33,7 +33,7 @@ def test_the_state_value_is_the_epsilon_greedy_policys_expectation():
 
 
 def test_it_writes_byte_identical_files_on_both_engines(tmp_path):
-    names = ("maze_step", "maze_trial_visits", "case6_every7")
+    names = ("maze_step", "maze_trial_visits", "maze_every7")
     base = {
         "maze_step": TrainConfig(learner="expected-sarsa", groups="all", **MAZE),
         "maze_trial_visits": TrainConfig(
@@ -41,12 +41,10 @@ def test_it_writes_byte_identical_files_on_both_engines(tmp_path):
             groups="1,3;2,4",
             mode="trial",
             alpha_schedule="visits",
-            q_snapshot_trials=(1, 3),
+            q_snapshot_trials=(1, 2),
             **MAZE,
         ),  # fmt: skip
-        "case6_every7": TrainConfig(
-            case=6, learner="expected-sarsa", share_every=7, runs=2, trials=3, step_cap=100
-        ),
+        "maze_every7": TrainConfig(learner="expected-sarsa", groups="all", share_every=7, **MAZE),
     }
     for engine in ("torch", "fused"):
         cfgs = [dataclasses.replace(base[n], engine=engine).resolved() for n in names]

@@ -12,7 +12,7 @@ import torch
 
 from kshare_torch.analysis.optimality import optimality_table, snapshot_value_ratios
 from kshare_torch.analysis.readings import reading_summary
-from kshare_torch.learners.schedule import TABLE_SIZE, Schedule, alpha_tables
+from kshare_torch.learners.schedule import TABLE_SIZE, VisitsStepSize, alpha_tables
 from kshare_torch.runs import load_run
 from trainers.cli import main
 from trainers.config import ConfigError, TrainConfig, config_dict, config_from_dict
@@ -85,11 +85,10 @@ def test_the_step_size_table_is_min_alpha_and_n_to_the_minus_omega():
 def test_the_visits_step_size_with_alpha_1_averages_the_targets():
     cfg = TrainConfig(case=1, alpha=1.0, alpha_schedule="visits").resolved()
     q = torch.zeros(1, 3, 4)
-    sched = Schedule(cfg, q.numel(), "cpu")
+    sched = VisitsStepSize(cfg.alpha, cfg.alpha_power, q.numel(), "cpu")
     rewards = [1.0, 2.0, 6.0, -3.0]
-    for r in rewards:
-        one = torch.ones(1, dtype=torch.bool)
-        sched.update(q, torch.tensor([5]), torch.tensor([r]), torch.tensor([0]), one, one, 0.95)
+    for r in rewards:  # targets without a bootstrap (each step ends at a goal)
+        sched.write(q, torch.tensor([5]), torch.tensor([r]), torch.ones(1, dtype=torch.bool))
     assert float(q.view(-1)[5]) == pytest.approx(np.mean(rewards), rel=1e-6)
     assert int(sched.count[5]) == 4 and int(sched.count.sum()) == 4
 
