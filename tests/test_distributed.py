@@ -1,5 +1,5 @@
-"""Agents in separate processes (issue 14): N local gloo ranks write the one-process run
-folder byte for byte, a dead rank is named, and the run resumes to the same files."""
+"""Agents in separate processes: N local gloo ranks write the one-process run folder byte
+for byte, a dead rank is named, and the run resumes to the same files."""
 
 import json
 import os
@@ -33,14 +33,18 @@ def test_the_shards_are_round_robin_so_a_groups_agents_sit_on_different_ranks():
     assert every.tolist() == list(range(10))
 
 
+# Few ticks, agents that still finish at different syncs (each rank compacts its own rows
+# before the end): p = 0.5 (two ticks per real step, not eleven) with a step cap of 300, at
+# which some trials reach their goal; trial mode with a step cap of 60 (768 ticks, not 1024).
 @pytest.mark.parametrize(
     "nprocs, args",
     [
-        (2, ["--groups", "all", "--runs", "2", "--trials", "3", "--step-cap", "150"]),
+        (2, ["--groups", "all", "--runs", "2", "--trials", "3", "--step-cap", "300",
+             "--p", "0.5"]),
         (4, ["--groups", "1,2;3,4", "--mode", "trial", "--runs", "1", "--trials", "3",
-             "--step-cap", "150"]),
-        (2, ["--groups", "all", "--runs", "1", "--trials", "3", "--step-cap", "150",
-             "--share-every", "10"]),
+             "--step-cap", "60"]),
+        (2, ["--groups", "all", "--runs", "1", "--trials", "3", "--step-cap", "300",
+             "--p", "0.5", "--share-every", "10"]),
     ],
     ids=["2-ranks-groups-all", "4-ranks-two-groups-trial-mode", "2-ranks-sharing-every-10"],
 )  # fmt: skip
@@ -69,7 +73,9 @@ def test_runs_that_cannot_be_distributed_are_refused_with_exit_2(tmp_path, capsy
 
 
 def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
-    args = ["--groups", "all", "--runs", "2", "--trials", "6", "--step-cap", "300"]
+    # p = 0.5: 3840 ticks (not 19968); the first checkpoint comes at tick 768, the first
+    # agent finishes at about 3072, so the resumed ranks still drop finished rows.
+    args = ["--groups", "all", "--runs", "2", "--trials", "6", "--step-cap", "300", "--p", "0.5"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     _run(whole, *args)
     proc = subprocess.Popen(

@@ -31,7 +31,9 @@ ARGS = [
     "5",
     "--no-progress",
 ]
-TORCH_ARGS = [*ARGS, "--engine", "torch"]
+# p = 0.5 (two ticks per real step, not eleven): 7424 ticks, not 38912; the first
+# checkpoint comes at tick 768, and ~6600 ticks are left to kill the run in.
+TORCH_ARGS = [*ARGS, "--engine", "torch", "--p", "0.5"]
 # The fused engine makes this run in a fraction of a second: a bigger one (~3 s here) leaves
 # time to kill it between its checkpoints (one after each chunk of ticks).
 FUSED_ARGS = [
