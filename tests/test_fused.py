@@ -23,6 +23,15 @@ from tick_bench import MAZE_AGENTS, outputs  # noqa: E402
 
 SMALL = dict(runs=2, trials=3, step_cap=100, seed=1)
 MAZE = dict(map="maze9", agents=MAZE_AGENTS, runs=2, trials=3, step_cap=300, seed=4)
+FEW_TICKS = dict(p=0.2)
+"""Five ticks per real step in step mode, not eleven: the same real steps, rollouts and
+finishing order in half the ticks (the torch engine pays per tick), and agents still finish
+at different syncs, so the torch engine compacts its rows mid-run. Trial mode keeps the
+default p."""
+MAZE_FEW_TICKS = dict(p=0.5)
+"""On maze9, two ticks per real step (and a real trial every other trial in trial mode), a
+quarter of the ticks: at the step cap of 300 some trials reach their goal, so agents still
+finish at different syncs."""
 
 
 def test_the_fused_streams_equal_kshare_torch_rng():
@@ -37,38 +46,42 @@ def test_the_fused_streams_equal_kshare_torch_rng():
 
 
 def _configs() -> dict[str, TrainConfig]:
+    step = dict(SMALL, **FEW_TICKS)
     cfgs = {
-        f"case{c}_{mode}": TrainConfig(case=c, mode=mode, **SMALL)
+        f"case{c}_{mode}": TrainConfig(case=c, mode=mode, **(step if mode == "step" else SMALL))
         for c in range(1, 10)
         for mode in ("step", "trial")
     }
-    cfgs["case6_dense"] = TrainConfig(case=6, model="dense", runs=1, trials=2, step_cap=100, seed=2)
-    cfgs["maze_all"] = TrainConfig(learner="kshare", groups="all", **MAZE)
-    cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial", **MAZE)
+    cfgs["case6_dense"] = TrainConfig(
+        case=6, model="dense", runs=1, trials=2, step_cap=100, seed=2, **FEW_TICKS
+    )
+    maze = dict(MAZE, **MAZE_FEW_TICKS)
+    cfgs["maze_all"] = TrainConfig(learner="kshare", groups="all", **maze)
+    cfgs["maze_pairs_trial"] = TrainConfig(learner="kshare", groups="1,3;2,4", mode="trial", **maze)
     cfgs["maze_dyna"] = TrainConfig(learner="dyna", **MAZE)
-    # Claim 5's readings (issue 15): the expected backup, the visits step size, Q snapshots.
-    cfgs["case6_expected"] = TrainConfig(case=6, backup="expected", **SMALL)
+    # Claim 5's readings: the expected backup, the visits step size, Q snapshots.
+    cfgs["case6_expected"] = TrainConfig(case=6, backup="expected", **step)
     cfgs["case3_expected_trial"] = TrainConfig(case=3, backup="expected", mode="trial", **SMALL)
     cfgs["case1_visits_q_at"] = TrainConfig(
         case=1, alpha_schedule="visits", q_snapshot_trials=(1, 3), **SMALL
     )
     cfgs["case6_visits_q_at"] = TrainConfig(
-        case=6, alpha_schedule="visits", alpha_power=0.7, q_snapshot_trials=(2,), **SMALL
+        case=6, alpha_schedule="visits", alpha_power=0.7, q_snapshot_trials=(2,), **step
     )
     cfgs["case3_q_at_trial"] = TrainConfig(
         case=3, mode="trial", q_snapshot_trials=(1, 2, 3), **SMALL
     )
     cfgs["maze_expected_visits"] = TrainConfig(
         learner="kshare", groups="all", backup="expected", alpha_schedule="visits",
-        q_snapshot_trials=(1, 2), **MAZE,
+        q_snapshot_trials=(1, 2), **maze,
     )  # fmt: skip
     cfgs["maze_dyna_q_at"] = TrainConfig(learner="dyna", q_snapshot_trials=(2, 3), **MAZE)
-    # Sharing every K ticks (issue 14): views of pending rows, exchanges, groups that finish
-    # in the middle of a period (case 5: two groups per run end at different ticks).
-    cfgs["case6_every7"] = TrainConfig(case=6, share_every=7, **SMALL)
+    # Sharing every K ticks: views of pending rows, exchanges, groups that finish in the
+    # middle of a period (case 5: two groups per run end at different ticks).
+    cfgs["case6_every7"] = TrainConfig(case=6, share_every=7, **step)
     cfgs["case5_every10_trial"] = TrainConfig(case=5, share_every=10, mode="trial", **SMALL)
     cfgs["case4_every300"] = TrainConfig(
-        case=4, share_every=300, runs=1, trials=2, step_cap=100, seed=3
+        case=4, share_every=300, runs=1, trials=2, step_cap=100, seed=3, **FEW_TICKS
     )
     return cfgs
 
@@ -114,9 +127,12 @@ def _run(batch: Batch, engine: str, ticks: int | None = None) -> None:
 
 def _resumed(cfgs, first: str, then: str, ticks: int, check=None) -> tuple[Batch, Batch]:
     """(the uninterrupted run, the run checkpointed after `ticks` ticks of `first` and
-    finished by `then`); check(state_dict) looks at the checkpoint."""
+    finished by `then`); check(state_dict) looks at the checkpoint.
+
+    The uninterrupted run is the fused engine's (the engines agree bit for bit; the files
+    test above): either order still compares a torch segment with the fused engine."""
     whole = Batch(cfgs)
-    whole.run()
+    _run(whole, "fused")
     part = Batch(cfgs)
     _run(part, first, ticks)
     state = part.state_dict()
@@ -232,13 +248,15 @@ def _dqn_configs() -> dict:
     """The DQN learner's paths through the kernel: the shared model, no model (p = 1), the
     network as a table (hidden (), no bias), Double DQN with several gradient steps every 3
     ticks, 3-step targets and a hard target, the exploration schedule off; agents finish
-    at different ticks, so networks leave the stack."""
+    at different ticks, so networks leave the stack (and the torch engine compacts its rows
+    at tick 2048 of 2304: p = 0.25 gives those in 40% of the default p's ticks)."""
+    few = dict(DQN_MAZE, p=0.25)
     return {
-        "dqn_shared": dict(DQN_MAZE, groups="all", explore_trials=2),
+        "dqn_shared": dict(few, groups="all", explore_trials=2),
         "dqn_q": dict(DQN_MAZE, p=1.0),
-        "dqn_table": dict(DQN_MAZE, groups="all", hidden=(), bias=False, lr=0.05),
+        "dqn_table": dict(few, groups="all", hidden=(), bias=False, lr=0.05),
         "dqn_double": dict(
-            DQN_MAZE, groups="1,2;3,4", double=True, updates=2, train_every=3, target="hard",
+            few, groups="1,2;3,4", double=True, updates=2, train_every=3, target="hard",
             target_interval=5, explore_trials=0, n_step=3,
         ),
     }  # fmt: skip
