@@ -1,5 +1,5 @@
-"""Sharing every K ticks (`share_every`, kshare_torch/model/delay.py): an agent's own rows enter its
-view at once, the other members' at the next exchange."""
+"""Sharing every K ticks (`share_every`, kshare_torch/model/delay.py): an agent's own rows
+enter its view at once, the other members' at the next exchange."""
 
 import copy
 
@@ -12,7 +12,9 @@ from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
 from trainers.fused import FusedEngine
 
-SMALL = dict(case=6, runs=1, trials=4, step_cap=100, seed=1, engine="torch")
+SMALL = dict(case=6, runs=1, trials=4, step_cap=100, seed=1, engine="torch", p=0.5)
+"""p = 0.5: two ticks per real step, not eleven (896 ticks, not 4672), and the agents still
+finish at different syncs."""
 
 
 def _run(**kw) -> Batch:
@@ -32,8 +34,8 @@ def test_agents_alone_in_their_group_are_unaffected_by_k():
     alone, late = _run(groups="none"), _run(groups="none", share_every=25)
     assert torch.equal(alone.metrics, late.metrics)
     assert torch.equal(alone.learner.q, late.learner.q)
-    # and in the fused engine, over more trials
-    more = dict(groups="none", trials=30, step_cap=1000, engine="fused")
+    # and in the fused engine, over more trials at the default p
+    more = dict(groups="none", trials=30, step_cap=1000, engine="fused", p=TrainConfig.p)
     alone, late = _run_fused(**more), _run_fused(share_every=25, **more)
     assert torch.equal(alone.metrics, late.metrics)
     assert torch.equal(alone.learner.q, late.learner.q)
