@@ -1,4 +1,4 @@
-"""The benchmark's baselines do the same work as the library (issue 5).
+"""The benchmark's baselines do the same work as the library.
 
 1. Baseline A (benchmarks/plain_loop.py, its own numpy random streams) learns like the
    library: per-run mean gain and mean steps per trial agree within 4 standard errors of the
@@ -27,6 +27,7 @@ from envs import World  # noqa: E402
 from envs.maps import parse_map  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
+from trainers.fused import FusedEngine  # noqa: E402
 
 SMALL7 = ".......\n.......\n..~~~..\n..~~~..\n..~~~..\n.......\n.......\n"
 """A 7 x 7 world with a 3 x 3 puddle in the middle; agents go corner to corner across it."""
@@ -59,7 +60,7 @@ def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
         seed=3,
     ).resolved()
     batch = Batch([cfg], world=world)
-    batch.run(sync_every=64)
+    FusedEngine(batch).run()  # the library's results, bit for bit those of the torch engine
     m = batch.metrics[:, :trials].numpy()
     loop = PlainLoop(
         world,
@@ -87,7 +88,8 @@ def test_plain_loop_learns_like_the_library(learner, p, trials, runs):
 
 @pytest.mark.parametrize("case", [1, 6])
 def test_envbase_path_is_bitwise_the_kernel_path(case):
-    cfg = TrainConfig(case=case, runs=2, trials=3, step_cap=100, seed=1).resolved()
+    # p = 0.5: two ticks per real step, not eleven (case 6's imaginary steps stay many).
+    cfg = TrainConfig(case=case, runs=2, trials=3, step_cap=100, seed=1, p=0.5).resolved()
     kernel, env = Batch([cfg]), bench.EnvBatch([cfg])
     kernel.run(sync_every=64, compact=False)  # the env batch keeps every row too
     env.run(sync_every=64)
