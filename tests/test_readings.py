@@ -1,5 +1,5 @@
-"""Claim 5's open readings (issue 15): Q snapshots at chosen trials, the visits step size,
-the value ratios of the snapshots and the readings' summary."""
+"""Claim 5's open readings: Q snapshots at chosen trials, the visits step size, the value
+ratios of the snapshots and the readings' summary."""
 
 from __future__ import annotations
 
@@ -29,11 +29,13 @@ def _final(cfg, engine="fused"):
     return batch.member_results(batch.members[0])[1]
 
 
+# The proposed method in step mode at p = 0.5: two ticks per real step, not eleven (1024
+# ticks, not 5888, for the torch engine's three runs of each).
 @pytest.mark.parametrize("engine", ["torch", "fused"])
 @pytest.mark.parametrize(
     "kw",
-    [dict(case=1), dict(case=3), dict(case=3, mode="trial"), dict(case=2),
-     dict(case=3, backup="expected", alpha_schedule="visits")],
+    [dict(case=1), dict(case=3, p=0.5), dict(case=3, mode="trial"), dict(case=2),
+     dict(case=3, backup="expected", alpha_schedule="visits", p=0.5)],
 )  # fmt: skip
 def test_a_q_snapshot_is_the_table_of_a_run_that_stops_at_that_trial(engine, kw):
     """The streams are counter based, so without sharing a run with budget t is the longer
