@@ -9,6 +9,7 @@ from envs.world import World
 from kshare_torch.learners.registry import REGISTRY, plugin_name
 from trainers.config import ConfigError, TrainConfig
 from trainers.engine import Batch
+from trainers.fused import FusedEngine
 
 # A corridor without slip: every (s, a) has one successor, so P_hat is one-hot.
 CORRIDOR = World.from_cells(torch.zeros(1, 6, dtype=torch.long), slip=0.0)
@@ -52,7 +53,7 @@ def test_it_learns_the_optimal_route_on_a_small_map():
     cfg = TrainConfig(agents="0,0:4,2", groups="all", p=0.2, runs=4, trials=100, step_cap=200,
                       seed=3, backup="expected").resolved()  # fmt: skip
     batch = Batch([cfg], world=world)
-    batch.run(sync_every=64)
+    FusedEngine(batch).run()  # the torch engine's Q-tables, bit for bit
     start, goal = world.state(0, 0), world.state(4, 2)
     q_star = value_iteration(build_mdp(world, goal), gamma=cfg.gamma)
     best = greedy_route(world, q_star, start, goal)

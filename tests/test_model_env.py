@@ -9,6 +9,7 @@ from kshare_torch import load_run
 from kshare_torch.model.env import ModelEnv
 from trainers.config import TrainConfig
 from trainers.engine import Batch
+from trainers.fused import FusedEngine
 from trainers.run import train
 
 CFG = TrainConfig(
@@ -25,7 +26,7 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def batch():
     b = Batch([CFG.resolved()])
-    b.run()
+    FusedEngine(b).run()  # a live batch, bit for bit the torch engine's
     return b
 
 

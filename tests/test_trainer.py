@@ -14,6 +14,7 @@ from tests.side_by_side import ATOL, RTOL, model_tables, run_side_by_side
 from tests.test_learners import AGENTS3, small_world
 from trainers.config import TrainConfig
 from trainers.engine import Batch
+from trainers.fused import FusedEngine
 
 KSHARE = dict(learner="kshare", agents=AGENTS3, p=0.3, horizon=6, step_cap=40)
 
@@ -273,7 +274,7 @@ def routes_found(learner: str, trials: int, **kw) -> tuple[int, list[int]]:
     assert len(best) == 11 and world.state(0, 2) in best
     cfg = TrainConfig(learner=learner, agents="0,0:6,0", runs=4, trials=trials, **kw)
     batch = Batch([cfg.resolved()], world=world)
-    batch.run(sync_every=64)
+    FusedEngine(batch).run()  # the Q-tables of the torch engine, bit for bit
     found = sum(
         greedy_route(world, batch.learner.q[r].numpy(), start, goal) == best for r in range(4)
     )
@@ -286,12 +287,11 @@ def test_q_learning_reaches_the_value_iteration_route_in_40_trials_in_3_of_4_run
 
 
 def test_proposed_method_reaches_the_value_iteration_route_in_15_trials_in_3_of_4_runs():
-    # p = 0.25 keeps the tick count small on CPU; the default p is the slow test below.
+    # p = 0.25: fewer imaginary steps per real one; the default p is the test below.
     found, _ = routes_found("kshare", trials=15, p=0.25, seed=3)
     assert found >= 3
 
 
-@pytest.mark.slow
 def test_proposed_method_with_the_default_p_reaches_the_route_in_20_trials_in_3_of_4_runs():
     found, _ = routes_found("kshare", trials=20, seed=1)
     assert found >= 3
