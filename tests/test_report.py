@@ -147,10 +147,18 @@ def _fake_optimality(runs) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def test_write_report_has_every_section_and_is_identical_when_written_twice(tiny_runs, tmp_path):
-    opt = _fake_optimality(tiny_runs)
-    p1 = report.write_report(tmp_path / "a", tiny_runs, {"optimality": 2.5}, opt)
-    p2 = report.write_report(tmp_path / "b", tiny_runs, {"optimality": 2.5}, opt)
+@pytest.fixture(scope="module")
+def written_twice(tiny_runs, tmp_path_factory) -> tuple[Path, Path]:
+    """REPORT.md of the tiny runs and the fake optimality table, written to two folders (its
+    figures make it the slow part: the tests that only read it share it)."""
+    out, opt = tmp_path_factory.mktemp("report"), _fake_optimality(tiny_runs)
+    return tuple(
+        report.write_report(out / name, tiny_runs, {"optimality": 2.5}, opt) for name in "ab"
+    )
+
+
+def test_write_report_has_every_section_and_is_identical_when_written_twice(written_twice):
+    p1, p2 = written_twice
     text = p1.read_text()
     assert text == p2.read_text()
     for s in SECTIONS:
@@ -158,7 +166,7 @@ def test_write_report_has_every_section_and_is_identical_when_written_twice(tiny
     for label in ["1a", "1c", "2b", "3f", "4d", "5a", "5b"]:
         assert f"| {label} |" in text
     assert "figures/fig4_gain_cases_1_3.png" in text
-    assert (tmp_path / "a" / "figures" / "fig4_gain_cases_1_3.png").is_file()
+    assert (p1.parent / "figures" / "fig4_gain_cases_1_3.png").is_file()
     assert "censored agent-runs" in text and "V_pi/V*" in text
     assert "non-inferiority" in text
     # The fake table's ratio 0.9 is below the 0.95 rule: claim 5 is computed, and fails.
@@ -279,7 +287,7 @@ def test_render_report_loads_every_case_folder_and_rewrites_the_same_report(
     assert (tmp_path / "figures" / "fig12_cases_7_9.png").is_file()
 
 
-# ----------------------------------------------------------------------------- issue 15
+# ------------------------------------------- learning curves, claim links, the studies' sections
 
 
 def test_learning_curves_show_every_trial_on_a_log_axis_and_a_visible_band_per_case(tiny_runs):
@@ -296,8 +304,8 @@ def test_learning_curves_show_every_trial_on_a_log_axis_and_a_visible_band_per_c
     matplotlib.pyplot.close(fig)
 
 
-def test_the_claims_table_links_the_figure_that_shows_each_part(tiny_runs, tmp_path):
-    text = report.write_report(tmp_path, tiny_runs, None, _fake_optimality(tiny_runs)).read_text()
+def test_the_claims_table_links_the_figure_that_shows_each_part(written_twice):
+    text = written_twice[0].read_text()  # the claims read the runs and the optimality only
     rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
     assert "[Fig. 8](figures/fig8_trials_to_plateau.png), left" in rows["1a"]
     assert "[Fig. 4](figures/fig4_gain_cases_1_3.png), left, trials 1-50" in rows["1b"]
