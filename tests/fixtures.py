@@ -1,8 +1,10 @@
-"""Test fixtures: synthetic runs with the fields of a loaded run folder.
+"""Test fixtures: synthetic runs with the fields of a loaded run folder, and what the DQN
+tests share.
 
 `make_synthetic_run` builds a stand-in for `kshare_torch.runs.Run` whose gain curve has a
 chosen shape, for the tests of the measures, claims, figures and report (and the examples
-in their docstrings, run from the repository root).
+in their docstrings, run from the repository root). `TINY_MAP` (the `tiny_map` fixture of
+tests/conftest.py), `DQN_MAZE_ARGS` and `random_updates` serve the DQN tests.
 """
 
 from __future__ import annotations
@@ -121,3 +123,39 @@ def make_synthetic_run(
         "complete": True,
     }
     return SyntheticRun(Path(name), config, trials, final_state, summary)
+
+
+TINY_MAP = """\
+.....
+.~~~.
+.....
+"""
+"""A 5 x 3 world with a row of three puddles in the middle."""
+
+DQN_MAZE_ARGS = [
+    "--map",
+    "maze9",
+    "--agents",
+    "0,0:8,8;8,8:0,0;0,8:8,0",
+    "--dqn.hidden",
+    "8",
+    "--no-progress",
+]
+"""`kshare run` flags of the DQN command-line tests: three agents on maze9, small networks."""
+
+
+def random_updates(learner, n: int, steps: int, gen, keep=None) -> None:
+    """`steps` updates of a `DQNLearner` on random minibatches for n networks of 15 states
+    (rows `keep` of each minibatch when the learner holds only those); `gen` is a
+    torch.Generator."""
+    import torch
+
+    for _ in range(steps):
+        s = torch.randint(0, 15, (n, 8), generator=gen)
+        a = torch.randint(0, 4, (n, 8), generator=gen)
+        r = torch.randn(n, 8, generator=gen)
+        s2 = torch.randint(0, 15, (n, 8), generator=gen)
+        stop = torch.rand(n, 8, generator=gen) < 0.2
+        w = torch.rand(n, 8, generator=gen) < 0.8
+        batch = (s, a, r, s2, stop, w)
+        learner.update(*(batch if keep is None else [x[keep] for x in batch]))
