@@ -14,7 +14,7 @@ moments as they are (dense Adam would decay their moments and keep moving them b
   accumulation drops the flag), whose samples are summed in sample order as the dense
   `index_add_` sums them (bit for bit the same values on the rows it holds).
 - `online_q`: `BatchedQNet.forward` on its own parameters with `RowLookup` as the first
-  layer (the same values bit for bit; tests/test_dqn.py).
+  layer (the same values bit for bit; tests/test_dqn_nets.py).
 - `RowSparseAdam`: `torch.optim.SparseAdam`, bit for bit, its step by index ops on the
   rows (cheaper than SparseAdam's sparse tensor ops).
 - `LazyAdam`: `RowSparseAdam` for w0 and fused `torch.optim.Adam` for the other
@@ -85,7 +85,7 @@ class RowSparseAdam(torch.optim.SparseAdam):
     optimiser step (with fused Adam on the other layers) took 1.4 against 1.9 ms. Every
     value is computed by the same correctly rounded operations in the same order (the new
     moment is old + (new - old) * (1 - beta), as SparseAdam's), so the results are equal
-    (tests/test_dqn.py).
+    (tests/test_dqn_nets.py).
     """
 
     @staticmethod

@@ -3,7 +3,7 @@
 N = runs x agents networks live in stacked parameters (`w[N, in, out]`), so a forward or a
 backward pass over every agent is a handful of `gather`/`baddbmm` calls and no Python loop
 runs over agents. Each network's parameters only ever meet its own agent's samples, so the
-agents' gradients stay separate (tests/test_dqn.py checks it).
+agents' gradients stay separate (tests/test_dqn_nets.py checks it).
 
 TorchRL pieces: `QValueActor` wraps the network, `DQNLoss` (with a delayed target network)
 computes the TD loss and `SoftUpdate` / `HardUpdate` move the target. The replay memory is a
@@ -403,7 +403,7 @@ class DQNLearner:
         """Keep only the networks at `positions` [K] (ascending) of the stack: their weights,
         Adam's moments and the target network's weights; the others are gone. With positions
         from `keep_layout` the kept networks train on exactly as they would in the whole
-        stack (tests/test_dqn.py)."""
+        stack (tests/test_dqn_drop.py)."""
         target = self.target_params() or {}
         for name, p in self.net.named_parameters():
             p.data = p.data.index_select(0, positions)
