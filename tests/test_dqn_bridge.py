@@ -1,5 +1,5 @@
-"""The bridge from the network to the table (issue 17): configured as a table, the DQN learner
-computes what the tabular learner computes.
+"""The bridge from the network to the table: configured as a table, the DQN learner computes
+what the tabular learner computes.
 
 One-hot input, one linear layer (hidden ()) without bias and with zero initial weights, plain
 SGD with step size alpha on 0.5 (target - Q)^2 summed over agents, one gradient step per tick

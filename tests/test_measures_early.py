@@ -1,6 +1,6 @@
-"""Issue 15's early measures: coverage at early trials, trials and real steps until a coverage
-share and until plateau, claim 3's parts in real steps, Figs. 6, 8, 9-11 and 13, checked
-against values computed here independently (plain loops over the trials table)."""
+"""The early measures: coverage at early trials, trials and real steps until a coverage share
+and until plateau, claim 3's parts in real steps, Figs. 6, 8, 9-11 and 13, checked against
+values computed here independently (plain loops over the trials table)."""
 
 from __future__ import annotations
 

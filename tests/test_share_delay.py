@@ -1,5 +1,5 @@
-"""The share-delay study (issue 14): its folders and configs, its verdict on synthetic tables,
-its figure, and `kshare share-delay` end to end on a tiny budget."""
+"""The share-delay study: its folders and configs, its verdict on synthetic tables, its
+figure, and `kshare share-delay` end to end on a tiny budget."""
 
 from __future__ import annotations
 
