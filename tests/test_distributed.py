@@ -73,9 +73,9 @@ def test_runs_that_cannot_be_distributed_are_refused_with_exit_2(tmp_path, capsy
 
 
 def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
-    # p = 0.5: 3840 ticks (not 19968); the first checkpoint comes at tick 768, the first
-    # agent finishes at about 3072, so the resumed ranks still drop finished rows.
-    args = ["--groups", "all", "--runs", "2", "--trials", "6", "--step-cap", "300", "--p", "0.5"]
+    # p = 0.5 and 4 trials: 2560 ticks (not 19968); the first checkpoint comes at tick 768,
+    # agents finish from about 1800, so the resumed ranks still drop finished rows.
+    args = ["--groups", "all", "--runs", "2", "--trials", "4", "--step-cap", "300", "--p", "0.5"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     _run(whole, *args)
     proc = subprocess.Popen(
