@@ -185,7 +185,10 @@ def test_training_in_two_processes_gives_the_same_folders_as_one(tmp_path):
     from trainers.config import TrainConfig
     from trainers.run import split_lanes, train_many
 
-    base = dict(map="maze9", agents="0,0:8,8;8,8:0,0", runs=2, trials=2, step_cap=60)
+    # The torch engine trains lanes in processes (the fused engine would use two threads);
+    # p = 0.5 keeps its ticks few.
+    base = dict(map="maze9", agents="0,0:8,8;8,8:0,0", runs=2, trials=2, step_cap=60,
+                engine="torch", p=0.5)  # fmt: skip
     cfgs = [TrainConfig(learner=learner, **base).resolved() for learner in ("q", "kshare")]
     cfgs.append(TrainConfig(learner="kshare", groups="all", **base).resolved())
     assert sorted(i for lane in split_lanes(cfgs, 2) for i in lane) == [0, 1, 2]

@@ -87,10 +87,13 @@ def _configs() -> dict[str, TrainConfig]:
 
 
 def _same_files_on_both_engines(tmp_path, resolve, names) -> None:
-    """Train resolve(engine) (the configs of `names`) on each engine; the files must agree."""
+    """Train resolve(engine) (the configs of `names`) on each engine; the files must agree.
+
+    The fused engine spreads its runs over two threads; the torch engine trains in this
+    process (lanes in worker processes cost an import each; tests/test_cli.py trains those)."""
     for engine in ("torch", "fused"):
         train_many(resolve(engine), [tmp_path / engine / n for n in names], progress=False,
-                   workers=2)  # fmt: skip
+                   workers=2 if engine == "fused" else 1)  # fmt: skip
     for name in names:
         torch_run, fused_run = tmp_path / "torch" / name, tmp_path / "fused" / name
         for file in ("trials.csv", "final.pt"):
