@@ -24,10 +24,9 @@ from tick_bench import MAZE_AGENTS, outputs  # noqa: E402
 SMALL = dict(runs=2, trials=3, step_cap=100, seed=1)
 MAZE = dict(map="maze9", agents=MAZE_AGENTS, runs=2, trials=3, step_cap=300, seed=4)
 FEW_TICKS = dict(p=0.2)
-"""Five ticks per real step in step mode, not eleven: the same real steps, rollouts and
-finishing order in half the ticks (the torch engine pays per tick), and agents still finish
-at different syncs, so the torch engine compacts its rows mid-run. Trial mode keeps the
-default p."""
+"""Five ticks per real step in step mode, not eleven: the same real steps in half the ticks
+(the torch engine pays per tick), and agents still finish at different syncs, so the torch
+engine compacts its rows mid-run. Trial mode keeps the default p."""
 MAZE_FEW_TICKS = dict(p=0.5)
 """On maze9, two ticks per real step (and a real trial every other trial in trial mode), a
 quarter of the ticks: at the step cap of 300 some trials reach their goal, so agents still
@@ -151,7 +150,7 @@ def _resumed(cfgs, first: str, then: str, ticks: int, check=None) -> tuple[Batch
 def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
     cfgs = [
         TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100, seed=1).resolved(),
-        TrainConfig(case=4, **SMALL).resolved(),
+        TrainConfig(case=4, **SMALL, **FEW_TICKS).resolved(),
         TrainConfig(case=1, **SMALL).resolved(),
     ]
     whole, resumed = _resumed(cfgs, first, then, 3 * 256)
@@ -162,9 +161,11 @@ def test_a_checkpoint_of_either_engine_resumes_in_the_other(first, then):
 
 @pytest.mark.parametrize("first,then", [("torch", "fused"), ("fused", "torch")])
 def test_a_checkpoint_in_the_middle_of_a_sharing_period_resumes_in_the_other_engine(first, then):
-    """Sharing every K = 10 ticks: 768 ticks leave 8 entries pending per agent; with 2 trials
-    a group of case 5 ends before the other, so the exchange of its last rows is made up."""
-    cfgs = [TrainConfig(case=5, share_every=10, runs=1, trials=3, step_cap=100, seed=5).resolved()]
+    """Sharing every K = 10 ticks: 768 ticks leave 8 entries pending per agent; a group of
+    case 5 ends before the other (tick 1536 against 1552), so the exchange of its last rows is
+    made up."""
+    sharing = dict(case=5, share_every=10, runs=1, trials=3, step_cap=100, seed=5)
+    cfgs = [TrainConfig(**sharing, **FEW_TICKS).resolved()]
 
     def mid_period(part, state):
         assert part.learner.cur == 3 * 256 % 10 and bool(part.learner.pending.valid.any())
@@ -182,7 +183,7 @@ def test_a_checkpoint_with_the_readings_resumes_in_the_other_engine(first, then)
     readings = dict(backup="expected", alpha_schedule="visits", q_snapshot_trials=(1, 3, 4))
     cfgs = [
         TrainConfig(case=6, mode="trial", runs=1, trials=4, step_cap=100, seed=1, **readings),
-        TrainConfig(case=3, runs=1, trials=4, step_cap=100, seed=1, **readings),
+        TrainConfig(case=3, runs=1, trials=4, step_cap=100, seed=1, **readings, **FEW_TICKS),
     ]
     cfgs = [c.resolved() for c in cfgs]
 
