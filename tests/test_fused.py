@@ -253,8 +253,8 @@ def _dqn_configs() -> dict:
     network as a table (hidden (), no bias), Double DQN with several gradient steps every 3
     ticks, 3-step targets and a hard target, the exploration schedule off; agents finish
     at different ticks, so networks leave the stack (and the torch engine compacts its rows
-    at tick 2048 of 2304: p = 0.25 gives those in 40% of the default p's ticks)."""
-    few = dict(DQN_MAZE, p=0.25)
+    at tick 1536 of 1792: p = 1/3 gives those in a third of the default p's ticks)."""
+    few = dict(DQN_MAZE, p=1 / 3)
     return {
         "dqn_shared": dict(few, groups="all", explore_trials=2),
         "dqn_q": dict(DQN_MAZE, p=1.0),
