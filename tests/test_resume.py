@@ -24,15 +24,16 @@ ARGS = [
     "--runs",
     "2",
     "--trials",
-    "12",
+    "8",
     "--step-cap",
     "300",
     "--seed",
     "5",
     "--no-progress",
 ]
-# p = 0.5 (two ticks per real step, not eleven): 7424 ticks, not 38912; the first
-# checkpoint comes at tick 768, and ~6600 ticks are left to kill the run in.
+# p = 0.5 (two ticks per real step, not eleven) and 8 trials: 4864 ticks, not 38912 (12
+# trials at the default p); the first checkpoint comes at tick 768, and ~4100 ticks (~5 s
+# here) are left to kill the run in.
 TORCH_ARGS = [*ARGS, "--engine", "torch", "--p", "0.5"]
 # The fused engine makes this run in a fraction of a second: a bigger one (~3 s here) leaves
 # time to kill it between its checkpoints (one after each chunk of ticks).
