@@ -1,4 +1,5 @@
-"""Measures and intervals of kshare_torch.analysis.stats; claim verdicts of kshare_torch.analysis.claims."""
+"""Measures and intervals of kshare_torch.analysis.stats; claim verdicts of
+kshare_torch.analysis.claims."""
 
 from __future__ import annotations
 
