@@ -1,10 +1,17 @@
 """Test-wide settings and shared fixtures."""
 
-import matplotlib
-import pytest
-import torch
+import os
 
-from tests.fixtures import TINY_MAP
+# OpenMP's threads (the fused engine's numba blocks, torch in the processes tests start) spin
+# after each parallel region by default, on the core the other pytest worker needs; they wait
+# asleep instead. Set before torch loads the OpenMP runtime; the processes inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import matplotlib  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from tests.fixtures import TINY_MAP  # noqa: E402
 
 matplotlib.use("Agg")
 # The batched tick is many small ops; intra-op threads only add barrier waits (several times
