@@ -33,18 +33,20 @@ def test_the_state_value_is_the_epsilon_greedy_policys_expectation():
 
 
 def test_it_writes_byte_identical_files_on_both_engines(tmp_path):
-    names = ("maze_step", "maze_trial_visits", "maze_every7")
+    # Its defaults, and every other piece it can be composed with (the visits step size,
+    # sharing every K ticks, trial mode, Q snapshots) in one config: two compiled kernels.
+    names = ("maze_step", "maze_trial_visits_every7")
     base = {
         "maze_step": TrainConfig(learner="expected-sarsa", groups="all", **MAZE),
-        "maze_trial_visits": TrainConfig(
+        "maze_trial_visits_every7": TrainConfig(
             learner="expected-sarsa",
             groups="1,3;2,4",
             mode="trial",
             alpha_schedule="visits",
+            share_every=7,
             q_snapshot_trials=(1, 2),
             **MAZE,
         ),  # fmt: skip
-        "maze_every7": TrainConfig(learner="expected-sarsa", groups="all", share_every=7, **MAZE),
     }
     for engine in ("torch", "fused"):
         cfgs = [dataclasses.replace(base[n], engine=engine).resolved() for n in names]

@@ -27,24 +27,33 @@ __all__ = ["CHUNK_SECONDS", "FusedEngine", "KernelCall", "supports", "uniforms_b
 
 
 def warm_up() -> float:
-    """Compile the kernel for every learner (or load it from numba's cache) on tiny batches;
-    seconds taken. `make test` calls it once before its workers start, so the suite compiles
-    each at most once."""
+    """Compile the kernel for every composition of learner tables that the test suite and the
+    main job run (or load them from numba's cache), on tiny batches; seconds taken. numba
+    compiles the kernel once per composition (learner x step size x target rule x model),
+    about 20 s each here. `make test` calls it once before its two workers start, so no test
+    compiles, and the workers never write numba's cache index at the same time."""
     from trainers.config import TrainConfig, dqn_config
     from trainers.engine import SYNC_EVERY, Batch
 
     t0 = time.perf_counter()
     tiny = dict(runs=1, trials=1, step_cap=5, map="maze9", agents="0,0:8,8;8,8:0,0")
-    cfgs = [
-        TrainConfig(case=6, groups="all", **tiny),
+    share = dict(case=6, groups="all", **tiny)
+    tabular = [
+        TrainConfig(**share),
         TrainConfig(learner="q", **tiny),
+        TrainConfig(learner="q", alpha_schedule="visits", **tiny),
         TrainConfig(learner="dyna", **tiny),
-        TrainConfig(case=6, groups="all", model="dense", **tiny),
-        TrainConfig(case=6, groups="all", backup="expected", **tiny),
-        TrainConfig(case=6, groups="all", alpha_schedule="visits", **tiny),
-        TrainConfig(case=6, groups="all", share_every=10, **tiny),
+        TrainConfig(model="dense", **share),
+        TrainConfig(backup="expected", **share),
+        TrainConfig(alpha_schedule="visits", **share),
+        TrainConfig(backup="expected", alpha_schedule="visits", **share),
+        TrainConfig(share_every=10, **share),
+        TrainConfig(learner="expected-sarsa", groups="all", **tiny),
+        TrainConfig(
+            learner="expected-sarsa", groups="all", alpha_schedule="visits", share_every=7, **tiny
+        ),
     ]
+    cfgs = [cfg.resolved() for cfg in tabular] + [dqn_config(**share), dqn_config(p=1.0, **share)]
     for cfg in cfgs:
-        FusedEngine(Batch([cfg.resolved()]), threads=1).ticks(SYNC_EVERY)
-    FusedEngine(Batch([dqn_config(case=6, groups="all", **tiny)]), threads=1).ticks(SYNC_EVERY)
+        FusedEngine(Batch([cfg]), threads=1).ticks(SYNC_EVERY)
     return time.perf_counter() - t0
