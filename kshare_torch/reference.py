@@ -120,6 +120,9 @@ class Agent:
         self.visited: list[tuple[int, int]] = []
 
 
+PAPER_LEARNERS = ("q", "dyna", "kshare")
+
+
 class Reference:
     """The reference of one resolved config on `world`, reading `streams` (a batch's).
 
@@ -127,6 +130,16 @@ class Reference:
     """
 
     def __init__(self, cfg, world, streams):
+        # The paper's three learners with its update, and nothing else: a config the spec
+        # does not state is refused rather than run as something it is not.
+        if cfg.learner not in PAPER_LEARNERS:
+            raise ValueError(
+                f"the reference runs the learners {PAPER_LEARNERS}, not {cfg.learner!r}"
+            )
+        if (cfg.backup, cfg.alpha_schedule, cfg.share_every) != ("sample", "constant", 1):
+            raise ValueError(
+                "the reference runs the sampled backup, a constant alpha and sharing every tick"
+            )
         self.cfg = cfg
         self.world = world
         self.streams = streams

@@ -290,3 +290,15 @@ def test_combine_rows_and_apply_ema_equal_sequential_eq4_in_agent_order(case):
         if ok:
             want[c] = eta * want[c] + (1 - eta) * v
     np.testing.assert_allclose(table[:dummy, 0].numpy(), want[:dummy], rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [dict(learner="expected-sarsa"), dict(backup="expected"), dict(alpha_schedule="visits"),
+     dict(share_every=5)],
+)  # fmt: skip
+def test_the_reference_refuses_a_config_it_does_not_state(kw):
+    cfg = TrainConfig(**{"learner": "kshare", "agents": AGENTS3, "runs": 1, **kw}).resolved()
+    world = small_world()
+    with pytest.raises(ValueError, match="the reference runs"):
+        Reference(cfg, world, Batch([cfg], world=world).streams)

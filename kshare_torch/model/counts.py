@@ -32,7 +32,7 @@ import torch
 from numba import njit
 
 from kshare_torch.compiled import called_piece, generic, numpy_view, piece
-from kshare_torch.model.sharing import CombinedRows, _arange, apply_ema, combine_rows
+from kshare_torch.model.sharing import CombinedRows, apply_ema, cached_arange, combine_rows
 
 N_ACTIONS = 4
 
@@ -313,7 +313,7 @@ class SlotModel(_ModelBase):
         succ: [N, slots] successor rows of the pairs if the caller has them; rows with valid
         False may carry any pair's row (their result is masked).
         """
-        pos = _arange(pair.shape[0], pair.device)
+        pos = cached_arange(pair.shape[0], pair.device)
         if succ is None:
             succ = self.successor.index_select(0, pair)
         match = succ == s_next[:, None]  # [N, slots]

@@ -40,21 +40,21 @@ class CombinedRows:
     valid: torch.Tensor
 
 
-_ARANGE: dict[tuple[int, torch.device], torch.Tensor] = {}
+ARANGE_CACHE: dict[tuple[int, torch.device], torch.Tensor] = {}
 
 
-def _arange(n: int, device: torch.device) -> torch.Tensor:
+def cached_arange(n: int, device: torch.device) -> torch.Tensor:
     """arange(n), made once per (n, device): the same N rows come every tick."""
     key = (n, device)
-    if key not in _ARANGE:
-        _ARANGE[key] = torch.arange(n, device=device)
-    return _ARANGE[key]
+    if key not in ARANGE_CACHE:
+        ARANGE_CACHE[key] = torch.arange(n, device=device)
+    return ARANGE_CACHE[key]
 
 
 def _run_bounds(sorted_key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Start and end positions of the run of equal keys that each position belongs to."""
     n = sorted_key.shape[0]
-    pos = _arange(n, sorted_key.device)
+    pos = cached_arange(n, sorted_key.device)
     is_start = torch.ones_like(sorted_key, dtype=torch.bool)
     is_start[1:] = sorted_key[1:] != sorted_key[:-1]
     is_end = torch.ones_like(is_start)
@@ -81,7 +81,7 @@ def combine_rows(
         eta_powers: [N + 1] float32, eta_powers[m] = eta^m.
     """
     n = cell.shape[0]
-    order = _arange(n, cell.device)
+    order = cached_arange(n, cell.device)
     # Sorting by cell then agent order gives eq. 4's sequential order inside each cell;
     # cells of one pair are contiguous because cell = pair * slots + slot.
     perm = torch.argsort(cell * n + order)

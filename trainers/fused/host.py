@@ -161,12 +161,18 @@ class FusedEngine:
             tick0, was = b.tick, active.clone()
             last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
             last_any = max(last_any, int(last.max()))
-            self._after(tick0, last, was & ~active)
+            stop = None
             if align and not bool(active.any()):
-                # The ticks up to the sync are ticks in which no row acts: an idle call.
-                tick0 = b.tick
-                b.tick = start + SYNC_EVERY * math.ceil((last_any - start) / SYNC_EVERY)
-                self._after(tick0, np.full(len(self.block_rows), tick0), torch.zeros_like(was))
+                # The torch engine stops at the first sync after the last row finished: the
+                # learner's turn must not see the ticks of the call past it (a sharing period
+                # that ends there is not exchanged).
+                stop = start + SYNC_EVERY * math.ceil((last_any - start) / SYNC_EVERY)
+                b.tick = min(b.tick, stop)
+            self._after(tick0, last, was & ~active)
+            if stop is not None:
+                if b.tick < stop:  # the ticks up to the sync, in which no row acts: idle
+                    tick0, b.tick = b.tick, stop
+                    self._after(tick0, np.full(len(self.block_rows), tick0), torch.zeros_like(was))
                 break
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
