@@ -139,18 +139,18 @@ def test_auto_picks_the_fused_engine_for_k_above_1_too():
 
 
 def test_a_period_that_ends_after_the_last_sync_is_exchanged_by_neither_engine():
-    # The run stops at the first sync after its last agent finished (tick 3584 here), and its
-    # last period ends after it (tick 3600): the rows of that period stay pending on both
-    # engines, though the fused engine's last call ran past the sync.
+    # The run stops at the first sync after its last agent finished (tick 512 here), and its
+    # last period ends after it (tick 600): the rows of that period stay pending on both
+    # engines, though the fused engine's last call ran past both.
     cfg = TrainConfig(
-        case=5, share_every=300, runs=2, trials=3, step_cap=100, seed=0, map="maze9",
+        case=5, share_every=300, runs=1, trials=2, step_cap=100, seed=6, p=0.5, map="maze9",
         agents="0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8", groups="1,2;3,4",
     ).resolved()  # fmt: skip
     torch_batch = Batch([cfg])
     torch_batch.run()
     fused_batch = Batch([dataclasses.replace(cfg, engine="fused")])
     FusedEngine(fused_batch).run()
-    assert torch_batch.tick == fused_batch.tick == 3584
+    assert torch_batch.tick == fused_batch.tick == 512
     counts = [int(b.learner.model.count.sum()) for b in (torch_batch, fused_batch)]
-    assert counts[0] == counts[1] < int(torch_batch.n_real)  # 2363 of 2400 real steps
+    assert counts[0] == counts[1] < int(torch_batch.n_real)  # 569 of 800 real steps
     assert torch.equal(torch_batch.learner.q, fused_batch.learner.q)
