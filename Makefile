@@ -23,7 +23,7 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 ## make test: install with the dev extras and run every test (the notebook included).
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m trainers.fused  # compile the fused engine once, before the workers start
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 ## make reproduce: the paper's experiments -> results/ (figures and REPORT.md).
 reproduce: $(VENV)/.installed

@@ -35,18 +35,19 @@ def test_the_shards_are_round_robin_so_a_groups_agents_sit_on_different_ranks():
 
 # Few ticks, agents that still finish at different syncs (each rank compacts its own rows
 # before the end): p = 0.5 (two ticks per real step, not eleven) with a step cap of 300, at
-# which some trials reach their goal; trial mode with a step cap of 60 (768 ticks, not 1024).
+# which some trials reach their goal; trial mode with a step cap of 60 (768 ticks, not 1024),
+# on 3 ranks, so that the 4 agents' shards are uneven (2, 1 and 1 rows).
 @pytest.mark.parametrize(
     "nprocs, args",
     [
         (2, ["--groups", "all", "--runs", "2", "--trials", "3", "--step-cap", "300",
              "--p", "0.5"]),
-        (4, ["--groups", "1,2;3,4", "--mode", "trial", "--runs", "1", "--trials", "3",
+        (3, ["--groups", "1,2;3,4", "--mode", "trial", "--runs", "1", "--trials", "3",
              "--step-cap", "60"]),
         (2, ["--groups", "all", "--runs", "1", "--trials", "3", "--step-cap", "300",
              "--p", "0.5", "--share-every", "10"]),
     ],
-    ids=["2-ranks-groups-all", "4-ranks-two-groups-trial-mode", "2-ranks-sharing-every-10"],
+    ids=["2-ranks-groups-all", "3-ranks-uneven-shards-trial-mode", "2-ranks-sharing-every-10"],
 )  # fmt: skip
 def test_n_processes_write_the_one_process_run_folder_byte_for_byte(tmp_path, nprocs, args):
     one, many = tmp_path / "one", tmp_path / "many"

@@ -16,6 +16,10 @@ from kshare_torch.analysis.claims import Claim, case1_levels, claim_verdicts, ev
 from kshare_torch.report import figures, markdown
 from tests.fixtures import make_synthetic_run
 
+# The tests of this module share a module fixture that trains or draws for seconds: one
+# worker runs them all (`pytest -n 2 --dist loadgroup`), so it is built once.
+pytestmark = pytest.mark.xdist_group("test_measures_early")
+
 W, H = 6, 5
 
 

@@ -24,6 +24,10 @@ from kshare_torch.report.cases import mode_reading
 from kshare_torch.report.sensitivity import sensitivity_reading
 from tests.fixtures import SyntheticRun, make_synthetic_run
 
+# The tests of this module share a module fixture that trains or draws for seconds: one
+# worker runs them all (`pytest -n 2 --dist loadgroup`), so it is built once.
+pytestmark = pytest.mark.xdist_group("test_report")
+
 W, H = 6, 5
 
 

@@ -17,6 +17,10 @@ from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
 from trainers.cli import main
 
+# The tests of this module share a module fixture that trains or draws for seconds: one
+# worker runs them all (`pytest -n 2 --dist loadgroup`), so it is built once.
+pytestmark = pytest.mark.xdist_group("test_reproduce")
+
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "learning_curves.ipynb"
 FIGURES = (
     "fig2_map",

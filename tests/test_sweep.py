@@ -13,6 +13,10 @@ from kshare_torch import load_run
 from kshare_torch.analysis import stats
 from trainers.cli import main
 
+# The tests of this module share a module fixture that trains or draws for seconds: one
+# worker runs them all (`pytest -n 2 --dist loadgroup`), so it is built once.
+pytestmark = pytest.mark.xdist_group("test_sweep")
+
 TINY = [
     "--map",
     "maze9",
