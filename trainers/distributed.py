@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import multiprocessing as mp
 import os
 import socket
 import sys
@@ -46,6 +45,7 @@ from trainers import checkpoint
 from trainers.config import ConfigError, ResolvedConfig, TrainConfig, run_config_dict
 from trainers.engine import Batch
 from trainers.folders import check_out, check_world, make_folder
+from trainers.processes import worker_context
 from trainers.progress import Progress
 
 INFO = "distributed.json"
@@ -220,7 +220,7 @@ def launch(
     cfg = torch_engine(cfg)
     out = Path(out)
     init_method = f"tcp://127.0.0.1:{_free_port()}"
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     procs = [
         ctx.Process(
             target=_rank_main,

@@ -9,7 +9,6 @@ or, with nprocs > 1, in local ranks that share their models (trainers/distribute
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
 from collections import defaultdict
@@ -31,6 +30,7 @@ from trainers.config import (
 )
 from trainers.engine import Batch, batch_key
 from trainers.folders import check_out, check_world, make_folder
+from trainers.processes import worker_context
 from trainers.progress import Progress
 
 
@@ -181,7 +181,7 @@ def _train_lanes(
     cfgs, outs, bar: Progress, checkpoints: Checkpointing, workers: int
 ) -> dict[Path, float]:
     lanes = split_lanes(cfgs, workers)
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     queue = ctx.Queue()
     procs = [
         ctx.Process(

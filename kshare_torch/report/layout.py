@@ -16,6 +16,13 @@ The DQN experiment (`kshare dqn-experiment --out DIR`) writes DQN.md, dqn_gain.p
 dqn_experiment.json and, for its small world, small11.txt beside its three run folders.
 """
 
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+
 REPORT_MD = "REPORT.md"
 FIGURE_DIR = "figures"
 OPTIMALITY_CSV = "optimality.csv"
@@ -61,3 +68,15 @@ def sensitivity_figure(field: str) -> str:
 def png(stem: str) -> str:
     """The file name of a figure stem."""
     return f"{stem}.png"
+
+
+def load_study(
+    results_dir: str | Path, folder: str, csv_name: str, json_name: str, dtype=None
+) -> tuple[pd.DataFrame, dict] | None:
+    """A study's table and settings in a results folder (folder/csv_name and
+    folder/json_name, written by `kshare reproduce`), or None when it has none."""
+    root = Path(results_dir) / folder
+    csv, settings = root / csv_name, root / json_name
+    if not csv.is_file() or not settings.is_file():
+        return None
+    return pd.read_csv(csv, dtype=dtype), json.loads(settings.read_text())

@@ -7,7 +7,6 @@ The study's folders and table are written by `kshare reproduce`
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -22,11 +21,9 @@ from kshare_torch.report import markdown as md
 def load_readings(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | None:
     """Claim 5's readings study of a results folder (`readings/readings.csv` and
     `readings.json`, written by `kshare reproduce`), or None when it has none."""
-    root = Path(results_dir) / layout.READINGS_DIR
-    csv, settings = root / layout.READINGS_CSV, root / layout.READINGS_JSON
-    if not csv.is_file() or not settings.is_file():
-        return None
-    return pd.read_csv(csv), json.loads(settings.read_text())
+    return layout.load_study(
+        results_dir, layout.READINGS_DIR, layout.READINGS_CSV, layout.READINGS_JSON
+    )
 
 
 def save_readings_figure(

@@ -7,7 +7,6 @@ The study's folders and table are written by `kshare reproduce`
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,11 +29,9 @@ MEASURE_WORDS = {
 def load_sensitivity(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | None:
     """The sensitivity study of a results folder (`sensitivity/sensitivity.csv` and
     `sensitivity.json`, written by `kshare reproduce`), or None when it has none."""
-    root = Path(results_dir) / layout.SENSITIVITY_DIR
-    csv, settings = root / layout.SENSITIVITY_CSV, root / layout.SENSITIVITY_JSON
-    if not csv.is_file() or not settings.is_file():
-        return None
-    return pd.read_csv(csv), json.loads(settings.read_text())
+    return layout.load_study(
+        results_dir, layout.SENSITIVITY_DIR, layout.SENSITIVITY_CSV, layout.SENSITIVITY_JSON
+    )
 
 
 def save_sensitivity_figures(

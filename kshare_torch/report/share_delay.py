@@ -7,7 +7,6 @@ comparisons are `kshare_torch.analysis.share_delay`'s.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,11 +29,13 @@ def load_share_delay(results_dir: str | Path) -> tuple[pd.DataFrame, dict] | Non
     """The share-delay study of a results folder (`share_delay/share_delay.csv` and
     `share_delay.json`, written by `kshare reproduce` or `kshare share-delay`), or None when
     it has none. The arm column is read as text ("1", ..., "never")."""
-    root = Path(results_dir) / layout.SHARE_DELAY_DIR
-    csv, settings = root / layout.SHARE_DELAY_CSV, root / layout.SHARE_DELAY_JSON
-    if not csv.is_file() or not settings.is_file():
-        return None
-    return pd.read_csv(csv, dtype={"arm": str}), json.loads(settings.read_text())
+    return layout.load_study(
+        results_dir,
+        layout.SHARE_DELAY_DIR,
+        layout.SHARE_DELAY_CSV,
+        layout.SHARE_DELAY_JSON,
+        dtype={"arm": str},
+    )
 
 
 def save_share_delay_figure(
