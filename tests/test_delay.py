@@ -56,7 +56,7 @@ def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
     both = torch.tensor([True, True])
     base.observe(torch.tensor([1, 1]), torch.tensor([2, 2]), torch.tensor([2, 3]),
                  torch.tensor([[-1.0], [-2.0]]), torch.tensor([[0.5], [0.0]]), both)  # fmt: skip
-    pending = Pending(4, 2, 1, 1, eta, "cpu")
+    pending = Pending(4, base)
     rows = torch.tensor([0, 1])
     pair, agent_pair = base.pair_index(torch.tensor([1, 1]), torch.tensor([2, 2])), None
     agent_pair = base.agent_pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
@@ -65,14 +65,15 @@ def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
     for j, (s2, rc, rt) in enumerate(own):
         mask = torch.tensor([True, False])
         args = (torch.tensor([s2, 0]), torch.tensor([[rc], [0.0]]), torch.tensor([[rt], [0.0]]))
-        pending.record(j, rows, pair, agent_pair, *args, mask)
+        pending.record(j, base, rows, pair, agent_pair, *args, mask)
         view.observe_pairs(pair, agent_pair, *args, mask)
     for u in torch.linspace(0.0, 0.99, 23):
         got = pending.sample(base, 3, rows, pair, agent_pair, u.expand(2))
         want = view.sample_pairs(pair, agent_pair, u.expand(2))
         plain = base.sample_pairs(pair, agent_pair, u.expand(2))
         assert got.s_next[0] == want.s_next[0]  # agent 0 sees its own rows
-        torch.testing.assert_close(got.reward[0], want.reward[0], rtol=1e-6, atol=1e-6)
+        # exactly: the view's averages are the base cells' with the own rows applied in order
+        assert got.reward[0] == want.reward[0]
         assert got.s_next[1] == plain.s_next[1] and got.reward[1] == plain.reward[1]  # agent 1 not
     cov = pending.coverage(base, 3, rows, group)
     assert torch.equal(cov, base.coverage(group))  # the pair was seen already: no new pair
@@ -87,14 +88,15 @@ def test_the_views_reward_is_the_one_of_the_views_successor():
     both = torch.tensor([True, True])
     base.observe(torch.tensor([1, 1]), torch.tensor([2, 2]), torch.tensor([2, 3]),
                  torch.tensor([[-1.0], [-2.0]]), torch.tensor([[0.5], [0.25]]), both)  # fmt: skip
-    pending = Pending(4, 2, 1, 1, eta, "cpu")
+    pending = Pending(4, base)
     rows = torch.tensor([0, 1])
     pair = base.pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
     agent_pair = base.agent_pair_index(torch.tensor([1, 1]), torch.tensor([2, 2]))
     mask = torch.tensor([True, False])
     r_common, r_task = torch.tensor([[-4.0], [0.0]]), torch.tensor([[1.0], [0.0]])
     for j in range(2):
-        pending.record(j, rows, pair, agent_pair, torch.tensor([5, 0]), r_common, r_task, mask)
+        s_next = torch.tensor([5, 0])
+        pending.record(j, base, rows, pair, agent_pair, s_next, r_common, r_task, mask)
     u = torch.tensor([0.3, 0.3])
     got = pending.sample(base, 2, rows, pair, agent_pair, u)
     plain = base.sample_pairs(pair, agent_pair, u)

@@ -168,7 +168,7 @@ def test_a_checkpoint_in_the_middle_of_a_sharing_period_resumes_in_the_other_eng
     cfgs = [TrainConfig(**sharing, **FEW_TICKS).resolved()]
 
     def mid_period(part, state):
-        assert part.learner.cur == 3 * 256 % 10 and bool(part.learner.pending.valid.any())
+        assert part.learner.cur == 3 * 256 % 10 and bool(part.learner.pending.n_entries.any())
 
     whole, resumed = _resumed(cfgs, first, then, 3 * 256, mid_period)
     expected, got = _state(whole), _state(resumed)

@@ -84,10 +84,7 @@ class KShare(QTable):
         self.cur = 0
         """Entries each agent has pending (the ticks since the last exchange)."""
         if self.model is not None and cfg.share_every > 1:
-            self.pending = Pending(
-                cfg.share_every, batch.n_rows, len(self._common_idx), len(self._task_idx),
-                cfg.eta, batch.device,
-            )  # fmt: skip
+            self.pending = Pending(cfg.share_every, self.model)
 
     def row_state(self) -> dict[str, torch.Tensor]:
         if self.model is None:
@@ -136,8 +133,8 @@ class KShare(QTable):
         # the others' wait in `pending` for the exchange after the K-th tick.
         alone = state["alone"]
         self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid & alone, None)
-        self.pending.record(self.cur, state["row"], pair, step.qi, step.s_real, r_common,
-                            r_task, valid & ~alone)  # fmt: skip
+        self.pending.record(self.cur, self.model, state["row"], pair, step.qi, step.s_real,
+                            r_common, r_task, valid & ~alone)  # fmt: skip
         self.cur += 1
         if self.cur == self.pending.K:
             if self.exchange.distributed:
@@ -228,6 +225,7 @@ class KShare(QTable):
         if self.pending is not None:
             load_tables(self.pending.state_dict(), state["pending"])
             self.cur = int(state["pending"]["cur"])
+            self.pending.rebuild(self.model, self.cur)
 
     # --- the fused engine --------------------------------------------------------------
 
@@ -237,7 +235,7 @@ class KShare(QTable):
         if self.model is None:
             return NoModel(np.float32(0.0))
         if self.pending is not None:
-            return delayed_tables(self.pending, self.model, state["alone"], tick)
+            return delayed_tables(self.pending, self.model, state["alone"])
         return count_tables(self.model)
 
     def kernel_tables(self, state, tick: int) -> KShareTables:

@@ -9,9 +9,13 @@ time; the other members' observations thus arrive at the next exchange. Agents a
 their group have no one to wait for: their rows enter the base at once (so K changes
 nothing for them). With K = 1 nothing is ever pending and the engine never calls this.
 
-The pending rows are tick-major tables [K, N] (at most K entries per agent), not a copy of
-the group model per agent. The view's averages follow eq. 4's closed form over the agent's
-matching rows: eta^c * R_base + sum_j (1 - eta) eta^(c-1-j) r_j.
+The pending rows are row-major tables [N, K] (at most K entries per agent, each agent's in
+tick order, so that it writes them as a stream, whatever K is): the exchange
+needs every entry, in order. A view does not read them: each agent keeps its view of the
+pairs it observed this period, per (agent, s, a) and successor, as running values (the
+count of its own entries, and eq. 4's average as the base's cell would hold it had only
+the agent's own rows been applied to it, one at a time, by the model's rule). A view thus
+costs the same whatever K is, and these view tables do not grow with K.
 """
 
 from __future__ import annotations
@@ -45,134 +49,210 @@ from kshare_torch.model.counts import (
 
 
 class Pending:
-    """Each agent's own real rows since the last exchange (slot model only).
+    """Each agent's own real rows since the last exchange, and its view of them (slot model
+    only).
 
-    Args: K (the sharing period), N rows, the reward kinds (common, task), eta, device.
+    Args: K (the sharing period), the group model (its rows, reward kinds, successor slots
+    and eta size the tables).
     """
 
-    TABLES = ("pair", "agent_pair", "s_next", "r_common", "r_task", "valid")
+    TABLES = ("entries", "rewards", "n_entries")
+    """The entries: what a checkpoint saves (the view tables are rebuilt from them)."""
 
-    def __init__(self, K: int, n_rows: int, n_common: int, n_task: int, eta: float, device):
+    def __init__(self, K: int, model: SlotModel):
         self.K = K
-        z = dict(device=device)
-        self.pair = torch.zeros(K, n_rows, dtype=torch.long, **z)
-        self.agent_pair = torch.zeros(K, n_rows, dtype=torch.long, **z)
-        self.s_next = torch.zeros(K, n_rows, dtype=torch.long, **z)
-        self.r_common = torch.zeros(K, n_rows, n_common, **z)
-        self.r_task = torch.zeros(K, n_rows, n_task, **z)
-        self.valid = torch.zeros(K, n_rows, dtype=torch.bool, **z)
-        powers = [torch.tensor(1.0)]
-        for _ in range(K):
-            powers.append(powers[-1] * torch.tensor(eta, dtype=torch.float32))
-        self.eta_powers = torch.stack(powers).to(device)  # eta^0..eta^K
-        self.eta = eta
+        n_rows, n_common, n_task = model.n_agents, model.common.shape[1], model.task.shape[1]
+        dev = model.count.device
+        i32 = dict(dtype=torch.int32, device=dev)  # indices < 2^31: half the bytes of long
+        # Each agent's entries in tick order, appended at its real steps only: a stream of
+        # its own (whatever K) that touches only the memory it fills.
+        self.entries = torch.zeros(n_rows, K, 4, **i32)
+        """[N, K, 4] entry i of row n: pair, agent pair, s', the tick's place in the period."""
+        self.rewards = torch.zeros(n_rows, K, n_common + n_task, device=dev)
+        """[N, K, kinds] its rewards, the common kinds then the task's."""
+        self.n_entries = torch.zeros(n_rows, **i32)
+        """[N] the entries each row holds."""
+        # The view tables, per agent pair (row * S + s) * 4 + a and successor slot; a pair's
+        # cells are adjacent, so a view reads one or two cache lines.
+        W, cells = model.slots, n_rows * model.n_states * 4
+        self.slots, self.n_common = W, n_common
+        self.own = torch.full((cells, W, 2), -1, **i32)
+        """[..., 0] the successor of the agent's own entries on the pair in slot k (slots in
+        order of first entry; -1: none), [..., 1] their count."""
+        self.own_avg = torch.zeros(cells * W, n_common + n_task, device=dev)
+        """The view's averages of (pair, successor), the common kinds then the task's: the
+        base cell's, then eq. 4 per own entry."""
+        self.own_new = torch.zeros(n_rows, **i32)
+        """[N] the distinct pairs of the agent's entries that the base has not seen."""
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {k: getattr(self, k) for k in self.TABLES}
 
-    def record(self, j: int, rows, pair, agent_pair, s_next, r_common, r_task, valid) -> None:
-        """Entry j (the tick's place in the period) of `rows` (batch rows, [n]; compiled twin:
-        the `model_record` piece of `DelayedTables`)."""
-        self.pair[j, rows], self.agent_pair[j, rows], self.s_next[j, rows] = (
-            pair,
-            agent_pair,
-            s_next,
+    def record(self, j: int, model, rows, pair, agent_pair, s_next, r_common, r_task, valid):
+        """The valid rows' entries at place j of the period (rows: batch rows [n]), and the
+        rows' views (compiled twin: the `model_record` piece of `DelayedTables`)."""
+        v = valid.nonzero()[:, 0]
+        if v.numel():
+            r = rows[v]
+            at = self.n_entries.index_select(0, r).long()
+            self.entries[r, at] = torch.stack(
+                [pair[v], agent_pair[v], s_next[v], torch.full_like(pair[v], j)], 1
+            ).int()
+            self.rewards[r, at] = torch.cat([r_common[v], r_task[v]], 1)
+            self.n_entries[r] += 1
+        self._view_add(model, rows, pair, agent_pair, s_next, r_common, r_task, valid)
+
+    def _held(self, row_mask: torch.Tensor):
+        """The entries of the rows in `row_mask` [N], ordered by (tick, row): their rows [m],
+        entries [m, 4] and rewards [m, kinds]."""
+        counts = torch.where(row_mask, self.n_entries, 0).long()
+        rows = torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts)
+        first = torch.repeat_interleave(counts.cumsum(0) - counts, counts)
+        at = torch.arange(len(rows), device=rows.device) - first
+        entries, rewards = self.entries[rows, at], self.rewards[rows, at]
+        order = torch.argsort(entries[:, 3].long() * len(counts) + rows)
+        return rows[order], entries[order], rewards[order]
+
+    def _view_add(self, model, rows, pair, agent_pair, s_next, r_common, r_task, valid):
+        """Add the valid rows' entries to their views (a row's agent pairs are its own, so
+        no two rows touch one cell)."""
+        v = valid.nonzero()[:, 0]
+        if not v.numel():
+            return
+        rows, pair, ap, s2 = rows[v], pair[v].long(), agent_pair[v].long(), s_next[v].long()
+        W, kc = self.slots, self.n_common
+        own = self.own.index_select(0, ap)  # [m, W, 2]
+        match = own[:, :, 0] == s2[:, None]
+        hit = match.any(1)
+        free = own[:, :, 0] < 0
+        fits = hit | free.any(1)
+        if not bool(fits.all()):  # more successors than slots: `SlotModel.check` raises
+            model.overflowed |= True
+            rows, pair, ap, s2, v = rows[fits], pair[fits], ap[fits], s2[fits], v[fits]
+            own, match, hit, free = own[fits], match[fits], hit[fits], free[fits]
+        first = own[:, 0, 0] < 0  # the agent's first entry on the pair this period
+        slot = torch.where(hit, match.long().argmax(1), free.long().argmax(1))
+        cell = ap * W + slot
+        # A successor new to the view starts from the base's cell (0 if the base has none).
+        in_base = model.successor.index_select(0, pair) == s2[:, None]
+        base_slot = in_base.long().argmax(1)
+        has = in_base.any(1)[:, None]
+        r = torch.cat([r_common[v], r_task[v]], 1)
+        start = torch.cat(
+            [model.common.index_select(0, pair * W + base_slot),
+             model.task.index_select(0, ap * W + base_slot)], 1
+        )  # fmt: skip
+        start = torch.where(has, start, torch.zeros_like(start))
+        old = torch.where(hit[:, None], self.own_avg.index_select(0, cell), start)
+        # eq. 4 for one row, as the model's update rounds it (_ModelBase._apply).
+        self.own_avg[cell, :kc] = (
+            model.eta_powers[1] * old[:, :kc] + model.single_weight * r[:, :kc]
         )
-        self.r_common[j, rows], self.r_task[j, rows] = r_common, r_task
-        self.valid[j, rows] = valid
+        self.own_avg[cell, kc:] = model.eta * old[:, kc:] + (1 - model.eta) * r[:, kc:]
+        count = torch.where(hit, own[torch.arange(len(v)), slot, 1], 0) + 1
+        self.own[ap, slot] = torch.stack([s2, count], 1).int()
+        new_pair = first & (model.pair_count.index_select(0, pair) == 0)
+        self.own_new[rows] += new_pair.int()
+
+    def rebuild(self, model: SlotModel, cur: int) -> None:
+        """The view tables from the entries (after loading a checkpoint: the base has not
+        changed since they were recorded). Rows' views are independent: entry i of every
+        row at once."""
+        self.own.fill_(-1)
+        self.own_new.zero_()
+        kc = self.n_common
+        for i in range(int(self.n_entries.max()) if self.n_entries.numel() else 0):
+            rows = (self.n_entries > i).nonzero()[:, 0]
+            e, w = self.entries[rows, i].long(), self.rewards[rows, i]
+            self._view_add(model, rows, e[:, 0], e[:, 1], e[:, 2], w[:, :kc], w[:, kc:],
+                           torch.ones_like(rows, dtype=torch.bool))  # fmt: skip
 
     def gather(self, exchange) -> None:
         """Rows in several processes: every rank's entries of its own (home) rows, so that
         each rank flushes every row (kshare_torch.model.exchange.Collective)."""
-        home = exchange.home
-        K = self.K
-        cols = [self.pair, self.agent_pair, self.s_next, self.valid]
-        mine = torch.cat(
-            [torch.stack([c[:, home] for c in cols], 2).double(),
-             self.r_common[:, home].double(), self.r_task[:, home].double()],
-            2,
-        )  # [K, n_home, C]  # fmt: skip
-        C = mine.shape[2]
-        every = exchange.observed(home, mine.transpose(0, 1).reshape(len(home), K * C))
-        every = every.view(-1, K, C).transpose(0, 1)  # [K, N, C]
-        kc = self.r_common.shape[2]
-        self.pair.copy_(every[..., 0].long())
-        self.agent_pair.copy_(every[..., 1].long())
-        self.s_next.copy_(every[..., 2].long())
-        self.valid.copy_(every[..., 3] != 0)
-        self.r_common.copy_(every[..., 4 : 4 + kc].float())
-        self.r_task.copy_(every[..., 4 + kc :].float())
+        home, K = exchange.home, self.K
+        mine = torch.cat([self.entries[home].double(), self.rewards[home].double()], 2)
+        C = mine.shape[2]  # [n_home, K, C]
+        values = torch.cat([self.n_entries[home, None].double(), mine.view(len(home), -1)], 1)
+        every = exchange.observed(home, values)
+        self.n_entries.copy_(every[:, 0])
+        every = every[:, 1:].view(-1, K, C)
+        self.entries.copy_(every[..., :4])
+        self.rewards.copy_(every[..., 4:].float())
 
     def flush(self, model: SlotModel) -> None:
         """Apply every row's entries to the base, tick by tick, then forget them (compiled
         twin: the `model_apply` piece of `DelayedTables`)."""
-        for j in range(self.K):
-            model.observe_pairs(
-                self.pair[j], self.agent_pair[j], self.s_next[j], self.r_common[j],
-                self.r_task[j], self.valid[j],
-            )  # fmt: skip
-        self.valid.zero_()
+        self.flush_rows(model, torch.arange(self.n_entries.shape[0], device=model.count.device))
 
-    def flush_rows(self, model: SlotModel, j: int, rows: torch.Tensor) -> None:
-        """Apply entry j of `rows` (batch rows in agent order) to the base (the fused
-        engine's exchange for groups that have finished, trainers.fused)."""
-        model.observe_pairs(
-            self.pair[j, rows], self.agent_pair[j, rows], self.s_next[j, rows],
-            self.r_common[j, rows], self.r_task[j, rows], self.valid[j, rows],
-        )  # fmt: skip
+    def flush_rows(self, model: SlotModel, rows: torch.Tensor) -> None:
+        """Apply the entries of `rows` (batch rows in agent order) to the base, tick by tick,
+        as `observe_pairs` of the rows' entries of each tick, then forget them (also the
+        fused engine's exchange for groups that have finished, `CatchUp`)."""
+        mask = torch.zeros_like(self.n_entries, dtype=torch.bool)
+        mask[rows] = True
+        held_rows, e, w = self._held(mask)
+        self.own[e[:, 1].long()] = -1  # the views' pairs
+        self.own_new[rows] = 0
+        self.n_entries[rows] = 0
+        if not len(held_rows):
+            return
+        # where each batch row sits in `rows`, for the tick's [len(rows)] tables
+        place = torch.full_like(self.n_entries, -1, dtype=torch.long)
+        place[rows] = torch.arange(len(rows), device=rows.device)
+        kc, n = self.n_common, len(rows)
+        ticks, counts = torch.unique_consecutive(e[:, 3], return_counts=True)
+        start = 0
+        for c in counts.tolist():
+            at = place[held_rows[start : start + c]]
+            cols = torch.zeros(n, 3, dtype=torch.long, device=rows.device)
+            cols[at] = e[start : start + c, :3].long()
+            reward = torch.zeros(n, w.shape[1], device=w.device)
+            reward[at] = w[start : start + c]
+            valid = torch.zeros(n, dtype=torch.bool, device=rows.device)
+            valid[at] = True
+            model.observe_pairs(cols[:, 0], cols[:, 1], cols[:, 2], reward[:, :kc],
+                                reward[:, kc:], valid)  # fmt: skip
+            start += c
 
     # --- the agent's own view: the base and its pending rows -----------------------------
 
-    def _mine(self, cur: int, rows: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
-        """[cur, n] the rows' own pending entries for their pairs."""
-        return self.valid[:cur, rows] & (self.pair[:cur, rows] == pair[None])
-
     def sample(self, model: SlotModel, cur: int, rows, pair, agent_pair, u) -> PairSample:
-        """`model.sample_pairs` from each row's view (its first `cur` pending entries on top
-        of the base). Rows without matching entries get the base's sample exactly. Compiled
-        twin: `view_sample`."""
+        """`model.sample_pairs` from each row's view (its pending entries on top of the
+        base; `cur`: the entries of the period so far). Rows without entries on the pair
+        get the base's sample exactly. Compiled twin: `view_sample`."""
         base = model.sample_pairs(pair, agent_pair, u)
-        match = self._mine(cur, rows, pair)  # [cur, n]
-        if not bool(match.any()):
+        own = self.own.index_select(0, agent_pair).long()  # [n, W, 2]
+        changed = own[:, 0, 0] >= 0
+        if not bool(changed.any()):
             return base
-        S, slots = model.n_states, model.slots
-        p_s = torch.where(match, self.s_next[:cur, rows], -1).T  # [n, cur]
-        succ = torch.cat([base.succ, p_s], 1)  # [n, slots + cur] candidates (-1: none)
-        base_cnt = model.count[:-1].view(-1, slots).index_select(0, pair)
-        cnt = torch.cat([base_cnt, match.T.long()], 1)
+        S, W, kc = model.n_states, model.slots, self.n_common
+        own_succ, own_cnt = own[:, :, 0], own[:, :, 1].clamp(min=0)
+        succ = torch.cat([base.succ, own_succ], 1)  # [n, 2W] candidates (-1: none)
+        base_cnt = model.count[:-1].view(-1, W).index_select(0, pair)
+        cnt = torch.cat([base_cnt, own_cnt], 1)
         order = torch.argsort(torch.where(succ >= 0, succ, S), dim=1)
-        k = draw_successor(cnt.gather(1, order).cumsum(1), u)
-        k = k.clamp(max=succ.shape[1] - 1)
+        k = draw_successor(cnt.gather(1, order).cumsum(1), u).clamp(max=2 * W - 1)
         s_next = succ.gather(1, order.gather(1, k[:, None]))[:, 0].clamp(min=0)
-        # The view's averages of (pair, s_next): the base's slot (0 when s_next is new to
-        # the base) and the matching pending rows, eq. 4 in their order.
+        # The view's averages of (pair, s_next): its own cell's where it has entries on
+        # s_next, else the base's (0 where s_next is new to the base).
         in_base = base.succ == s_next[:, None]
         slot = in_base.long().argmax(1)
-        has = in_base.any(1)
-        r_c = torch.where(has[:, None], model.common.index_select(0, pair * slots + slot), 0.0)
-        r_t = torch.where(has[:, None], model.task.index_select(0, agent_pair * slots + slot), 0.0)
-        hit = (match & (self.s_next[:cur, rows] == s_next[None])).T  # [n, cur]
-        c = hit.sum(1)
-        j = hit.long().cumsum(1) - 1  # the order of each matching entry
-        w = torch.where(
-            hit, (1 - self.eta) * self.eta_powers[(c[:, None] - 1 - j).clamp(min=0)], 0.0
-        )
-        pc = self.r_common[:cur, rows].transpose(0, 1)  # [n, cur, kinds]
-        pt = self.r_task[:cur, rows].transpose(0, 1)
-        decay = self.eta_powers[c][:, None]
-        # The sum over entries as a cumsum: on the CPU it adds left to right in double and
-        # rounds once, an order the fused engine can repeat exactly (a sum's order is not).
-        view_c = decay * r_c + (w[:, :, None] * pc).cumsum(1)[:, -1]
-        view_t = decay * r_t + (w[:, :, None] * pt).cumsum(1)[:, -1]
+        has = in_base.any(1)[:, None]
+        r_c = torch.where(has, model.common.index_select(0, pair * W + slot), 0.0)
+        r_t = torch.where(has, model.task.index_select(0, agent_pair * W + slot), 0.0)
+        in_own = own_succ == s_next[:, None]
+        mine = in_own.any(1)[:, None]
+        avg = self.own_avg.index_select(0, agent_pair * W + in_own.long().argmax(1))
+        view_c = torch.where(mine, avg[:, :kc], r_c)
+        view_t = torch.where(mine, avg[:, kc:], r_t)
         # The view's s_next may be a base successor other than the base sample's, so the
-        # reward is always the view's (with no matching entries it is R_base exactly).
+        # reward is always the view's.
         reward = view_c.sum(1) + view_t.sum(1)
-        observed = base.observed | match.any(0)
-        changed = match.any(0)
         return PairSample(
             torch.where(changed, s_next, base.s_next),
             torch.where(changed, reward, base.reward),
-            observed,
+            base.observed | changed,
             base.succ,
         )
 
@@ -183,15 +263,7 @@ class Pending:
         base = model.coverage(group)
         if cur == 0:
             return base
-        p = self.pair[:cur, rows]  # [cur, n]
-        new = self.valid[:cur, rows] & (
-            model.pair_count.index_select(0, p.reshape(-1)).view_as(p) == 0
-        )
-        if not bool(new.any()):
-            return base
-        key = torch.where(new, p, -1).sort(0).values
-        first = (key >= 0) & torch.cat([torch.ones_like(key[:1]), key[1:] != key[:-1]], 0)
-        extra = first.sum(0)
+        extra = self.own_new.index_select(0, rows)
         seen = model.pairs_seen.index_select(0, group) + extra
         return torch.where(extra > 0, seen.float() / model.valid_pairs, base)
 
@@ -201,69 +273,42 @@ class Pending:
 
 class DelayedTables(NamedTuple):
     """The kernel's view of a slot model shared every K ticks: the base (the last exchange's
-    model) and the pending tables (`Pending`), plus an index of each row's own entries per
-    pair, so that a view reads only its matching entries (`link_pending`)."""
+    model), the pending entries and the views (`Pending`'s tables, numpy views)."""
 
     base: SlotTables
     K: int
-    pair: np.ndarray
-    agent_pair: np.ndarray
-    s_next: np.ndarray
-    r_common: np.ndarray
-    r_task: np.ndarray
-    valid: np.ndarray
-    eta_powers: np.ndarray
-    """[K + 1] eta^0..eta^K."""
+    entries: np.ndarray
+    rewards: np.ndarray
+    n_entries: np.ndarray
     alone: np.ndarray
     """[N] bool: the row is alone in its group (it shares with no one, so nothing waits)."""
-    link_head: np.ndarray
-    """[N * S * 4] the tick of row n's newest entry on its own (s, a) this period (else -1)."""
-    link_prev: np.ndarray
-    """[K, N] the tick of the entry before entry j of row n on the same pair (else -1)."""
+    own: np.ndarray
+    own_avg: np.ndarray
+    own_new: np.ndarray
+    n_common: int
+    """own_avg's column of the task kind."""
 
 
 class DelayedScratch(NamedTuple):
     observations: Observations
-    hits: np.ndarray
-    """[K] the entries of one view."""
+    candidates: np.ndarray
+    """[4, 2 * slots] a view's successors: state, count, own slot, base slot (-1: none)."""
+    cursor: np.ndarray
+    """[n_rows] the exchange's place in each row's entries."""
 
 
-def delayed_tables(pending: Pending, model: SlotModel, alone: torch.Tensor, tick: int):
-    """The kernel's tables of `pending` on `model` at `tick` (its links built here)."""
-    S, N = model.n_states, pending.valid.shape[1]
-    M = DelayedTables(
+def delayed_tables(pending: Pending, model: SlotModel, alone: torch.Tensor):
+    """The kernel's tables of `pending` on `model`."""
+    return DelayedTables(
         count_tables(model),
         pending.K,
-        pending.pair.numpy(),
-        pending.agent_pair.numpy(),
-        pending.s_next.numpy(),
-        pending.r_common.numpy(),
-        pending.r_task.numpy(),
-        pending.valid.numpy(),
-        pending.eta_powers.numpy(),
+        *(getattr(pending, k).numpy() for k in Pending.TABLES),
         alone.numpy(),
-        np.full(N * S * 4, -1, np.int64),
-        np.full((pending.K, N), -1, np.int64),
+        pending.own.numpy(),
+        pending.own_avg.numpy(),
+        pending.own_new.numpy(),
+        pending.n_common,
     )
-    link_pending(M, tick)
-    return M
-
-
-@njit(cache=True)
-def link_pending(M, tick):
-    """Build the index of the pending entries at `tick`: link_head[n * S * 4 + s * 4 + a] is
-    the tick of row n's newest entry on (s, a), link_prev[j, n] the tick of the entry before
-    entry j on the same pair (older than the period's start: none). The kernel keeps it up
-    to date as it records."""
-    K, S = M.K, M.base.n_states
-    period_start = tick - tick % K
-    M.link_head[:] = -1
-    for j in range(tick % K):
-        for n in range(M.pair.shape[1]):
-            if M.valid[j, n]:
-                local = n * S * 4 + M.pair[j, n] - M.base.group[n] * S * 4
-                M.link_prev[j, n] = M.link_head[local]
-                M.link_head[local] = period_start + j
 
 
 @pair_index.register(DelayedTables)
@@ -281,161 +326,185 @@ def _delayed_has_model(M):
 @model_scratch.register(DelayedTables)
 @njit
 def _delayed_scratch(M, n_rows):
-    return DelayedScratch(observations(n_rows), np.empty(M.K, dtype=np.int64))
+    width = M.own.shape[1]
+    return DelayedScratch(
+        observations(n_rows),
+        np.empty((4, 2 * width), dtype=np.int64),
+        np.empty(n_rows, dtype=np.int64),
+    )
 
 
 @model_sample.register(DelayedTables)
 @piece
 def _delayed_sample(M, scratch, n, tick, pair, agent_pair, u):
-    if M.alone[n] or tick % M.K == 0:  # nothing of the row's own is pending
+    if M.own[agent_pair, 0, 0] < 0:  # no entry of the row's own on the pair: the base's
         return slot_sample(M.base, scratch.observations, n, tick, pair, agent_pair, u)
-    return view_sample(M, scratch.hits, n, tick, pair, agent_pair, u)
+    B = M.base
+    return view_sample(B.successor, B.count, B.common, B.task, M.own, M.own_avg, M.n_common,
+                       scratch.candidates, pair, agent_pair, u)  # fmt: skip
 
 
 @called_piece
-def view_sample(M, hits, n, tick, pair, agent_pair, u):
-    """`Pending.sample` for one row: the model's imaginary step from the row's view, the base
-    (the last exchange) plus its own pending entries of this period. Returns (observed,
-    s_next, reward)."""
-    B = M.base
-    K, p_next = M.K, M.s_next
-    # The row's entries on this pair, newest first along the links, then in entry order.
-    period_start = tick - tick % K
-    n_match = 0
-    h = M.link_head[agent_pair]  # the row's own (s, a) index
-    while h >= period_start:
-        j = h % K
-        hits[n_match] = j
-        n_match += 1
-        h = M.link_prev[j, n]
-    for i in range(n_match // 2):
-        hits[i], hits[n_match - 1 - i] = hits[n_match - 1 - i], hits[i]
-    if n_match == 0:  # the base's sample exactly
-        return slot_sample(B, hits, n, tick, pair, agent_pair, u)
-    successor, count = B.successor, B.count
+def view_sample(successor, count, common, task, own, own_avg, kc, cand, pair, agent_pair, u):
+    """`Pending.sample` for one row with entries of its own on the pair: the imaginary step
+    from the row's view, the base (the last exchange) plus its own entries of this period.
+    Returns (observed, s_next, reward)."""
     width = successor.shape[1]
-    total = n_match
+    # The view's successors: the base's, with the row's own counts added, then the row's
+    # own successors new to the base.
+    m = 0
     for k in range(width):
-        total += count[pair * width + k]
+        if successor[pair, k] >= 0:
+            cand[0, m], cand[1, m] = successor[pair, k], count[pair * width + k]
+            cand[2, m], cand[3, m] = -1, k
+            m += 1
+    n_base = m
+    for k in range(width):
+        sk = own[agent_pair, k, 0]
+        if sk < 0:
+            break
+        i = 0
+        while i < n_base and cand[0, i] != sk:
+            i += 1
+        if i == n_base:  # new to the base
+            i = m
+            cand[0, i], cand[1, i], cand[3, i] = sk, 0, -1
+            m += 1
+        cand[1, i] += own[agent_pair, k, 1]
+        cand[2, i] = k
+    total = 0
+    for i in range(m):
+        total += cand[1, i]
     target = min(int(u * np.float32(total)), max(total - 1, 0))
-    # The candidates (base successors and own pending successors) in increasing s'.
-    cumulative, previous, s_next = 0, -1, 0
+    # The successors walked in increasing s' (a few: a selection, no sort), the first whose
+    # cumulative count exceeds floor(u * total), as `slot_draw`.
+    cumulative, previous, best = 0, -1, -1
     while True:
-        v = -1
-        for k in range(width):
-            sk = successor[pair, k]
-            if sk > previous and (v < 0 or sk < v):
-                v = sk
-        for i in range(n_match):
-            sj = p_next[hits[i], n]
-            if sj > previous and (v < 0 or sj < v):
-                v = sj
-        if v < 0:  # counts and successors disagree: never with the model's own writes
+        best = -1
+        for i in range(m):
+            if cand[0, i] > previous and (best < 0 or cand[0, i] < cand[0, best]):
+                best = i
+        if best < 0:  # counts and successors disagree: never with the model's own writes
             return False, 0, np.float32(0.0)
-        for k in range(width):
-            if successor[pair, k] == v:
-                cumulative += count[pair * width + k]
-        for i in range(n_match):
-            if p_next[hits[i], n] == v:
-                cumulative += 1
+        cumulative += cand[1, best]
         if cumulative > target:
-            s_next = v
             break
-        previous = v
-    # The view's averages of (pair, s_next): the base's slot (0 when new to the base) and the
-    # matching entries in their order, eq. 4 in closed form, summed left to right in double
-    # as the torch engine's cumsum does.
-    r_c, r_t = np.float32(0.0), np.float32(0.0)
-    for k in range(width):
-        if successor[pair, k] == s_next:
-            r_c = B.common[pair * width + k, 0]
-            r_t = B.task[agent_pair * width + k, 0]
-            break
-    c = 0
-    for i in range(n_match):
-        if p_next[hits[i], n] == s_next:
-            c += 1
-    sum_c, sum_t, pos = 0.0, 0.0, 0
-    p_eta = M.eta_powers
-    for i in range(n_match):
-        j = hits[i]
-        if p_next[j, n] == s_next:
-            weight = B.one_minus_eta * p_eta[c - 1 - pos]
-            sum_c += np.float64(weight * M.r_common[j, n, 0])
-            sum_t += np.float64(weight * M.r_task[j, n, 0])
-            pos += 1
-    view_c = p_eta[c] * r_c + np.float32(sum_c)
-    view_t = p_eta[c] * r_t + np.float32(sum_t)
-    return True, s_next, view_c + view_t
+        previous = cand[0, best]
+    # The view's averages of (pair, s'): the row's own cell where it has entries on s',
+    # else the base's.
+    if cand[2, best] >= 0:
+        cell = agent_pair * width + cand[2, best]
+        return True, cand[0, best], own_avg[cell, 0] + own_avg[cell, kc]
+    k = cand[3, best]
+    return True, cand[0, best], common[pair * width + k, 0] + task[agent_pair * width + k, 0]
 
 
 @model_record.register(DelayedTables)
 @piece
 def _delayed_record(M, scratch, n, tick, pair, agent_pair, s_next, r_common, r_task):
     """`Pending.record`: rows alone in their group enter the model at the tick's end as with
-    K = 1; the others' entries wait for the exchange after the K-th tick."""
+    K = 1; the others' entries wait for the exchange after the K-th tick, and enter their
+    own view now."""
     if M.alone[n]:
         record_observation(M.base, scratch.observations, n, tick, pair, agent_pair, s_next,
                            r_common, r_task)  # fmt: skip
         return
-    cur = tick % M.K
-    M.pair[cur, n], M.agent_pair[cur, n], M.s_next[cur, n] = pair, agent_pair, s_next
-    M.r_common[cur, n, 0], M.r_task[cur, n, 0] = r_common, r_task
-    M.valid[cur, n] = True
-    M.link_prev[cur, n] = M.link_head[agent_pair]
-    M.link_head[agent_pair] = tick
+    i = M.n_entries[n]
+    e = M.entries
+    e[n, i, 0], e[n, i, 1], e[n, i, 2], e[n, i, 3] = pair, agent_pair, s_next, tick % M.K
+    M.rewards[n, i, 0], M.rewards[n, i, M.n_common] = r_common, r_task
+    M.n_entries[n] = i + 1
+    B = M.base
+    view_add(B.successor, B.common, B.task, B.pair_count, B.eta, B.one_minus_eta,
+             B.overflowed, M.own, M.own_avg, M.n_common, M.own_new, n, pair, agent_pair,
+             s_next, r_common, r_task)  # fmt: skip
+
+
+@called_piece
+def view_add(successor, common, task, pair_count, eta, one_minus_eta, overflowed, own,
+             own_avg, kc, own_new, n, pair, agent_pair, s_next, r_common, r_task):  # fmt: skip
+    """`Pending._view_add` of one row's entry."""
+    width = successor.shape[1]
+    first = own[agent_pair, 0, 0] < 0  # the row's first entry on the pair this period
+    slot = 0
+    while slot < width and own[agent_pair, slot, 0] >= 0:
+        if own[agent_pair, slot, 0] == s_next:
+            break
+        slot += 1
+    if slot == width:
+        overflowed[0] = True  # more successors than slots: `SlotModel.check` raises
+        return
+    cell = agent_pair * width + slot
+    if own[agent_pair, slot, 0] < 0:
+        # a successor new to the view starts from the base's cell (0 if the base has none)
+        own[agent_pair, slot, 0], own[agent_pair, slot, 1] = s_next, 0
+        own_avg[cell, 0], own_avg[cell, kc] = np.float32(0.0), np.float32(0.0)
+        for k in range(width):
+            if successor[pair, k] == s_next:
+                own_avg[cell, 0] = common[pair * width + k, 0]
+                own_avg[cell, kc] = task[agent_pair * width + k, 0]
+                break
+    own_avg[cell, 0] = eta * own_avg[cell, 0] + one_minus_eta * r_common
+    own_avg[cell, kc] = eta * own_avg[cell, kc] + one_minus_eta * r_task
+    own[agent_pair, slot, 1] += 1
+    if first and pair_count[pair] == 0:
+        own_new[n] += 1
 
 
 @model_apply.register(DelayedTables)
 @piece
 def _delayed_apply(M, scratch, rows, tick):
     """`Pending.flush` after the period's last tick: every pending entry enters the model,
-    tick by tick, in agent order (a group shares no rows with another block)."""
+    tick by tick, in agent order (a group shares no rows with another block), and the
+    views are forgotten."""
     ob = scratch.observations
     if M.alone[rows[0]]:
         apply_observations(M.base, ob)
         return
     if (tick + 1) % M.K:
         return
-    for j in range(M.K):
+    flush_block(M.base, ob, scratch.cursor, M.K, M.entries, M.rewards, M.n_common,
+                M.n_entries, M.own, M.own_new, rows)  # fmt: skip
+
+
+@called_piece
+def flush_block(B, ob, cursor, K, entries, rewards, kc, n_entries, own, own_new, rows):
+    """`_delayed_apply`'s exchange of one block's entries: each tick's, in agent order (the
+    rows' entries merged by tick)."""
+    n_rows = rows.shape[0]
+    left = 0
+    for i in range(n_rows):
+        cursor[i] = 0
+        left += n_entries[rows[i]]
+    j = 0
+    while left:
         size = 0
-        for i in range(rows.shape[0]):
-            n = rows[i]
-            if M.valid[j, n]:
-                ob.row[size], ob.pair[size] = n, M.pair[j, n]
-                ob.agent_pair[size], ob.s_next[size] = M.agent_pair[j, n], M.s_next[j, n]
-                ob.common[size], ob.task[size] = M.r_common[j, n, 0], M.r_task[j, n, 0]
+        for i in range(n_rows):
+            n, c = rows[i], cursor[i]
+            if c < n_entries[n] and entries[n, c, 3] == j:
+                ob.row[size], ob.pair[size] = n, entries[n, c, 0]
+                ob.agent_pair[size], ob.s_next[size] = entries[n, c, 1], entries[n, c, 2]
+                ob.common[size], ob.task[size] = rewards[n, c, 0], rewards[n, c, kc]
                 size += 1
-                M.valid[j, n] = False
-        ob.size[0] = size
-        apply_observations(M.base, ob)
+                cursor[i] = c + 1
+                own[entries[n, c, 1], :, :] = -1  # forget the view of the pair
+        if size:
+            ob.size[0] = size
+            apply_observations(B, ob)
+            left -= size
+        j += 1
+    for i in range(n_rows):
+        n_entries[rows[i]] = 0
+        own_new[rows[i]] = 0
 
 
 @model_coverage.register(DelayedTables)
-@called_piece
+@piece
 def _delayed_coverage(M, scratch, n, tick):
     """`Pending.coverage` of row n after tick `tick`: the base's pairs seen plus the row's own
-    pending pairs new to the base, each counted once."""
+    pending pairs new to the base."""
     B = M.base
-    cur = (tick + 1) % M.K
-    if M.alone[n] or cur == 0:
-        return np.float32(B.pairs_seen[B.group[n]]) / B.valid_pairs
-    hits = scratch.hits
-    m = 0
-    for j in range(cur):
-        if M.valid[j, n] and B.pair_count[M.pair[j, n]] == 0:
-            hits[m] = M.pair[j, n]
-            m += 1
-    extra = 0
-    for i in range(m):
-        first = True
-        for k in range(i):
-            if hits[k] == hits[i]:
-                first = False
-                break
-        if first:
-            extra += 1
-    return np.float32(B.pairs_seen[B.group[n]] + extra) / B.valid_pairs
+    return np.float32(B.pairs_seen[B.group[n]] + M.own_new[n]) / B.valid_pairs
 
 
 class CatchUp:
@@ -452,6 +521,9 @@ class CatchUp:
         self.pending, self.block_rows, self.tick_made = pending, block_rows, tick_made
         self.last = np.full(len(block_rows), -1, np.int64)
         self.due = np.zeros(len(block_rows), np.int64)
+        self.done = np.zeros(len(block_rows), np.bool_)
+        """Finished blocks with nothing pending: nothing more to make up (a check of their
+        entries would cost O(K) per call)."""
 
     def __call__(self, model: SlotModel, active: torch.Tensor, call) -> int:
         """After a kernel call (call.tick0, call.tick, call.last: each block's 1 + last
@@ -459,10 +531,13 @@ class CatchUp:
         acted = call.last > call.tick0
         self.last[acted] = call.last[acted]
         pend, K = self.pending, self.pending.K
-        valid = pend.valid
+        held = pend.n_entries
         due_rows = []
         for i, rows in enumerate(self.block_rows):
-            if bool(active[rows].any()) or not bool(valid[:, rows].any()):
+            if self.done[i] or bool(active[rows].any()):
+                continue
+            if not bool(held[rows].any()):
+                self.done[i] = True
                 continue
             if self.due[i] == 0:
                 # Its rows wait for the end of the period of its last acting tick; a group
@@ -473,10 +548,7 @@ class CatchUp:
             if self.due[i] <= call.tick:
                 due_rows.append(rows)
                 self.due[i] = 0
+                self.done[i] = True
         if due_rows:
-            rows = torch.cat(due_rows)
-            for j in range(K):
-                if bool(valid[j, rows].any()):
-                    pend.flush_rows(model, j, rows)
-            valid[:, rows] = False
+            pend.flush_rows(model, torch.cat(due_rows))
         return call.tick % K
