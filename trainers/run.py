@@ -8,6 +8,7 @@ or, with nprocs > 1, in local ranks that share their models (trainers/distribute
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -58,9 +59,13 @@ def train_many(
     """
     checkpoints = checkpoints or Checkpointing()
     total = sum(c.trials * c.runs * c.n_agents for c in cfgs)
-    bar = Progress(total, desc, progress)
+    fused = all(c.engine == "fused" for c in cfgs)
+    # The time left is estimated from the work done, each trial weighed by its learner's
+    # cost (lanes of the torch engine report trials alone).
+    work = sum(estimated_cost(c) for c in cfgs) if fused else None
+    bar = Progress(total, desc, progress, work=work)
     try:
-        if all(c.engine == "fused" for c in cfgs):
+        if fused:
             # The fused engine spreads the runs of one batch over `workers` threads, which
             # balances better than lanes (each lane waits for its own slowest agent).
             return _train_lane(cfgs, outs, bar, checkpoints, "", threads=workers)
@@ -107,7 +112,14 @@ def _train_lane(
                         ) from None
                     elapsed = state["extra"].get("elapsed", 0.0)
                     bar.write(f"resumed {', '.join(names)} at tick {batch.tick}")
-        bar.start_batch()
+        engine = None
+        if batch.cfg.engine == "fused":
+            from trainers.fused import FusedEngine  # numba loads only when the engine is used
+
+            engine = FusedEngine(batch, threads=max(threads, 1))
+            with bar.compiling(engine.kernel_name()):
+                engine.compile()
+        bar.start_batch(registry.info(batch.cfg).cost_per_step(batch.cfg))
         t0 = time.perf_counter()
 
         def extra(names=names, elapsed=elapsed, t0=t0):
@@ -116,10 +128,8 @@ def _train_lane(
         saver = checkpoint.Checkpointer(
             batch, path, bar, checkpoints.every_trials, checkpoints.minutes, extra
         )
-        if batch.cfg.engine == "fused":
-            from trainers.fused import FusedEngine  # numba loads only when the engine is used
-
-            FusedEngine(batch, threads=max(threads, 1)).run(saver)
+        if engine is not None:
+            engine.run(saver)
         else:
             batch.run(saver)
         wall = elapsed + time.perf_counter() - t0
@@ -158,8 +168,11 @@ class _QueueProgress:
     def __init__(self, queue, lane: int):
         self.queue, self.lane, self.base, self.done = queue, lane, 0, 0
 
-    def start_batch(self) -> None:
+    def start_batch(self, weight: float = 1.0) -> None:
         self.base = self.done
+
+    def compiling(self, what: str):
+        return contextlib.nullcontext()
 
     def __call__(self, done: int, real: int, imag: int) -> None:
         self.done = self.base + done

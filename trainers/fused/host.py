@@ -130,6 +130,28 @@ class FusedEngine:
         self.tasks = [np.arange(i, n_blocks, n_tasks, dtype=np.int64) for i in range(n_tasks)]
         self._pool: ThreadPoolExecutor | None = None
 
+    def kernel_name(self) -> str:
+        """The composition the kernel is compiled for: the learner tables' classes."""
+        names, todo = [], [self.L]
+        while todo:
+            t = todo.pop(0)
+            if hasattr(t, "_fields"):
+                if type(t).__name__ not in names:
+                    names.append(type(t).__name__)
+                todo.extend(getattr(t, f) for f in t._fields)
+        return "/".join(names)
+
+    def compile(self) -> None:
+        """Compile the kernel for this batch's tables, or load it from numba's cache (so
+        that a first call's time is its ticks' alone)."""
+        from numba import typeof
+
+        b = self.batch
+        args = (self.order, self.blocks, np.arange(len(self.block_rows)), b.tick, 1)
+        sig = tuple(typeof(a) for a in args + (self.R, self.X, self.C, self.W, self.L))
+        if sig not in run_blocks.overloads:
+            run_blocks.compile(sig)
+
     def _kernel(self, n_ticks: int) -> np.ndarray:
         """One kernel call of n_ticks ticks over every block: [blocks] 1 + each block's last
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
