@@ -12,6 +12,9 @@ kernel ticks, the gradient steps run in torch).
     python benchmarks/dqn_bench.py --update-variants --warmup 2000
         # the gradient step of adam / lazy-adam x soft / hard target, and the tick of
         # the defaults against lazy-adam (--dqn.optimizer lazy-adam)
+    python benchmarks/dqn_bench.py --hand-step --warmup 1000 --ticks 400 --rounds 5
+        # the fused engine's tick and update with the step by hand (hand_step.py) against
+        # autograd's step, each option of the step's rewrite on its own
 
 The baseline is the first DQN trainer's code (`--baseline-rev`, default abdd9f9):
 kshare_torch/dqn.py and trainers/dqn.py are read from that commit with `git show` and loaded
@@ -244,6 +247,124 @@ def update_variants(args, sync) -> None:
     print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
 
 
+def hand_step_paths(args, sync) -> None:
+    """The fused engine with today's defaults, its gradient step by hand (`HandStep`, the
+    default) against autograd's (`DQNLearner.hand = None`), in one process: the tick in
+    alternating blocks of `--ticks` after `--warmup` ticks (the two in the same state after
+    every block, checked), then the update alone on one sampled minibatch, alternating, with
+    the options on their way to the hand step: autograd's step with the target looked up
+    once and the hard target's count without its pass (the learner's now), and the hand step
+    with the first-layer / lazy-Adam part alone (the rest still measured with it)."""
+    cfg = dqn_config(case=args.case, runs=args.runs, trials=args.trials, device=args.device)
+    batches = {"hand step (default)": DQNBatch(cfg), "autograd step": DQNBatch(cfg)}
+    batches["autograd step"].learner.dqn.hand = None
+    engines = {name: FusedEngine(b, threads=1) for name, b in batches.items()}
+    first = batches["hand step (default)"]
+    print(
+        f"case {args.case}, {args.runs} runs: {first.n_rows} networks, {first.n_states} states,"
+        f" hidden {cfg.dqn.hidden}, batch {cfg.dqn.batch_size}, train_every "
+        f"{cfg.dqn.train_every}; torch {torch.__version__}, {args.device}, 1 thread"
+    )
+    print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    for name, e in engines.items():
+        t0 = time.perf_counter()
+        e.ticks(args.warmup)
+        print(f"warm-up {name}: {args.warmup} ticks, {time.perf_counter() - t0:.1f} s")
+    ticks = {name: [] for name in engines}
+    same = True
+    for _ in range(args.rounds):
+        for name, e in engines.items():
+            ticks[name].append(timed(lambda e=e: e.ticks(args.ticks), 1) / args.ticks)
+        a, b = (x.learner for x in batches.values())
+        same &= all(
+            torch.equal(p, q)
+            for p, q in zip(a.dqn.net.parameters(), b.dqn.net.parameters(), strict=True)
+        ) and torch.equal(
+            _states(batches["hand step (default)"]), _states(batches["autograd step"])
+        )
+
+    # The update alone, on one minibatch of the hand batch (the learners are in one state).
+    learner = first.learner
+    sample = learner.sample_batch()
+    args6 = (*sample[:6], sample[7])
+    hand, auto = learner.dqn, batches["autograd step"].learner.dqn
+    variants = {
+        "hand step (default)": lambda: hand.update(*args6),
+        "autograd step": lambda: auto.update(*args6),
+    }
+    updates = {name: [] for name in variants}
+    for _ in range(args.rounds):
+        for name, fn in variants.items():
+            updates[name].append(timed(fn, 50))
+    # The hand step by part: its compiled calls, torch's sqrt and sums, fused Adam.
+    parts = hand_parts(hand, args6, args.rounds)
+
+    def stat(xs):
+        return statistics.median(xs), min(xs)
+
+    print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    print(f"the two in the same state after every block: {same}")
+    base, base_min = stat(ticks["autograd step"])
+    print(f"\nthe tick (ms, median (min) of {args.rounds} blocks of {args.ticks} ticks):")
+    print("| path | ms/tick | ratio to autograd |")
+    print("|---|---|---|")
+    for name, xs in ticks.items():
+        m, lo = stat(xs)
+        print(f"| {name} | {m:.3f} ({lo:.3f}) | {base / m:.2f}x ({base_min / lo:.2f}x) |")
+    base, base_min = stat(updates["autograd step"])
+    print(f"\nthe update (ms, median (min) of {args.rounds} x 50 calls):")
+    print("| path | ms/update | ratio to autograd |")
+    print("|---|---|---|")
+    for name, xs in updates.items():
+        m, lo = stat(xs)
+        print(f"| {name} | {m:.3f} ({lo:.3f}) | {base / m:.2f}x ({base_min / lo:.2f}x) |")
+    print("\nthe hand step by part (ms, median of rounds):")
+    for k, xs in parts.items():
+        print(f"- {k}: {statistics.median(xs):.3f}")
+    print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+
+
+def hand_parts(dqn, sample, rounds: int, calls: int = 50) -> dict[str, list]:
+    """The hand step's time by part (ms per step): `DQNLearner.update` with its compiled
+    calls timed (each round: `calls` steps on `sample`)."""
+    from kshare_torch.nets import hand_step as hs
+
+    parts = {"compiled step (forward, backward, lazy Adam's moments)": [],
+             "the rows' move (move_rows)": [],
+             "the rest (torch sqrt and bias sums, fused Adam, target, Python)": []}  # fmt: skip
+    real = (hs.hand_step, hs.move_rows)
+    acc = {}
+
+    def wrap(fn, key):
+        def run(*a, **k):
+            t = time.perf_counter()
+            out = fn(*a, **k)
+            acc[key] = acc.get(key, 0.0) + time.perf_counter() - t
+            return out
+
+        return run
+
+    for _ in range(rounds):
+        acc.clear()
+        hs.hand_step = wrap(real[0], 0)
+        hs.move_rows = wrap(real[1], 1)
+        t0 = time.perf_counter()
+        try:
+            for _ in range(calls):
+                dqn.update(*sample)
+        finally:
+            hs.hand_step, hs.move_rows = real[0], real[1]
+        total = (time.perf_counter() - t0) / calls * 1e3
+        step = acc.get(0, 0.0) / calls * 1e3
+        move = acc.get(1, 0.0) / calls * 1e3
+        parts["compiled step (forward, backward, lazy Adam's moments)"].append(step)
+        parts["the rows' move (move_rows)"].append(move)
+        parts["the rest (torch sqrt and bias sums, fused Adam, target, Python)"].append(
+            total - step - move
+        )
+    return parts
+
+
 def tail(cfg, rounds: int) -> None:
     """The straggler tail: whole runs of `cfg` with finished agents dropped (the engine's
     compaction and the plug-in's `keep_layout`) against every network trained to the end
@@ -307,9 +428,17 @@ def main(argv=None) -> None:
     )
     ap.add_argument("--step-cap", type=int, default=None)
     ap.add_argument("--hidden", type=int, nargs="*", default=None)
+    ap.add_argument(
+        "--hand-step",
+        action="store_true",
+        help="the fused engine's tick and update, the step by hand against autograd's",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
+    if args.hand_step:
+        hand_step_paths(args, sync)
+        return
     if args.update_variants:
         update_variants(args, sync)
         return

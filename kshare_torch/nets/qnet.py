@@ -50,6 +50,7 @@ from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from kshare_torch.compiled import numpy_view, piece
+from kshare_torch.nets.hand_step import HandStep
 from kshare_torch.nets.lazy_adam import LazyAdam, online_q
 
 N_ACTIONS = 4
@@ -405,6 +406,11 @@ class DQNLearner:
             )
         self.steps = 0
         self._loss_fn = torch.compile(self._loss_of, dynamic=False) if compile else self._loss_of
+        # The default network's step in one compiled call, bit for bit autograd's (hand_step.py;
+        # None: autograd's step, as for every other network and setting).
+        self.hand = HandStep(self) if HandStep.covers(self) else None
+        self._target: dict[str, torch.Tensor] | None = None  # target_params, looked up once
+        self.loss.register_load_state_dict_post_hook(lambda *_: self._forget_target())
 
     @torch.no_grad()
     def keep(self, positions: torch.Tensor) -> None:
@@ -422,8 +428,12 @@ class DQNLearner:
             if name in target:
                 target[name].data = target[name].data.index_select(0, positions)
         self.net.n_nets = int(positions.shape[0])
+        self._forget_target()
         if self._soft is not None:
             self._soft_tensors()
+
+    def _forget_target(self) -> None:
+        self._target = None
 
     def _soft_tensors(self) -> None:
         """The (targets, sources) SoftUpdate.step lerps, as two lists of tensors."""
@@ -440,6 +450,10 @@ class DQNLearner:
         if self._soft is not None:
             # SoftUpdate._step: target.data.lerp_(source.data, 1 - eps), by _foreach_lerp_.
             torch._foreach_lerp_(*self._soft, 1 - self.updater.eps)
+        elif isinstance(self.updater, HardUpdate) and not self.updater._copy_due:
+            # HardUpdate.step without a copy due only counts (its pass over the parameters
+            # does nothing): count here, without the pass.
+            self.updater.counter += 1
         elif self.updater is not None:
             self.updater.step()
 
@@ -457,8 +471,12 @@ class DQNLearner:
         updated in place by the updater; None without a target network."""
         if self.target_kind == "none":
             return None
-        params = self.loss.target_value_network_params
-        return {k.split(".")[-1]: v for k, v in params.flatten_keys(".").items()}
+        if self._target is None:
+            # The same tensors every step (updated in place); looked up again after `keep`
+            # or a load.
+            params = self.loss.target_value_network_params
+            self._target = {k.split(".")[-1]: v for k, v in params.flatten_keys(".").items()}
+        return self._target
 
     def _loss_of(self, s, a, r, s_next, stop, weight, target_params, discount=None):
         """The summed per-network loss: TorchRL's DQNLoss term by term (see `update`)."""
@@ -491,7 +509,14 @@ class DQNLearner:
 
         The loss of network n is the weighted mean over its own B samples; the total is their
         sum over n, so each network's gradient is that of its own loss alone, whatever N is.
+        Returns the loss, or None when the step ran by hand (`hand_step`: the same step bit
+        for bit; it never computes the loss).
         """
+        if self.hand is not None and self.hand.ready(s):
+            self.hand.step(s, a, r, s_next, stop, weight, discount)
+            self.update_target()
+            self.steps += 1
+            return None
         loss = self._loss_fn(s, a, r, s_next, stop, weight, self.target_params(), discount)
         return self._step(loss)
 
