@@ -55,56 +55,83 @@ def _fma(typingctx, a, b, c):
     return sig, codegen
 
 
-@njit(cache=True, inline="always")
-def _q(relu_h, w1, b1, m, out):
-    """`baddbmm(b1, relu_h, w1)[m]` into out [B, 4] (the order of ORDERS["q"]; the loops run
-    over j outermost so that the B x 4 sums advance side by side)."""
-    B, H = relu_h.shape[1], relu_h.shape[2]
-    for b in range(B):
-        for c in range(4):
-            out[b, c] = b1[m, 0, c]
-    for j in range(H):
-        for b in range(B):
-            r = relu_h[m, b, j]
-            for c in range(4):
-                out[b, c] = out[b, c] + r * w1[m, j, c]
+# The loops below keep each output's order of summation (ORDERS) and run the independent
+# sums side by side over a contiguous axis (scratch in transposed layouts), so that LLVM
+# vectorises them: one sum after another is bound by the adds' latency (measured 5x slower).
 
 
 @njit(cache=True, inline="always")
-def _grad_w1(relu_h, grad_q, m, out):
-    """`relu_h.transpose(1, 2).bmm(grad_q)[m]` into out[m] [H, 4] (ORDERS["grad_w1"]; b
-    outermost: the H x 4 sums side by side)."""
-    B, H = relu_h.shape[1], relu_h.shape[2]
-    for j in range(H):
-        for c in range(4):
-            out[m, j, c] = np.float32(0.0)
-    for b in range(B):
-        for j in range(H):
-            r = relu_h[m, b, j]
-            for c in range(4):
-                out[m, j, c] = out[m, j, c] + r * grad_q[m, b, c]
-
-
-@njit(cache=True, inline="always")
-def _grad_h(grad_q, w1, m, b, j):
-    """`grad_q.bmm(w1.transpose(1, 2))[m, b, j]` (ORDERS["grad_h"])."""
-    acc = np.float32(0.0)
+def _q(hT, w1, b1, m, qT):
+    """`baddbmm(b1, relu_h, w1)[m]` into qT [4, B], from hT [H, B] (relu_h[m] transposed):
+    ORDERS["q"]."""
+    H, B = hT.shape
     for c in range(4):
-        acc = _fma(grad_q[m, b, c], w1[m, j, c], acc)
-    return acc
+        for b in range(B):
+            qT[c, b] = b1[m, 0, c]
+    for j in range(H):
+        for c in range(4):
+            w = w1[m, j, c]
+            for b in range(B):
+                qT[c, b] = qT[c, b] + hT[j, b] * w
+
+
+@njit(cache=True, inline="always")
+def _grad_w1(relu_h, grad_q, m, gT, out):
+    """`relu_h.transpose(1, 2).bmm(grad_q)[m]` into out[m] [H, 4] (ORDERS["grad_w1"]), by
+    gT [4, H] scratch."""
+    B, H = relu_h.shape[1], relu_h.shape[2]
+    for c in range(4):
+        for j in range(H):
+            gT[c, j] = np.float32(0.0)
+    for b in range(B):
+        for c in range(4):
+            g = grad_q[m, b, c]
+            for j in range(H):
+                gT[c, j] = gT[c, j] + relu_h[m, b, j] * g
+    for j in range(H):
+        for c in range(4):
+            out[m, j, c] = gT[c, j]
+
+
+@njit(cache=True, inline="always")
+def _grad_h(grad_q, w1T, m, b, out):
+    """`grad_q.bmm(w1.transpose(1, 2))[m, b]` into out [H] (ORDERS["grad_h"]), from w1T
+    [4, H] (w1[m] transposed)."""
+    H = w1T.shape[1]
+    g0, g1, g2, g3 = grad_q[m, b, 0], grad_q[m, b, 1], grad_q[m, b, 2], grad_q[m, b, 3]
+    for j in range(H):
+        acc = _fma(g0, w1T[0, j], np.float32(0.0))
+        acc = _fma(g1, w1T[1, j], acc)
+        acc = _fma(g2, w1T[2, j], acc)
+        out[j] = _fma(g3, w1T[3, j], acc)
+
+
+@njit(cache=True, inline="always")
+def _transpose(x, m, out):
+    """out [k, n] = x[m] [n, k] transposed."""
+    n, k = x.shape[1], x.shape[2]
+    for i in range(n):
+        for c in range(k):
+            out[c, i] = x[m, i, c]
 
 
 @njit(cache=True)
 def matmuls(relu_h, w1, b1, grad_q, q, grad_w1, grad_h):
-    """The three matmuls alone, for `orders_hold`: q [M, B, 4], grad_w1 [M, H, 4] and
-    grad_h [M, B, H] (without the relu mask)."""
+    """The three matmuls alone, by the same loops as `hand_step`, for `orders_hold`:
+    q [M, B, 4], grad_w1 [M, H, 4] and grad_h [M, B, H] (without the relu mask)."""
     M, B, H = relu_h.shape
+    hT, qT = np.empty((H, B), np.float32), np.empty((4, B), np.float32)
+    w1T, gT = np.empty((4, H), np.float32), np.empty((4, H), np.float32)
     for m in range(M):
-        _q(relu_h, w1, b1, m, q[m])
+        _transpose(relu_h, m, hT)
+        _q(hT, w1, b1, m, qT)
         for b in range(B):
-            for j in range(H):
-                grad_h[m, b, j] = _grad_h(grad_q, w1, m, b, j)
-        _grad_w1(relu_h, grad_q, m, grad_w1)
+            for c in range(4):
+                q[m, b, c] = qT[c, b]
+        _transpose(w1, m, w1T)
+        for b in range(B):
+            _grad_h(grad_q, w1T, m, b, grad_h[m, b])
+        _grad_w1(relu_h, grad_q, m, gT, grad_w1)
 
 
 _checked: dict[tuple, bool] = {}
@@ -159,8 +186,9 @@ def hand_step(
     M, B = s.shape
     S, H = w0.shape[1], w0.shape[2]
     taken = 0
-    q = np.empty((B, 4), np.float32)
-    next_q = np.empty((B, 4), np.float32)
+    hT, tT = np.empty((H, B), np.float32), np.empty((H, B), np.float32)
+    qT, next_qT = np.empty((4, B), np.float32), np.empty((4, B), np.float32)
+    w1T, gT = np.empty((4, H), np.float32), np.empty((4, H), np.float32)
     zero, one = np.float32(0.0), np.float32(1.0)
     for m in range(M):
         # The loss is sum_m mean_b: network m's samples get 1 / max(its count, 1) each.
@@ -169,37 +197,40 @@ def hand_step(
             count += weight[m, b]
         per = one / np.float32(max(count, 1))
         # Online: relu(w0's row + b0), then the output layer; the target network the same
-        # on s_next (its hidden layer in grad_h: scratch until the backward pass below).
+        # on s_next.
         for b in range(B):
             row, nxt = s[m, b], s_next[m, b]
             for j in range(H):
                 h = w0[m, row, j] + b0[m, 0, j]
                 relu_h[m, b, j] = zero if h < zero else h
                 h = tw0[m, nxt, j] + tb0[m, 0, j]
-                grad_h[m, b, j] = zero if h < zero else h
-        _q(relu_h, w1, b1, m, q)
-        _q(grad_h, tw1, tb1, m, next_q)
+                tT[j, b] = zero if h < zero else h
+        _transpose(relu_h, m, hT)
+        _q(hT, w1, b1, m, qT)
+        _q(tT, tw1, tb1, m, next_qT)
         for b in range(B):
-            best = next_q[b, 0]  # amax: the first of equal values, NaN propagates
+            best = next_qT[0, b]  # amax: the first of equal values, NaN propagates
             for c in range(1, 4):
-                if next_q[b, c] > best or next_q[b, c] != next_q[b, c]:
-                    best = next_q[b, c]
+                if next_qT[c, b] > best or next_qT[c, b] != next_qT[c, b]:
+                    best = next_qT[c, b]
             not_term = zero if stop[m, b] else one
             g = disc[m, b] if use_disc else gamma
             target = r[m, b] + g * not_term * best
             # smooth_l1_loss_backward: (1 * out) * grad, out = x inside (-1, 1), else +-1.
-            x = q[b, a[m, b]] - target
+            x = qT[a[m, b], b] - target
             out = x if abs(x) < one else (one if x > zero else -one)
             d = out * (per * (one if weight[m, b] else zero))
             for c in range(4):
                 grad_q[m, b, c] = zero
             grad_q[m, b, a[m, b]] = zero + d  # gather's backward: scatter_add into zeros
         # Backward through the output layer and the relu.
-        _grad_w1(relu_h, grad_q, m, grad_w1)
+        _grad_w1(relu_h, grad_q, m, gT, grad_w1)
+        _transpose(w1, m, w1T)
         for b in range(B):
+            _grad_h(grad_q, w1T, m, b, grad_h[m, b])
             for j in range(H):
-                gh = _grad_h(grad_q, w1, m, b, j)
-                grad_h[m, b, j] = zero if relu_h[m, b, j] <= zero else gh
+                if relu_h[m, b, j] <= zero:
+                    grad_h[m, b, j] = zero
         # w0's gradient on the rows looked up, each row's samples summed in sample order
         # (RowLookup's index_add_ into zeros), then lazy Adam on those rows
         # (RowSparseAdam's operations, each rounded to float32).
