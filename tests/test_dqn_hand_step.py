@@ -36,7 +36,11 @@ def same_state(a: DQNLearner, b: DQNLearner) -> None:
 
 @pytest.mark.parametrize(
     "n, B, H, S, n_step, target",
-    [(32, 32, 64, 625, True, "hard"), (7, 32, 64, 121, False, "soft"), (13, 8, 16, 15, True, "none")],
+    [
+        (32, 32, 64, 625, True, "hard"),
+        (7, 32, 64, 121, False, "soft"),
+        (13, 8, 16, 15, True, "none"),
+    ],
 )
 def test_the_hand_step_is_autograds_step_bit_for_bit(n, B, H, S, n_step, target):
     if not orders_hold(n, B, H):
