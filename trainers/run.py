@@ -119,7 +119,9 @@ def _train_lane(
             engine = FusedEngine(batch, threads=max(threads, 1))
             with bar.compiling(engine.kernel_name()):
                 engine.compile()
-        bar.start_batch(registry.info(batch.cfg).cost_per_step(batch.cfg))
+        members_cfgs = [cfgs[i] for i in members]
+        trials = sum(c.trials * c.runs * c.n_agents for c in members_cfgs)
+        bar.start_batch(sum(estimated_cost(c) for c in members_cfgs) / max(trials, 1))
         t0 = time.perf_counter()
 
         def extra(names=names, elapsed=elapsed, t0=t0):
