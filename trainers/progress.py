@@ -4,12 +4,16 @@ left from the work done, and the kernel's compile on a line of its own."""
 from __future__ import annotations
 
 import time
+from collections import deque
 
 from tqdm import tqdm
 
 STABLE_SHARE = 0.02
 """The share of the job's work done before the bar shows an estimate of the time left (the
 first calls' rate is not yet the job's)."""
+RATE_WINDOW = 30.0
+"""Seconds of training the rate of work is measured over: trials get shorter as agents
+learn, so the recent rate predicts the rest better than the mean since the start."""
 
 
 def _clock(seconds: float) -> str:
@@ -21,9 +25,9 @@ def _clock(seconds: float) -> str:
 class Progress:
     """A tqdm bar over trials, with real and imaginary steps per second and the time left.
 
-    The time left is the training time so far (compiles excluded) times the work left over
-    the work done, where a trial's work is its batch's cost per trial (`start_batch`'s
-    weight: a Dyna-Q or proposed-method trial costs several Q-learning trials). Until
+    The time left is the work left over the rate of work of the last RATE_WINDOW seconds of
+    training (compiles excluded), where a trial's work is its batch's cost per trial
+    (`start_batch`'s weight: a proposed-method trial costs several Q-learning trials). Until
     STABLE_SHARE of the work is done the bar says so rather than guess.
 
     Args: total trials, the bar's label, enabled; work: the job's total work (default: the
@@ -41,14 +45,16 @@ class Progress:
             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",
         )
         self.work = float(work if work is not None else total)
+        self.n = 0  # trials done (a disabled tqdm bar counts nothing)
         self.base, self.base_work, self.weight = 0, 0.0, 1.0
         self.t0 = self.trained_from = time.perf_counter()
         self.excluded = 0.0  # seconds of compiling, not training
+        self.samples: deque[tuple[float, float]] = deque()  # (training seconds, work done)
 
     def start_batch(self, weight: float = 1.0) -> None:
         """A new batch starts; each of its trials is `weight` of the job's work."""
-        self.base_work += (self.bar.n - self.base) * self.weight
-        self.base, self.weight = self.bar.n, weight
+        self.base_work += (self.n - self.base) * self.weight
+        self.base, self.weight = self.n, weight
         self.t0 = time.perf_counter()
 
     def compiling(self, what: str):
@@ -58,15 +64,22 @@ class Progress:
 
     def left(self) -> str:
         """The estimate of the time left, or why there is none yet."""
-        done = self.base_work + (self.bar.n - self.base) * self.weight
+        done = self.base_work + (self.n - self.base) * self.weight
         trained = time.perf_counter() - self.trained_from - self.excluded
-        if self.work <= 0 or done < STABLE_SHARE * self.work:
+        samples = self.samples
+        samples.append((trained, done))
+        while len(samples) > 2 and samples[1][0] <= trained - RATE_WINDOW:
+            samples.popleft()
+        t_old, w_old = samples[0]
+        if self.work <= 0 or done < STABLE_SHARE * self.work or done <= w_old:
             return "left: measuring"
-        return f"left ~{_clock(trained * (self.work - done) / done)}"
+        rate = (done - w_old) / max(trained - t_old, 1e-9)
+        return f"left ~{_clock(max(self.work - done, 0.0) / rate)}"
 
     def __call__(self, done: int, real: int, imag: int) -> None:
         dt = max(time.perf_counter() - self.t0, 1e-9)
-        self.bar.update(self.base + done - self.bar.n)
+        self.bar.update(self.base + done - self.n)
+        self.n = self.base + done
         self.bar.set_postfix_str(f"{self.left()}, real {real / dt:,.0f}/s imag {imag / dt:,.0f}/s")
 
     def write(self, text: str) -> None:
