@@ -97,8 +97,7 @@ class ReproduceConfig:
     """Also run the share-delay study: cases 6 and 5 with the group's model exchanged every K
     ticks (K = 1 up to 10^5) and never (each agent alone), against one plateau level per
     case, the K = 1 arm's (folders under --out/share_delay; trainers/studies/share_delay.py;
-    `kshare share-delay` runs it alone; about 7 min at the default size here, most of it the
-    K = 10^5 arms)."""
+    `kshare share-delay` runs it alone)."""
     share_delay_runs: int = 16
     """Runs per case and arm of the share-delay study (at most --runs)."""
     share_delay_trials: int = 300

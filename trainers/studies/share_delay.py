@@ -65,8 +65,9 @@ SHARE_DELAY_PERIODS = (1, 10, 100, 1000, 10_000, 100_000)
 """The sharing periods K (ticks between exchanges); 1 is the paper's reading. Each case also
 gets the arm "never" (groups none). K up to 1000 alone would stop short: the first 50 trials
 of case 6 span about 276,000 ticks (mean over agents, 16 runs x 300 trials), so K = 10^4 and
-10^5 are where a delay could start to matter. K = 10^5 holds about 0.5 GB of pending rows
-for 128 agents (and is the slowest arm: a view walks its own entries on the pair)."""
+10^5 are where a delay could start to matter. A view costs the same at every K
+(kshare_torch/model/delay.py); K = 10^5 reserves 293 MiB of pending entries for 128 agents,
+of which it fills the real steps' (about a tenth at p = 0.1)."""
 PLATEAU_RULE = (
     f"per case and agent, {stats.PLATEAU_FRACTION:.0%} of the K = 1 arm's final gain (mean over "
     f"runs), the same level for every arm of the case; first trial whose trailing "
