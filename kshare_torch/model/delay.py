@@ -20,13 +20,14 @@ costs the same whatever K is, and these view tables do not grow with K.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import called_piece, piece
+from kshare_torch.compiled import called_piece, piece, stamp_with_sources
 from kshare_torch.model.counts import (
     Observations,
     PairSample,
@@ -507,6 +508,18 @@ def _delayed_coverage(M, scratch, n, tick):
     return np.float32(B.pairs_seen[B.group[n]] + M.own_new[n]) / B.valid_pairs
 
 
+@njit(cache=True)
+def flush_rows_compiled(M, rows):
+    """`Pending.flush_rows` of one block's `rows` (agent order), by the kernel's exchange."""
+    n = rows.shape[0]
+    flush_block(M.base, observations(n), np.empty(n, dtype=np.int64), M.K, M.entries, M.rewards,
+                M.n_common, M.n_entries, M.own, M.own_new, rows)  # fmt: skip
+
+
+# numba checks this cache against this file only; the pieces it compiles in live in counts.py.
+stamp_with_sources(flush_rows_compiled, [Path(__file__).with_name("counts.py")])
+
+
 class CatchUp:
     """The fused engine's exchanges for groups whose agents have all finished: the kernel
     stops ticking a finished group, but the torch engine still exchanges its last rows when
@@ -550,5 +563,8 @@ class CatchUp:
                 self.due[i] = 0
                 self.done[i] = True
         if due_rows:
-            pend.flush_rows(model, torch.cat(due_rows))
+            # compiled: the torch flush costs a call of observe_pairs per tick with entries
+            M = delayed_tables(pend, model, torch.zeros(pend.n_entries.shape[0], dtype=torch.bool))
+            for rows in due_rows:
+                flush_rows_compiled(M, rows.numpy().astype(np.int64))
         return call.tick % K
