@@ -85,9 +85,36 @@ def recorded_processes(out: Path) -> int:
     return int(json.loads(info.read_text())["nprocs"]) if info.is_file() else 1
 
 
-def torch_engine(cfg: ResolvedConfig) -> ResolvedConfig:
-    """The config the ranks run: the torch engine (the fused one is one process)."""
-    return dataclasses.replace(cfg, engine="torch")
+def rank_engine_reason(cfg: ResolvedConfig) -> str | None:
+    """Why the ranks of `cfg` cannot run the fused engine (None: they can): where one
+    process could not (`registry.fused_reason`), and the dense model, whose rows the fused
+    ranks cannot hold back for the exchange (the delayed tables are the slot model's)."""
+    why = registry.fused_reason(cfg)
+    if why is None and cfg.model == "dense" and registry.info(cfg).imagines:
+        why = "the fused engine's ranks share the slot model"
+    return why
+
+
+def rank_config(cfg: ResolvedConfig) -> ResolvedConfig:
+    """The config the ranks run: the fused engine where the config chose it and the ranks
+    can run it (`rank_engine_reason`), else the torch engine."""
+    fused = cfg.engine == "fused" and rank_engine_reason(cfg) is None
+    return dataclasses.replace(cfg, engine="fused" if fused else "torch")
+
+
+def backend(cfg: ResolvedConfig) -> str:
+    """The process group's backend: nccl for CUDA rows where a GPU is present, else gloo."""
+    return "nccl" if str(cfg.device).startswith("cuda") and torch.cuda.is_available() else "gloo"
+
+
+def _own_rows(batch: Batch, home: torch.Tensor, exchange) -> None:
+    """The fused engine's form of `Batch.restrict`: the kernel indexes its state by batch
+    row, so the state stays whole and the other ranks' rows are made inactive here (they
+    never act; their tables are made whole at the end, `_gather_home_rows`)."""
+    batch.exchange = batch.learner.exchange = exchange
+    mine = torch.zeros(batch.n_rows, dtype=torch.bool)
+    mine[home] = True
+    batch.state["active"] &= mine.to(batch.device)
 
 
 # --- one rank -------------------------------------------------------------------------------
@@ -106,9 +133,16 @@ def run_rank(
     torch.set_num_threads(1)
     batch = Batch([cfg])
     home = shard_rows(batch.n_rows, world, rank)
-    batch.restrict(home, Collective(batch.n_rows, home))
+    exchange = Collective(batch.n_rows, home, batch.device)
+    fused = cfg.engine == "fused"
+    if fused:
+        _own_rows(batch, home, exchange)
+    else:
+        batch.restrict(home, exchange)
     path = checkpoint_path(out, rank, world)
     elapsed = _resume(batch, path, out)
+    if fused:  # a checkpoint holds every row's state (a torch rank's: the others active)
+        _own_rows(batch, home, exchange)
     bar = Progress(cfg.runs * cfg.n_agents * cfg.trials, f"{cfg.label()} x{world}", progress)
     t0 = time.perf_counter()
 
@@ -117,11 +151,17 @@ def run_rank(
 
     saver = checkpoint.Checkpointer(batch, path, bar, every_trials, minutes, extra)
     try:
-        batch.run(saver)
+        if fused:
+            from trainers.fused import FusedEngine  # numba loads only when the engine is used
+
+            FusedEngine(batch, threads=1).run(saver)  # one core per rank
+        else:
+            batch.run(saver)
     finally:
         bar.close()
     wall = elapsed + time.perf_counter() - t0
     _gather_home_rows(batch, world)
+    batch.learner.gather_replicas(torch.arange(batch.n_rows) % world)  # shard_rows' owners
     if rank == 0:
         cols, final = batch.member_results(batch.members[0])
         summary = {**batch.summary(cols, wall), "processes": world}
@@ -133,7 +173,8 @@ def run_rank(
 def _resume(batch: Batch, path: Path, out: Path) -> float:
     """Load this rank's checkpoint if every rank has one of the same tick; the elapsed
     seconds it records (0 when starting afresh)."""
-    have = torch.tensor([int(path.is_file())])
+    dev = batch.exchange.device
+    have = torch.tensor([int(path.is_file())], device=dev)
     dist.all_reduce(have, op=dist.ReduceOp.MIN)
     if not int(have):
         return 0.0
@@ -142,7 +183,7 @@ def _resume(batch: Batch, path: Path, out: Path) -> float:
         batch.load_state_dict(state)
     except ConfigError as err:
         raise ConfigError(f"{path}: the checkpoint {err}; delete it to start again") from None
-    ticks = torch.tensor([batch.tick, -batch.tick])
+    ticks = torch.tensor([batch.tick, -batch.tick], device=dev)
     dist.all_reduce(ticks, op=dist.ReduceOp.MAX)
     if int(ticks[0]) != -int(ticks[1]):
         raise ConfigError(
@@ -177,8 +218,10 @@ def _free_port() -> int:
 def _rank_main(cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout):
     """A process started by `launch`: one rank."""
     try:
+        if backend(cfg) == "nccl":
+            torch.cuda.set_device(rank % torch.cuda.device_count())
         dist.init_process_group(
-            "gloo",
+            backend(cfg),
             init_method=init_method,
             rank=rank,
             world_size=world,
@@ -217,7 +260,7 @@ def launch(
     RankFailed names the first one that died.
     """
     check_distributable(cfg, nprocs)
-    cfg = torch_engine(cfg)
+    cfg = rank_config(cfg)
     out = Path(out)
     init_method = f"tcp://127.0.0.1:{_free_port()}"
     ctx = worker_context()
@@ -276,11 +319,13 @@ def torchrun_rank(
     ends the rank with "error: rank r: ..." and exit status 2."""
     cfg = cfg.resolved()
     timeout = float(os.environ.get("KSHARE_DIST_TIMEOUT", "120"))
-    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout))
+    if backend(cfg) == "nccl":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group(backend(cfg), timeout=datetime.timedelta(seconds=timeout))
     rank, world = dist.get_rank(), dist.get_world_size()
     try:
         check_distributable(cfg, world)
-        cfg = torch_engine(cfg)
+        cfg = rank_config(cfg)
         out = Path(out)
         if rank == 0 and not any(out.glob("checkpoint-rank*")):
             check_out(out, force)

@@ -165,6 +165,10 @@ class Learner:
         acting ticks); True when `kernel_tables` must be made again."""
         return False
 
+    def gather_replicas(self, owner: torch.Tensor) -> None:
+        """After a distributed run on the fused engine: make whole the tables that only a
+        row's own rank wrote, besides `row_tables` (owner [N]: each row's rank)."""
+
 
 # --- the tabular base -----------------------------------------------------------------------
 

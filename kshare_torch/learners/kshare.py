@@ -39,6 +39,7 @@ from kshare_torch.model.counts import (
     pair_index,
 )
 from kshare_torch.model.delay import CatchUp, Pending, delayed_tables
+from kshare_torch.model.ranks import RankSharing, whole_alone
 
 
 def reward_kinds(device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -81,6 +82,7 @@ class KShare(QTable):
         self.imagines = self.model is not None
         self.pending = None  # sharing every K > 1 ticks: each agent's rows since the exchange
         self.catch_up = None  # the fused engine's exchanges for groups that have finished
+        self.ranks = None  # the fused engine's exchanges when the rows live in several processes
         self.cur = 0
         """Entries each agent has pending (the ticks since the last exchange)."""
         if self.model is not None and cfg.share_every > 1:
@@ -181,6 +183,10 @@ class KShare(QTable):
             return self.pending.coverage(self.model, self.cur, state["row"], state["group"])
         return self.model.coverage(state["group"])
 
+    def gather_replicas(self, owner: torch.Tensor) -> None:
+        if self.ranks is not None:
+            whole_alone(self.model, self.ranks.alone, owner, self.exchange)
+
     def check(self) -> None:
         if self.model is not None and hasattr(self.model, "check"):
             self.model.check()
@@ -232,10 +238,19 @@ class KShare(QTable):
     # --- the fused engine --------------------------------------------------------------
 
     def model_tables(self, state, tick: int):
-        """The kernel's view of the group model: none, the slot or dense tables, or the
-        slot model shared every K ticks (its pending rows)."""
+        """The kernel's view of the group model: none, the slot or dense tables, the slot
+        model shared every K ticks (its pending rows), or a rank's replica of it."""
         if self.model is None:
             return NoModel(np.float32(0.0))
+        if self.exchange.distributed:
+            if self.ranks is None:  # K = 1 too: the other ranks' rows arrive at the exchange
+                pending = self.pending or Pending(
+                    1, self.n_rows, len(self._common_idx), len(self._task_idx), self.cfg.eta,
+                    self.group.device,
+                )  # fmt: skip
+                alone = torch.bincount(self.group).index_select(0, self.group) == 1
+                self.ranks = RankSharing(pending, self.model, alone, self.exchange)
+            return self.ranks.kernel_tables(tick)
         if self.pending is not None:
             return delayed_tables(self.pending, self.model, state["alone"], tick)
         return count_tables(self.model)
@@ -250,7 +265,20 @@ class KShare(QTable):
             return np.arange(self.n_rows)
         return self.group.numpy()  # a group's rows share its model: one block
 
+    def kernel_ticks(self, tick: int, n_ticks: int) -> int:
+        if self.ranks is not None:  # up to the period's end: the exchange is the host's
+            return min(n_ticks, self.ranks.K - tick % self.ranks.K)
+        return n_ticks
+
     def after_kernel(self, state, call) -> bool:
+        if self.ranks is not None:
+            # Every rank exchanges every row at every period's end, finished groups too (so
+            # there is nothing to catch up).
+            if call.tick % self.ranks.K == 0:
+                self.ranks.exchange_at(call.tick, call.order, call.blocks, call.coverage,
+                                       call.trials_done)  # fmt: skip
+            self.cur = call.tick % self.ranks.K if self.pending is not None else 0
+            return False
         if self.pending is not None:
             if self.catch_up is None:
                 self.catch_up = CatchUp(self.pending, call.block_rows, call.tick0)

@@ -10,7 +10,9 @@ The engine asks its exchange two things:
 
 `Local` is the single process (both are identities). `Collective` runs over a
 torch.distributed process group (gloo on CPU, nccl on CUDA): one `all_gather` of the tick's
-rows per tick, padded to the largest shard, and one `all_reduce` per sync.
+rows per tick, padded to the largest shard, and one `all_reduce` per sync. The fused
+engine's ranks (kshare_torch/model/ranks.py) exchange into preallocated buffers instead
+(`homes`, `gather_into`), one all_gather per sharing period.
 """
 
 from __future__ import annotations
@@ -36,34 +38,60 @@ class Collective:
     Args:
         n_rows: N, the rows of the whole batch.  home: [n] this rank's rows (every rank sends
         as many as the largest shard, padded, so that all_gather sees equal shapes).
+        device: where the collectives' tensors live (nccl takes CUDA tensors only).
     """
 
     distributed = True
 
-    def __init__(self, n_rows: int, home: torch.Tensor):
+    def __init__(self, n_rows: int, home: torch.Tensor, device="cpu"):
         import torch.distributed as dist
 
         self.dist = dist
+        self.device = torch.device(device)
         self.home = home
         """[n] this rank's rows."""
-        shard_size = torch.tensor([len(home)])
+        shard_size = torch.tensor([len(home)], device=self.device)
         dist.all_reduce(shard_size, op=dist.ReduceOp.MAX)
         shard_size = int(shard_size)
         self.n_rows, self.shard_size = n_rows, shard_size
-        self.world = dist.get_world_size()
+        self.world, self.rank = dist.get_world_size(), dist.get_rank()
         self.bytes_sent = 0
-        """Bytes this rank sent in `observed` calls (for the benchmark)."""
+        """Bytes this rank sent in `observed` and `gather_into` calls (for the benchmark)."""
+        self._homes: torch.Tensor | None = None
 
     def total(self, x: torch.Tensor) -> torch.Tensor:
-        y = x.clone()
+        y = x.to(self.device, copy=True)
         self.dist.all_reduce(y)
-        return y
+        return y.to(x.device)
 
     def agree(self, flag: bool) -> bool:
         """True on every rank when it is True on any (e.g. a checkpoint is due)."""
-        t = torch.tensor([int(flag)])
+        t = torch.tensor([int(flag)], device=self.device)
         self.dist.all_reduce(t, op=self.dist.ReduceOp.MAX)
         return bool(t.item())
+
+    def homes(self) -> torch.Tensor:
+        """[world, shard] every rank's rows (-1 beyond a shorter shard); one all_gather, the
+        first time."""
+        if self._homes is None:
+            mine = torch.full((self.shard_size,), -1, dtype=torch.long, device=self.device)
+            mine[: len(self.home)] = self.home.to(self.device)
+            every = torch.empty(self.world, self.shard_size, dtype=torch.long, device=self.device)
+            self.dist.all_gather_into_tensor(every, mine)
+            self._homes = every.cpu()
+        return self._homes
+
+    def gather_into(self, send: torch.Tensor, recv: torch.Tensor) -> None:
+        """recv [world * shard, C] = every rank's send [shard, C], in rank order: one
+        all_gather into preallocated buffers (it allocates nothing)."""
+        self.dist.all_gather_into_tensor(recv, send)
+        self.bytes_sent += send.numel() * send.element_size()
+
+    def gather_tables(self, table: torch.Tensor) -> list[torch.Tensor]:
+        """Every rank's copy of `table`, in rank order."""
+        parts = [torch.empty_like(table) for _ in range(self.world)]
+        self.dist.all_gather(parts, table.contiguous())
+        return parts
 
     def observed(self, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """Every rank's rows of one tick, as [N, C] in batch-row order.
@@ -84,3 +112,33 @@ class Collective:
         out = torch.zeros(self.n_rows + 1, C, dtype=torch.float64, device=values.device)
         out.index_copy_(0, got[:, 0].long(), got[:, 1:])
         return out[:-1]
+
+
+class Loopback:
+    """One process that runs the ranks' code path: a world of one rank holding every row
+    (the collectives are copies). It compiles the fused ranks' kernels without a process
+    group (`trainers.fused.warm_up`), and a test holds that path to the one-process engine."""
+
+    distributed = True
+    world, rank = 1, 0
+
+    def __init__(self, n_rows: int):
+        self.n_rows = self.shard_size = n_rows
+        self.home = torch.arange(n_rows)
+        self.device = torch.device("cpu")
+        self.bytes_sent = 0
+
+    def total(self, x: torch.Tensor) -> torch.Tensor:
+        return x.clone()
+
+    def agree(self, flag: bool) -> bool:
+        return flag
+
+    def homes(self) -> torch.Tensor:
+        return self.home[None]
+
+    def gather_into(self, send: torch.Tensor, recv: torch.Tensor) -> None:
+        recv.copy_(send)
+
+    def gather_tables(self, table: torch.Tensor) -> list[torch.Tensor]:
+        return [table]

@@ -24,7 +24,7 @@ import torch
 from envs.world import kernel_tables
 from kshare_torch.compiled import numpy_view
 from kshare_torch.learners import registry
-from trainers.engine import SYNC_EVERY, Batch
+from trainers.engine import COVERAGE, SYNC_EVERY, Batch
 from trainers.fused.kernel import Constants, Rows, Ticking, run_blocks
 
 CHUNK_SECONDS = 1.0
@@ -55,6 +55,15 @@ class KernelCall:
     """[N] bool: the rows whose last trial ended in the call."""
     acted_at_end: bool
     """Some row acted in the call's last tick."""
+    order: np.ndarray
+    """[N] the batch rows block by block, in agent order (`block_rows` as one array) ..."""
+    blocks: np.ndarray
+    """[blocks + 1] ... block b being order[blocks[b]:blocks[b + 1]]."""
+    coverage: np.ndarray
+    """[N, T + 1] the trials' coverage column of `Batch.metrics` (a view): a learner whose
+    coverage is final only after its turn writes it here (a distributed run's exchange)."""
+    trials_done: np.ndarray
+    """[N] each row's trials done (a view)."""
 
 
 def supports(batch: Batch) -> str | None:
@@ -124,6 +133,7 @@ class FusedEngine:
         self.C = Constants(batch.n_states, batch.max_trials + 1, cfg.step_cap, eps)
         self.W = kernel_tables(batch.world)
         self.L = learner.kernel_tables(st, batch.tick)
+        self._coverage = self.X.metrics[:, :, COVERAGE]
         n_blocks = len(self.block_rows)
         n_tasks = min(n_blocks, TASKS_PER_THREAD * self.threads)
         # Interleaved, so that each task holds blocks of every config and run.
@@ -155,14 +165,14 @@ class FusedEngine:
         returns 1 + the last tick any row acted in. align: when the last row finished, the
         batch's tick moves to the sync after it, where the torch engine stops."""
         b, st = self.batch, self.batch.state
-        active = st["active"]
+        active = self.X.active  # numpy: a distributed run's calls may be one tick each
         start, end, last_any = b.tick, b.tick + n_ticks, b.tick
         while b.tick < end:
-            tick0, was = b.tick, active.clone()
+            tick0, was = b.tick, active.copy()
             last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
             last_any = max(last_any, int(last.max()))
             stop = None
-            if align and not bool(active.any()):
+            if align and not active.any():
                 # The torch engine stops at the first sync after the last row finished: the
                 # learner's turn must not see the ticks of the call past it (a sharing period
                 # that ends there is not exchanged).
@@ -172,16 +182,20 @@ class FusedEngine:
             if stop is not None:
                 if b.tick < stop:  # the ticks up to the sync, in which no row acts: idle
                     tick0, b.tick = b.tick, stop
-                    self._after(tick0, np.full(len(self.block_rows), tick0), torch.zeros_like(was))
+                    self._after(tick0, np.full(len(self.block_rows), tick0), np.zeros_like(was))
                 break
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
         return last_any
 
-    def _after(self, tick0: int, last: np.ndarray, finished: torch.Tensor) -> None:
-        """The learner's turn after a call from tick0 to the batch's tick."""
+    def _after(self, tick0: int, last: np.ndarray, finished: np.ndarray) -> None:
+        """The learner's turn after a call from tick0 to the batch's tick (finished [N])."""
         b = self.batch
-        call = KernelCall(tick0, b.tick, last, self.block_rows, finished, int(last.max()) == b.tick)
+        call = KernelCall(
+            tick0, b.tick, last, self.block_rows, torch.from_numpy(finished),
+            int(last.max()) == b.tick, self.order, self.blocks, self._coverage,
+            self.X.trials_done,
+        )  # fmt: skip
         if b.learner.after_kernel(b.state, call):
             self.L = b.learner.kernel_tables(b.state, b.tick)
 
@@ -194,6 +208,9 @@ class FusedEngine:
         """Tick until every agent has its trials, as `Batch.run` does (the same final tick);
         `progress(done, real, imag)` runs between chunks."""
         b = self.batch
+        if b.exchange.distributed:
+            self._run_rank(progress)
+            return
         chunk = SYNC_EVERY
         while b.any_active:
             t0 = time.perf_counter()
@@ -207,3 +224,24 @@ class FusedEngine:
             chunk = SYNC_EVERY * max(
                 1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
             )
+
+    def _run_rank(self, progress) -> None:
+        """`run` of one rank of a distributed run (trainers/distributed.py): sync by sync, as
+        `Batch.run`, with one collective per sync (the counts), so that every rank stops at
+        the first sync after the last row of any rank finished, as one process does.
+        progress runs where any rank's clock says CHUNK_SECONDS have passed (the same syncs
+        on every rank: its checkpoints are collective)."""
+        b = self.batch
+        reported = time.perf_counter()
+        while True:
+            self._advance(SYNC_EVERY, align=False)
+            b.learner.check()
+            due = time.perf_counter() - reported >= CHUNK_SECONDS
+            counts = torch.stack([b.n_trials, b.n_real, b.n_imag, b.state["active"].sum(),
+                                  torch.tensor(int(due))])  # fmt: skip
+            done, real, imag, n_active, due = b.exchange.total(counts).tolist()
+            if progress is not None and (due or not n_active):
+                progress(done, real, imag)
+                reported = time.perf_counter()
+            if not n_active:
+                break
