@@ -76,15 +76,15 @@ class Collective:
         if self._homes is None:
             mine = torch.full((self.shard_size,), -1, dtype=torch.long, device=self.device)
             mine[: len(self.home)] = self.home.to(self.device)
-            every = torch.empty(self.world, self.shard_size, dtype=torch.long, device=self.device)
-            self.dist.all_gather_into_tensor(every, mine)
-            self._homes = every.cpu()
+            every = torch.empty(self.world * self.shard_size, dtype=torch.long, device=self.device)
+            self.dist.all_gather_single(every, mine)
+            self._homes = every.view(self.world, self.shard_size).cpu()
         return self._homes
 
     def gather_into(self, send: torch.Tensor, recv: torch.Tensor) -> None:
         """recv [world * shard, C] = every rank's send [shard, C], in rank order: one
         all_gather into preallocated buffers (it allocates nothing)."""
-        self.dist.all_gather_into_tensor(recv, send)
+        self.dist.all_gather_single(recv, send)
         self.bytes_sent += send.numel() * send.element_size()
 
     def gather_tables(self, table: torch.Tensor) -> list[torch.Tensor]:
