@@ -1,13 +1,17 @@
-"""The cost of sharing the model across processes, as ratios measured in one run.
+"""Ticks per second of 2 fused ranks against one fused process, and the collective's latency.
 
-    python benchmarks/dist_bench.py [--rows 64] [--repeat 300]
+    python benchmarks/dist_bench.py [--runs 4] [--ticks 2560] [--repeat 2000]
 
-For 2 and 4 local gloo ranks (127.0.0.1) it times one exchange of `kshare_torch.model.exchange`
-(`Collective.observed`: the all_gather of one tick's rows, K = 1; and of K ticks' pending
-rows at once, K = 10 and 100) against the single-process model update it feeds
-(`SlotModel.observe_pairs` on the same rows, the scatter-add), and prints the bytes each
-rank sends per exchange. Then it times ticks per second of the torch engine on one config
-in 1 process and in 2 ranks (`kshare run --nprocs 2`'s code path).
+Case 6 (8 agents in one group per run) with `--runs` runs on the fused engine, one numba
+thread per process, sharing every K = 1, 10, 100 and 1000 ticks. One process runs the batch
+(`FusedEngine.ticks`); 2 local gloo ranks (127.0.0.1) run the same batch as
+`kshare run --nprocs 2` does (each its shard of rows, an exchange per period). Start-up is
+left out: each process builds its batch and runs a warm-up of 256 ticks (the kernel compiles
+or loads from numba's cache) before the timed window, which the ranks start and end at a
+barrier. The trials are long enough that no agent finishes in the window.
+
+The latency: the round trip of an all_gather of 8 bytes per rank (the smallest exchange)
+and of one K = 1 exchange's size, between the same 2 gloo ranks, repeated.
 """
 
 from __future__ import annotations
@@ -24,79 +28,70 @@ import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 import torch.multiprocessing as mp  # noqa: E402
 
-from kshare_torch.model.counts import SlotModel  # noqa: E402
 from kshare_torch.model.exchange import Collective  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
-from trainers.distributed import shard_rows  # noqa: E402
+from trainers.distributed import _own_rows, shard_rows  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
+from trainers.fused import FusedEngine  # noqa: E402
 
-COLUMNS = 6  # pair, agent pair, s', valid, one common and one task reward
+PERIODS = (1, 10, 100, 1000)
+WARM = 256
 
 
-def _scatter_add_us(n_rows: int, repeat: int) -> float:
-    """us per SlotModel.observe_pairs of n_rows rows in one process (the baseline)."""
-    S = 625
-    group = torch.zeros(n_rows, dtype=torch.long)
-    model = SlotModel(group, S, S * 4, 0.9)
-    g = torch.Generator().manual_seed(0)
-    s = torch.randint(0, S, (n_rows,), generator=g)
-    a = torch.randint(0, 4, (n_rows,), generator=g)
-    pair, agent_pair = model.pair_index(s, a), model.agent_pair_index(s, a)
-    s_next = (s + 1) % S
-    r = torch.zeros(n_rows, 1)
-    valid = torch.ones(n_rows, dtype=torch.bool)
-    model.observe_pairs(pair, agent_pair, s_next, r, r, valid)
+def _config(runs: int, K: int):
+    # Trials long enough that nobody finishes in the window (a finished row ticks for free).
+    return TrainConfig(case=6, runs=runs, trials=1000, step_cap=400, share_every=K).resolved()
+
+
+def _window(K: int, ticks: int) -> int:
+    """Ticks to time: whole periods, at least `ticks`."""
+    return max(ticks, K) // K * K if K > 1 else ticks
+
+
+def _one_process(runs: int, K: int, ticks: int) -> float:
+    batch = Batch([_config(runs, K)])
+    engine = FusedEngine(batch, threads=1)
+    engine.ticks(WARM)
+    n = _window(K, ticks * (1 if K == 1 else 10))
     t0 = time.perf_counter()
-    for _ in range(repeat):
-        model.observe_pairs(pair, agent_pair, s_next, r, r, valid)
-    return (time.perf_counter() - t0) / repeat * 1e6
+    engine.ticks(n)
+    return n / (time.perf_counter() - t0)
 
 
-def _rank(rank, world, port, n_rows, repeat, out):
+def _rank(rank, world, port, runs, ticks, repeat, out):
     dist.init_process_group(
         "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world,
-        timeout=datetime.timedelta(seconds=120),
+        timeout=datetime.timedelta(seconds=300),
     )  # fmt: skip
     torch.set_num_threads(1)
-    home = shard_rows(n_rows, world, rank)
-    ex = Collective(n_rows, home)
     res = {}
-    for K in (1, 10, 100):
-        values = torch.zeros(len(home), K * COLUMNS, dtype=torch.float64)
-        ex.observed(home, values)  # warm up
+    for size in (1, 8 * 6):  # float64 per rank: the smallest, a K = 1 exchange of 8 rows
+        send = torch.zeros(size, dtype=torch.float64)
+        recv = torch.zeros(world * size, dtype=torch.float64)
+        for _ in range(100):
+            dist.all_gather_single(recv, send)
+        dist.barrier()
+        t0 = time.perf_counter()
+        for _ in range(repeat):
+            dist.all_gather_single(recv, send)
+        res[("latency", size * 8)] = (time.perf_counter() - t0) / repeat * 1e6
+    for K in PERIODS:
+        batch = Batch([_config(runs, K)])
+        home = shard_rows(batch.n_rows, world, rank)
+        ex = Collective(batch.n_rows, home)
+        _own_rows(batch, home, ex)
+        engine = FusedEngine(batch, threads=1)
+        engine.ticks(WARM)
+        n = _window(K, ticks * (1 if K == 1 else 10))
         dist.barrier()
         sent0 = ex.bytes_sent
-        reps = max(repeat // K, 20)
         t0 = time.perf_counter()
-        for _ in range(reps):
-            ex.observed(home, values)
-        res[K] = ((time.perf_counter() - t0) / reps * 1e6, (ex.bytes_sent - sent0) // reps)
+        engine.ticks(n)
+        dist.barrier()
+        res[K] = (n / (time.perf_counter() - t0), (ex.bytes_sent - sent0) / max(n // K, 1))
     if rank == 0:
         out.put(res)
     dist.destroy_process_group()
-
-
-def _ticks_rank(rank, world, port, ticks, out):
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
-                            world_size=world)  # fmt: skip
-    torch.set_num_threads(1)
-    batch = Batch([_config()])
-    home = shard_rows(batch.n_rows, world, rank)
-    batch.restrict(home, Collective(batch.n_rows, home))
-    for _ in range(50):
-        batch.step()
-    dist.barrier()
-    t0 = time.perf_counter()
-    for _ in range(ticks):
-        batch.step()
-    dist.barrier()
-    if rank == 0:
-        out.put(ticks / (time.perf_counter() - t0))
-    dist.destroy_process_group()
-
-
-def _config():
-    return TrainConfig(case=6, runs=4, trials=500, engine="torch").resolved()
 
 
 def _port() -> int:
@@ -109,48 +104,34 @@ def _port() -> int:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rows", type=int, default=64, help="agent rows of the batch (N)")
-    ap.add_argument("--repeat", type=int, default=300)
-    ap.add_argument("--ticks", type=int, default=1000)
+    ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--ticks", type=int, default=2560, help="timed ticks at K = 1 (10x at K > 1)")
+    ap.add_argument("--repeat", type=int, default=2000, help="all_gathers of the latency")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    print(f"uptime before: {os.popen('uptime').read().strip()}")
+    one = {K: _one_process(args.runs, K, args.ticks) for K in PERIODS}
     ctx = mp.get_context("spawn")
-    print(f"uptime: {os.popen('uptime').read().strip()}")
-    print(f"N = {args.rows} rows; the single-process model update of those rows: "
-          f"{_scatter_add_us(args.rows, args.repeat):.0f} us")  # fmt: skip
-    print("| ranks | K | exchange (us) | exchange / model update | bytes sent per rank |")
-    print("|---|---|---|---|---|")
-    base = _scatter_add_us(args.rows, args.repeat)
-    for world in (2, 4):
-        q = ctx.Queue()
-        port = _port()
-        procs = [ctx.Process(target=_rank, args=(r, world, port, args.rows, args.repeat, q))
-                 for r in range(world)]  # fmt: skip
-        for p in procs:
-            p.start()
-        res = q.get()
-        for p in procs:
-            p.join()
-        for K, (us, sent) in res.items():
-            # K = 1: per tick; K > 1: one exchange per K ticks, against K model updates.
-            print(f"| {world} | {K} | {us:.0f} | {us / (base * K):.2f}x | {sent:,} |")
-    batch = Batch([_config()])
-    for _ in range(50):
-        batch.step()
-    t0 = time.perf_counter()
-    for _ in range(args.ticks):
-        batch.step()
-    one = args.ticks / (time.perf_counter() - t0)
     q = ctx.Queue()
     port = _port()
-    procs = [ctx.Process(target=_ticks_rank, args=(r, 2, port, args.ticks, q)) for r in range(2)]
+    procs = [ctx.Process(target=_rank, args=(r, 2, port, args.runs, args.ticks, args.repeat, q))
+             for r in range(2)]  # fmt: skip
     for p in procs:
         p.start()
-    two = q.get()
+    res = q.get()
     for p in procs:
         p.join()
-    print(f"\ncase 6, 4 runs (32 rows), torch engine: 1 process {one:.0f} ticks/s, "
-          f"2 ranks {two:.0f} ticks/s ({two / one:.2f}x)")  # fmt: skip
+    print(f"uptime after: {os.popen('uptime').read().strip()}")
+    for key in [k for k in res if isinstance(k, tuple)]:
+        print(f"all_gather round trip, 2 gloo ranks, {key[1]} bytes each: {res[key]:.0f} us")
+    print(f"\ncase 6, {args.runs} runs ({args.runs * 8} rows), fused engine, one thread each")
+    print("| K | 1 process ticks/s | 2 ranks ticks/s | 2 ranks / 1 process | us per tick "
+          "(2 ranks) | bytes sent per rank per exchange |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for K in PERIODS:
+        two, sent = res[K]
+        print(f"| {K} | {one[K]:,.0f} | {two:,.0f} | {two / one[K]:.2f}x | {1e6 / two:.1f} "
+              f"| {sent:,.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Agents in separate processes: N local gloo ranks write the one-process run folder byte
 for byte, a dead rank is named, and the run resumes to the same files."""
 
+import io
 import json
 import os
 import signal
@@ -11,8 +12,12 @@ import time
 import pytest
 import torch
 
+from kshare_torch.model.exchange import Loopback
 from trainers.cli import main
-from trainers.distributed import INFO, checkpoint_path, shard_rows
+from trainers.config import TrainConfig
+from trainers.distributed import INFO, checkpoint_path, rank_config, shard_rows
+from trainers.engine import Batch
+from trainers.fused import FusedEngine
 
 MAZE = ["--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8", "--no-progress"]
 
@@ -46,8 +51,14 @@ def test_the_shards_are_round_robin_so_a_groups_agents_sit_on_different_ranks():
              "--step-cap", "60"]),
         (2, ["--groups", "all", "--runs", "1", "--trials", "3", "--step-cap", "300",
              "--p", "0.5", "--share-every", "10"]),
+        # The fourth agent is alone in its group: its model is written on its own rank only.
+        (3, ["--groups", "1,2,3;4", "--runs", "1", "--trials", "3", "--step-cap", "300",
+             "--p", "0.5", "--share-every", "7"]),
+        (2, ["--groups", "all", "--runs", "1", "--trials", "2", "--step-cap", "200",
+             "--p", "0.5", "--engine", "torch"]),
     ],
-    ids=["2-ranks-groups-all", "3-ranks-uneven-shards-trial-mode", "2-ranks-sharing-every-10"],
+    ids=["2-ranks-groups-all", "3-ranks-uneven-shards-trial-mode", "2-ranks-sharing-every-10",
+         "3-ranks-sharing-every-7-an-agent-alone", "2-torch-ranks"],
 )  # fmt: skip
 def test_n_processes_write_the_one_process_run_folder_byte_for_byte(tmp_path, nprocs, args):
     one, many = tmp_path / "one", tmp_path / "many"
@@ -73,10 +84,13 @@ def test_runs_that_cannot_be_distributed_are_refused_with_exit_2(tmp_path, capsy
     assert exit_info.value.code == 2 and words in capsys.readouterr().err
 
 
-def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
+@pytest.mark.parametrize("share_every", ["1", "10"])
+def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path, share_every):
     # p = 0.5 and 4 trials: 2560 ticks (not 19968); the first checkpoint comes at tick 768,
-    # agents finish from about 1800, so the resumed ranks still drop finished rows.
-    args = ["--groups", "all", "--runs", "2", "--trials", "4", "--step-cap", "300", "--p", "0.5"]
+    # agents finish from about 1800, so the resumed ranks still drop finished rows. K = 10:
+    # the checkpoints fall inside a sharing period (pending rows of every rank's own).
+    args = ["--groups", "all", "--runs", "2", "--trials", "4", "--step-cap", "300", "--p", "0.5",
+            "--share-every", share_every]  # fmt: skip
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     _run(whole, *args)
     proc = subprocess.Popen(
@@ -104,3 +118,35 @@ def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
     main(["run", "--resume", str(cut), "--no-progress"])
     _same_folder(whole, cut)
     assert not list(cut.glob("checkpoint-*"))
+
+
+def test_the_ranks_run_the_fused_engine_where_one_process_would_and_torch_on_request():
+    maze = dict(map="maze9", agents=MAZE[3], runs=1, trials=1)
+    assert rank_config(TrainConfig(**maze).resolved()).engine == "fused"
+    assert rank_config(TrainConfig(engine="torch", **maze).resolved()).engine == "torch"
+    # The delayed tables that hold a rank's rows back are the slot model's.
+    assert rank_config(TrainConfig(model="dense", **maze).resolved()).engine == "torch"
+
+
+def _results(batch):
+    """The trial columns and final.pt's bytes."""
+    cols, final = batch.member_results(batch.members[0])
+    buf = io.BytesIO()
+    torch.save(final, buf)
+    return cols, buf.getvalue()
+
+
+@pytest.mark.parametrize("share_every", [1, 10])
+def test_a_fused_rank_alone_in_its_world_computes_the_one_process_run(share_every):
+    # One rank holding every row (Loopback: the collectives are copies) runs the ranks' code
+    # path: the kernel with the delayed tables, one call per period, the exchange at its end.
+    # K = 1 with groups all is the check that the delayed view with K = 1 is the K = 1 tick.
+    cfg = TrainConfig(map="maze9", agents=MAZE[3], groups="1,2,3;4", runs=2, trials=2,
+                      step_cap=200, p=0.5, share_every=share_every).resolved()  # fmt: skip
+    one, rank = Batch([cfg]), Batch([cfg])
+    rank.exchange = rank.learner.exchange = Loopback(rank.n_rows)
+    FusedEngine(one, threads=1).run()
+    FusedEngine(rank, threads=1).run()
+    assert one.tick == rank.tick
+    (cols_a, final_a), (cols_b, final_b) = _results(one), _results(rank)
+    assert all(torch.equal(cols_a[k], cols_b[k]) for k in cols_a) and final_a == final_b
