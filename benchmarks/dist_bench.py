@@ -28,7 +28,7 @@ import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 import torch.multiprocessing as mp  # noqa: E402
 
-from kshare_torch.model.exchange import Collective  # noqa: E402
+from kshare_torch.model.exchange import Collective, SharedMemory  # noqa: E402
 from trainers.config import TrainConfig  # noqa: E402
 from trainers.distributed import _own_rows, shard_rows  # noqa: E402
 from trainers.engine import Batch  # noqa: E402
@@ -74,24 +74,44 @@ def _rank(rank, world, port, runs, ticks, repeat, out):
         t0 = time.perf_counter()
         for _ in range(repeat):
             dist.all_gather_single(recv, send)
-        res[("latency", size * 8)] = (time.perf_counter() - t0) / repeat * 1e6
-    for K in PERIODS:
-        batch = Batch([_config(runs, K)])
-        home = shard_rows(batch.n_rows, world, rank)
-        ex = Collective(batch.n_rows, home)
-        _own_rows(batch, home, ex)
-        engine = FusedEngine(batch, threads=1)
-        engine.ticks(WARM)
-        n = _window(K, ticks * (1 if K == 1 else 10))
+        res[("gloo", size * 8)] = (time.perf_counter() - t0) / repeat * 1e6
+        shm = SharedMemory(world * 8, shard_rows(world * 8, world, rank), _file(port, size))
+        send = torch.zeros(8, size // 8 or 1, dtype=torch.float64)
+        recv = torch.zeros(world * 8, size // 8 or 1, dtype=torch.float64)
+        for _ in range(100):
+            shm.gather_into(send, recv)
         dist.barrier()
-        sent0 = ex.bytes_sent
         t0 = time.perf_counter()
-        engine.ticks(n)
-        dist.barrier()
-        res[K] = (n / (time.perf_counter() - t0), (ex.bytes_sent - sent0) / max(n // K, 1))
+        for _ in range(repeat):
+            shm.gather_into(send, recv)
+        res[("shared memory", 8 * (size // 8 or 1) * 8)] = (time.perf_counter() - t0) / repeat * 1e6
+    for transport in ("shared memory", "gloo"):
+        for K in PERIODS:
+            batch = Batch([_config(runs, K)])
+            home = shard_rows(batch.n_rows, world, rank)
+            if transport == "gloo":
+                ex = Collective(batch.n_rows, home)
+            else:
+                ex = SharedMemory(batch.n_rows, home, _file(port, K))
+            _own_rows(batch, home, ex)
+            engine = FusedEngine(batch, threads=1)
+            engine.ticks(WARM)
+            n = _window(K, ticks * (1 if K == 1 else 10))
+            dist.barrier()
+            sent0 = ex.bytes_sent
+            t0, c0 = time.perf_counter(), time.process_time()
+            engine.ticks(n)
+            cpu = time.process_time() - c0
+            dist.barrier()
+            wall = time.perf_counter() - t0
+            res[(transport, K)] = (n / wall, (ex.bytes_sent - sent0) / max(n // K, 1), cpu / wall)
     if rank == 0:
         out.put(res)
     dist.destroy_process_group()
+
+
+def _file(port: int, tag: int) -> str:
+    return f"/dev/shm/kshare-bench-{port}-{tag}"
 
 
 def _port() -> int:
@@ -122,16 +142,17 @@ def main() -> None:
     for p in procs:
         p.join()
     print(f"uptime after: {os.popen('uptime').read().strip()}")
-    for key in [k for k in res if isinstance(k, tuple)]:
-        print(f"all_gather round trip, 2 gloo ranks, {key[1]} bytes each: {res[key]:.0f} us")
+    for key in [k for k in res if not isinstance(k[1], int) or k[1] not in PERIODS]:
+        print(f"all_gather round trip, 2 ranks, {key[0]}, {key[1]} bytes each: {res[key]:.0f} us")
     print(f"\ncase 6, {args.runs} runs ({args.runs * 8} rows), fused engine, one thread each")
-    print("| K | 1 process ticks/s | 2 ranks ticks/s | 2 ranks / 1 process | us per tick "
-          "(2 ranks) | bytes sent per rank per exchange |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
-    for K in PERIODS:
-        two, sent = res[K]
-        print(f"| {K} | {one[K]:,.0f} | {two:,.0f} | {two / one[K]:.2f}x | {1e6 / two:.1f} "
-              f"| {sent:,.0f} |")  # fmt: skip
+    print("| K | exchange | 1 process ticks/s | 2 ranks ticks/s | 2 ranks / 1 process | us per "
+          "tick (2 ranks) | rank 0 CPU / wall | bytes sent per rank per exchange |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for transport in ("shared memory", "gloo"):
+        for K in PERIODS:
+            two, sent, busy = res[(transport, K)]
+            print(f"| {K} | {transport} | {one[K]:,.0f} | {two:,.0f} | {two / one[K]:.2f}x | "
+                  f"{1e6 / two:.1f} | {busy:.2f} | {sent:,.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

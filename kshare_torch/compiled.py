@@ -171,3 +171,12 @@ def max4(q, i):
     """max(q[i], .., q[i + 3]), in the order torch's amax over 4 values gives (every order
     gives the same bits: max is exact)."""
     return max(max(q[i], q[i + 1]), max(q[i + 2], q[i + 3]))
+
+
+def entry_for(dispatcher, *args):
+    """The compiled entry of `dispatcher` for the types of `args` (compiled, or loaded from
+    numba's cache, here): calling it skips numba's dispatch on the argument types, which for
+    tuples of many arrays costs tens of microseconds a call, as much as a tick of a small
+    batch. Every later call must pass arguments of the same types (the same tables)."""
+    sig = tuple(dispatcher.typeof_pyval(a) for a in args)
+    return dispatcher.compile(sig)

@@ -32,6 +32,7 @@ import json
 import os
 import socket
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,7 +40,7 @@ import torch
 import torch.distributed as dist
 
 from kshare_torch.learners import registry
-from kshare_torch.model.exchange import Collective
+from kshare_torch.model.exchange import Collective, SharedMemory
 from kshare_torch.runs import trials_frame, write_run
 from trainers import checkpoint
 from trainers.config import ConfigError, ResolvedConfig, TrainConfig, run_config_dict
@@ -126,15 +127,22 @@ def run_rank(
     progress: bool = False,
     every_trials: int = 0,
     minutes: float = 5.0,
+    rows_file: str | None = None,
+    timeout: float = 120.0,
 ) -> None:
     """Train this rank's shard of `cfg` in an initialised process group; rank 0 writes the
-    run folder. Resumes from this rank's checkpoint when all ranks have one."""
+    run folder. Resumes from this rank's checkpoint when all ranks have one. rows_file: the
+    fused ranks of one machine exchange their rows through this file in shared memory
+    (`SharedMemory`; None: through the process group)."""
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.set_num_threads(1)
     batch = Batch([cfg])
     home = shard_rows(batch.n_rows, world, rank)
-    exchange = Collective(batch.n_rows, home, batch.device)
     fused = cfg.engine == "fused"
+    if fused and rows_file is not None:
+        exchange = SharedMemory(batch.n_rows, home, rows_file, timeout)
+    else:
+        exchange = Collective(batch.n_rows, home, batch.device)
     if fused:
         _own_rows(batch, home, exchange)
     else:
@@ -215,7 +223,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rank_main(cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout):
+def _rank_main(
+    cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout, rows_file
+):
     """A process started by `launch`: one rank."""
     try:
         if backend(cfg) == "nccl":
@@ -227,7 +237,7 @@ def _rank_main(cfg, out, rank, world, init_method, progress, every_trials, minut
             world_size=world,
             timeout=datetime.timedelta(seconds=timeout),
         )
-        run_rank(cfg, out, progress and rank == 0, every_trials, minutes)
+        run_rank(cfg, out, progress and rank == 0, every_trials, minutes, rows_file, timeout)
         dist.destroy_process_group()
     except ConfigError as err:
         print(f"error: rank {rank}: {err}", file=sys.stderr)
@@ -262,14 +272,18 @@ def launch(
     check_distributable(cfg, nprocs)
     cfg = rank_config(cfg)
     out = Path(out)
-    init_method = f"tcp://127.0.0.1:{_free_port()}"
+    port = _free_port()
+    init_method = f"tcp://127.0.0.1:{port}"
+    # The fused ranks of this machine exchange their rows in shared memory (a gloo round
+    # trip between local processes is over a millisecond here; docs/distributed.md).
+    rows_file = None
+    if cfg.engine == "fused" and backend(cfg) == "gloo" and SharedMemory.usable():
+        shm = Path("/dev/shm")
+        rows_file = str((shm if shm.is_dir() else Path(tempfile.gettempdir())) / f"kshare-{port}")
     ctx = worker_context()
+    args = (init_method, progress, every_trials, minutes, timeout, rows_file)
     procs = [
-        ctx.Process(
-            target=_rank_main,
-            args=(cfg, out, r, nprocs, init_method, progress, every_trials, minutes, timeout),
-        )
-        for r in range(nprocs)
+        ctx.Process(target=_rank_main, args=(cfg, out, r, nprocs, *args)) for r in range(nprocs)
     ]
     for p in procs:
         p.start()
@@ -296,6 +310,8 @@ def launch(
             if p.is_alive():
                 p.terminate()
             p.join()
+        if rows_file is not None:  # rank 0 removes it once mapped; not if a rank died first
+            Path(rows_file).unlink(missing_ok=True)
     (out / INFO).unlink(missing_ok=True)
     return out
 

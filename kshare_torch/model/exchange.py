@@ -142,3 +142,79 @@ class Loopback:
 
     def gather_tables(self, table: torch.Tensor) -> list[torch.Tensor]:
         return [table]
+
+
+class SharedMemory(Collective):
+    """A `Collective` of ranks on one machine whose exchanges (`gather_into`) go through a
+    file mapped into every rank's memory, not through the process group: a gloo round trip
+    between local processes costs a few scheduler wake-ups (over a millisecond on a loaded
+    machine), a write and a spin on a counter some tens of microseconds. The counts and the
+    other collectives stay on the process group.
+
+    Each rank writes its rows into its slot of one of two halves (exchange i uses half i % 2)
+    and then bumps its counter; it reads when every counter has reached i. A rank that writes
+    exchange i + 1 has seen every counter at i, so every rank has read exchange i - 1 from the
+    half it overwrites. Stores are seen in program order by the other cores on x86-64 (the
+    launcher uses this class only there: `usable`).
+
+    Args: as `Collective`, and path: the file, which rank 0 makes at the first exchange (and
+    removes once every rank has mapped it). timeout: seconds a rank waits for the others.
+    """
+
+    def __init__(self, n_rows: int, home: torch.Tensor, path, timeout: float = 120.0):
+        super().__init__(n_rows, home)
+        self.path, self.timeout = str(path), timeout
+        self._map = None
+        self._count = 0
+
+    @staticmethod
+    def usable() -> bool:
+        import platform
+
+        return platform.machine().lower() in ("x86_64", "amd64")
+
+    def _open(self, width: int) -> None:
+        import os
+
+        import numpy as np
+
+        # Counters on cache lines of their own (8 int64), then two halves of rows.
+        head = self.world * 8 * 8
+        size = head + 2 * self.world * self.shard_size * width * 8
+        if self.rank == 0:
+            with open(self.path, "wb") as f:
+                f.truncate(size)
+        self.dist.barrier()
+        raw = np.memmap(self.path, dtype=np.uint8, mode="r+", shape=(size,))
+        self.dist.barrier()
+        if self.rank == 0:
+            os.unlink(self.path)  # the mappings keep it; nothing is left behind
+        self._seq = raw[:head].view(np.int64).reshape(self.world, 8)[:, 0]
+        rows = raw[head:].view(np.float64)
+        self._halves = rows.reshape(2, self.world, self.shard_size, width)
+        self._map, self._width = raw, width
+
+    def gather_into(self, send: torch.Tensor, recv: torch.Tensor) -> None:
+        import os
+        import time
+
+        width = send.shape[1]
+        if self._map is None:
+            self._open(width)
+        assert width == self._width, "one exchange width per run"
+        self._count += 1
+        i = self._count
+        half = self._halves[i % 2]
+        half[self.rank] = send.numpy()
+        self._seq[self.rank] = i
+        spins, deadline = 0, None
+        while self._seq.min() < i:
+            spins += 1
+            if spins > 20:  # let the other ranks run: this machine's cores are shared
+                os.sched_yield()
+                if deadline is None:
+                    deadline = time.monotonic() + self.timeout
+                elif spins % 1024 == 0 and time.monotonic() > deadline:
+                    raise RuntimeError(f"no exchange from the other ranks in {self.timeout} s")
+        recv.numpy().reshape(half.shape)[:] = half
+        self.bytes_sent += send.numel() * send.element_size()

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from kshare_torch.compiled import piece, stamp_with_sources
+from kshare_torch.compiled import entry_for, piece, stamp_with_sources
 from kshare_torch.model.counts import (
     SlotModel,
     has_model,
@@ -181,23 +181,33 @@ class RankSharing:
         # The wire: preallocated, so an exchange allocates nothing (K = 1: one per tick).
         self.send = torch.zeros(shard, self.K * COLUMNS, dtype=torch.float64)
         self.recv = torch.zeros(world * shard, self.K * COLUMNS, dtype=torch.float64)
+        self._send, self._recv = self.send.numpy(), self.recv.numpy()
         self.tables: DelayedTables | None = None
         self._scratch = None
+        self._pack = self._apply = None  # their compiled entries for these tables
 
     def kernel_tables(self, tick: int) -> RankTables:
         """The kernel's tables at `tick` (the exchange works on the same arrays)."""
         self.tables = delayed_tables(self.pending, self.model, self.alone, tick)
         self._scratch = _scratch(self.tables, len(self.alone))
+        self._pack = self._apply = None
         return RankTables(self.tables)
 
     def exchange_at(self, tick: int, order, blocks, cover, trials_done) -> None:
         """The exchange after the period that ends at `tick` (the ticks done): see
         `_apply_exchange`; order and blocks: the host's blocks (agent order)."""
         D = self.tables
-        _pack(D, self.home, self.send.numpy())
+        pack_args = (D, self.home, self._send)
+        args = (D, self._scratch, self._recv, self.homes, self.me, order, blocks, tick - 1,
+                cover, trials_done)  # fmt: skip
+        if self._pack is None:  # once per tables: K = 1 exchanges every tick
+            self._pack, self._apply = (
+                entry_for(_pack, *pack_args),
+                entry_for(_apply_exchange, *args),
+            )
+        self._pack(*pack_args)
         self.exchange.gather_into(self.send, self.recv)
-        _apply_exchange(D, self._scratch, self.recv.numpy(), self.homes, self.me, order,
-                        blocks, tick - 1, cover, trials_done)  # fmt: skip
+        self._apply(*args)
 
 
 def whole_alone(model: SlotModel, alone: torch.Tensor, owner: torch.Tensor, exchange) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from envs.world import kernel_tables
-from kshare_torch.compiled import numpy_view
+from kshare_torch.compiled import entry_for, numpy_view
 from kshare_torch.learners import registry
 from trainers.engine import COVERAGE, SYNC_EVERY, Batch
 from trainers.fused.kernel import Constants, Rows, Ticking, run_blocks
@@ -51,8 +51,8 @@ class KernelCall:
     """[blocks] 1 + the last tick a row of each block acted in (tick0: none did)."""
     block_rows: list[torch.Tensor]
     """Each block's batch rows, in agent order."""
-    finished: torch.Tensor
-    """[N] bool: the rows whose last trial ended in the call."""
+    finished_rows: np.ndarray
+    """[N] bool: the rows whose last trial ended in the call (`finished`: as a tensor)."""
     acted_at_end: bool
     """Some row acted in the call's last tick."""
     order: np.ndarray
@@ -64,6 +64,10 @@ class KernelCall:
     coverage is final only after its turn writes it here (a distributed run's exchange)."""
     trials_done: np.ndarray
     """[N] each row's trials done (a view)."""
+
+    @property
+    def finished(self) -> torch.Tensor:
+        return torch.from_numpy(self.finished_rows)
 
 
 def supports(batch: Batch) -> str | None:
@@ -139,20 +143,25 @@ class FusedEngine:
         # Interleaved, so that each task holds blocks of every config and run.
         self.tasks = [np.arange(i, n_blocks, n_tasks, dtype=np.int64) for i in range(n_tasks)]
         self._pool: ThreadPoolExecutor | None = None
+        self._every_block = np.arange(n_blocks)
+        self._entry = None  # run_blocks' compiled entry for these tables (`_kernel`)
 
     def _kernel(self, n_ticks: int) -> np.ndarray:
         """One kernel call of n_ticks ticks over every block: [blocks] 1 + each block's last
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
         b = self.batch
         args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L)
+        if self._entry is None:  # a distributed run calls once per tick: no type dispatch
+            self._entry = entry_for(run_blocks, self.order, self.blocks, self._every_block, *args)
+        run = self._entry
         if self.threads == 1 or len(self.tasks) == 1 or n_ticks * b.n_rows < THREADS_FROM:
-            last = run_blocks(self.order, self.blocks, np.arange(len(self.block_rows)), *args)
+            last = run(self.order, self.blocks, self._every_block, *args)
         else:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fused")
             last = np.empty(len(self.block_rows), np.int64)
             done = self._pool.map(
-                lambda which: (which, run_blocks(self.order, self.blocks, which, *args)),
+                lambda which: (which, run(self.order, self.blocks, which, *args)),
                 self.tasks,
             )
             for which, got in done:
@@ -170,7 +179,8 @@ class FusedEngine:
         while b.tick < end:
             tick0, was = b.tick, active.copy()
             last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
-            last_any = max(last_any, int(last.max()))
+            last_max = int(last.max())
+            last_any = max(last_any, last_max)
             stop = None
             if align and not active.any():
                 # The torch engine stops at the first sync after the last row finished: the
@@ -178,7 +188,7 @@ class FusedEngine:
                 # that ends there is not exchanged).
                 stop = start + SYNC_EVERY * math.ceil((last_any - start) / SYNC_EVERY)
                 b.tick = min(b.tick, stop)
-            self._after(tick0, last, was & ~active)
+            self._after(tick0, last, was & ~active, last_max)
             if stop is not None:
                 if b.tick < stop:  # the ticks up to the sync, in which no row acts: idle
                     tick0, b.tick = b.tick, stop
@@ -188,16 +198,18 @@ class FusedEngine:
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
         return last_any
 
-    def _after(self, tick0: int, last: np.ndarray, finished: np.ndarray) -> None:
-        """The learner's turn after a call from tick0 to the batch's tick (finished [N])."""
+    def _after(self, tick0: int, last: np.ndarray, finished: np.ndarray, last_max=None) -> None:
+        """The learner's turn after a call from tick0 to the batch's tick (finished [N];
+        last_max: last.max(), when known)."""
         b = self.batch
+        last_max = int(last.max()) if last_max is None else last_max
         call = KernelCall(
-            tick0, b.tick, last, self.block_rows, torch.from_numpy(finished),
-            int(last.max()) == b.tick, self.order, self.blocks, self._coverage,
-            self.X.trials_done,
+            tick0, b.tick, last, self.block_rows, finished, last_max == b.tick, self.order,
+            self.blocks, self._coverage, self.X.trials_done,
         )  # fmt: skip
         if b.learner.after_kernel(b.state, call):
             self.L = b.learner.kernel_tables(b.state, b.tick)
+            self._entry = None
 
     def ticks(self, n_ticks: int) -> int:
         """Advance the batch by n_ticks ticks (as n_ticks torch steps would); returns 1 + the
