@@ -84,13 +84,10 @@ def test_runs_that_cannot_be_distributed_are_refused_with_exit_2(tmp_path, capsy
     assert exit_info.value.code == 2 and words in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("share_every", ["1", "10"])
-def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path, share_every):
+def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path):
     # p = 0.5 and 4 trials: 2560 ticks (not 19968); the first checkpoint comes at tick 768,
-    # agents finish from about 1800, so the resumed ranks still drop finished rows. K = 10:
-    # the checkpoints fall inside a sharing period (pending rows of every rank's own).
-    args = ["--groups", "all", "--runs", "2", "--trials", "4", "--step-cap", "300", "--p", "0.5",
-            "--share-every", share_every]  # fmt: skip
+    # agents finish from about 1800, so the resumed ranks still drop finished rows.
+    args = ["--groups", "all", "--runs", "2", "--trials", "4", "--step-cap", "300", "--p", "0.5"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     _run(whole, *args)
     proc = subprocess.Popen(
@@ -118,6 +115,37 @@ def test_a_killed_rank_is_named_and_the_run_resumes_byte_for_byte(tmp_path, shar
     main(["run", "--resume", str(cut), "--no-progress"])
     _same_folder(whole, cut)
     assert not list(cut.glob("checkpoint-*"))
+
+
+def test_fused_ranks_killed_inside_a_sharing_period_resume_byte_for_byte(tmp_path):
+    # K = 10: the checkpoints (at syncs, 256 ticks apart) fall inside a period, with every
+    # rank's pending rows of its own. The fused ranks consider a checkpoint about once a
+    # second (as the fused engine does): 60 trials, so that they still run after two.
+    args = ["--groups", "all", "--runs", "2", "--trials", "60", "--step-cap", "300", "--p",
+            "0.5", "--share-every", "10"]  # fmt: skip
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    _run(whole, *args)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainers.cli", "run", *MAZE, *args, "--nprocs", "2",
+         "--checkpoint-trials", "1", "--checkpoint-minutes", "0", "--out", str(cut)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )  # fmt: skip
+    files = [checkpoint_path(cut, r, 2) for r in range(2)]
+    deadline = time.monotonic() + 240
+    while True:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline
+        if all(f.is_file() for f in files):
+            ticks = {torch.load(f, weights_only=True)["tick"] for f in files}
+            if len(ticks) == 1 and ticks.pop() % 10:
+                break
+        time.sleep(0.02)
+    os.kill(json.loads((cut / INFO).read_text())["pids"][0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 3 and "rank 0 of 2 died (killed by signal 9)" in err.decode()
+    main(["run", "--resume", str(cut), "--no-progress"])
+    _same_folder(whole, cut)
 
 
 def test_the_ranks_run_the_fused_engine_where_one_process_would_and_torch_on_request():

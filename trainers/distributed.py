@@ -1,14 +1,19 @@
 """Agents in separate processes, sharing their models through torch.distributed.
 
 Each rank runs a shard of the batch's rows (`shard_rows`: round robin over (run, agent) rows,
-so the members of one group sit on different ranks) with the torch engine. Once per tick the
-ranks exchange the tick's real transitions (`kshare_torch.model.exchange.Collective`: one
-all_gather), and every rank applies every row, in batch-row order, to its replica of the
-group models: the replicas agree bit for bit, and the run folder equals the one-process
-run's byte for byte (`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4).
-Sharing happens every tick (the paper's reading), or every K ticks with `--share-every K`
-(kshare_torch/model/delay.py): the pending rows of every rank are then gathered at each
-exchange, and N processes compute what one process computes with the same K (a test).
+so the members of one group sit on different ranks), on the fused engine where one process
+would run it (`rank_config`), else on the torch engine (`--engine torch`, the dense model,
+CUDA). Every rank applies every row, in (tick, agent) order, to its replica of the group
+models: the replicas agree bit for bit, and the run folder equals the one-process run's
+byte for byte (`trials.csv`, `final.pt`; tests/test_distributed.py).
+- Torch ranks exchange the tick's real transitions once per tick
+  (`kshare_torch.model.exchange.Collective.observed`: one all_gather), or with
+  `--share-every K` (kshare_torch/model/delay.py) the pending rows at each period's end.
+- Fused ranks run the kernel one sharing period per call (K = 1 included) with the delayed
+  tables, and exchange every rank's pending entries at the period's end
+  (kshare_torch/model/ranks.py): the ranks of one machine through shared memory
+  (`SharedMemory`), the others through the process group.
+N processes compute what one process computes with the same K.
 
 Two ways to start it:
 - `kshare run ... --nprocs N`: N local processes, gloo on 127.0.0.1 (`launch`);
