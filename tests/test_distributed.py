@@ -15,7 +15,7 @@ import torch
 from kshare_torch.model.exchange import Loopback
 from trainers.cli import main
 from trainers.config import TrainConfig
-from trainers.distributed import INFO, checkpoint_path, rank_config, shard_rows
+from trainers.distributed import INFO, backend, checkpoint_path, rank_config, shard_rows
 from trainers.engine import Batch
 from trainers.fused import FusedEngine
 
@@ -178,3 +178,14 @@ def test_a_fused_rank_alone_in_its_world_computes_the_one_process_run(share_ever
     assert one.tick == rank.tick
     (cols_a, final_a), (cols_b, final_b) = _results(one), _results(rank)
     assert all(torch.equal(cols_a[k], cols_b[k]) for k in cols_a) and final_a == final_b
+
+
+def test_cpu_ranks_use_gloo():
+    cfg = TrainConfig(map="maze9", agents=MAZE[3], runs=1, trials=1).resolved()
+    assert backend(cfg) == "gloo"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU here")
+def test_cuda_ranks_use_nccl_and_the_torch_engine():
+    cfg = TrainConfig(map="maze9", agents=MAZE[3], runs=1, trials=1, device="cuda").resolved()
+    assert backend(cfg) == "nccl" and rank_config(cfg).engine == "torch"

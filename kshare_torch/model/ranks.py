@@ -11,14 +11,15 @@ K = 1 nothing is pending between ticks, and the delayed view is the base: every 
 tick-t transition enters the model at the tick's end and is seen by all at tick t + 1,
 which is the K = 1 tick.
 
-Two things wait for the exchange besides the model: the coverage of a trial that ended on
-a period's last tick (the kernel writes NaN; the exchange writes the value), and nothing
-else. Agents alone in their group share with no one: their rows enter the model at once,
-on their own rank only, and `whole_alone` copies those groups from their rank at the end.
+The coverage of a trial that ended on a period's last tick waits for the exchange too (the
+kernel writes NaN there; the exchange writes the value). Agents alone in their group share
+with no one: their rows enter the model at once, on their own rank only, and `whole_alone`
+copies those groups from their rank when the run ends.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -156,9 +157,9 @@ def _apply_exchange(D, scratch, recv, homes, me, order, blocks, tick, cover, tri
             cover[n, t] = model_coverage(D, scratch, n, tick)
 
 
-_HERE = __import__("pathlib").Path(__file__).resolve().parent
-for _fn in (_scratch, _pack, _apply_exchange):  # they compile the model's pieces into them
-    stamp_with_sources(_fn, sorted(_HERE.glob("*.py")))
+# They compile the model's pieces into themselves: their caches go stale with any model file.
+for _fn in (_scratch, _pack, _apply_exchange):
+    stamp_with_sources(_fn, sorted(Path(__file__).resolve().parent.glob("*.py")))
 
 
 class RankSharing:

@@ -28,10 +28,12 @@ __all__ = ["CHUNK_SECONDS", "FusedEngine", "KernelCall", "supports", "uniforms_b
 
 def warm_up() -> float:
     """Compile the kernel for every composition of learner tables that the test suite and the
-    main job run (or load them from numba's cache), on tiny batches; seconds taken. numba
+    main job run, a distributed run's rank included (or load them from numba's cache), on tiny
+    batches; seconds taken. numba
     compiles the kernel once per composition (learner x step size x target rule x model),
     about 20 s each here. `make test` calls it once before its two workers start, so no test
     compiles, and the workers never write numba's cache index at the same time."""
+    from kshare_torch.model.exchange import Loopback
     from trainers.config import TrainConfig, dqn_config
     from trainers.engine import SYNC_EVERY, Batch
 
@@ -56,4 +58,8 @@ def warm_up() -> float:
     cfgs = [cfg.resolved() for cfg in tabular] + [dqn_config(**share), dqn_config(p=1.0, **share)]
     for cfg in cfgs:
         FusedEngine(Batch([cfg]), threads=1).ticks(SYNC_EVERY)
+    # A rank of a distributed run (its replica's tables and its exchange), in one process.
+    rank = Batch([TrainConfig(**share).resolved()])
+    rank.exchange = rank.learner.exchange = Loopback(rank.n_rows)
+    FusedEngine(rank, threads=1).ticks(SYNC_EVERY)
     return time.perf_counter() - t0
