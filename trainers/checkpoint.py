@@ -72,12 +72,18 @@ class Checkpointer:
         self.last_done = int(batch.n_trials)
         self.last_time = time.monotonic()
 
+    def trials_due(self, done: int) -> bool:
+        """A checkpoint by trials is due after `done` trials (a distributed fused run asks
+        at every sync, so that its checkpoints fall where the trials say, whatever the
+        clocks)."""
+        return bool(self.path is not None and self.every and done - self.last_done >= self.every)
+
     def __call__(self, done: int, real: int, imag: int) -> None:
         if self.progress is not None:
             self.progress(done, real, imag)
         if self.path is None or not self.batch.any_active:
             return
-        due_trials = self.every and done - self.last_done >= self.every
+        due_trials = self.trials_due(done)
         due_time = self.seconds and time.monotonic() - self.last_time >= self.seconds
         if self.batch.exchange.agree(bool(due_trials or due_time)):  # every process, or none
             save(self.batch, self.path, self.extra())

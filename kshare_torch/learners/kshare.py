@@ -86,10 +86,7 @@ class KShare(QTable):
         self.cur = 0
         """Entries each agent has pending (the ticks since the last exchange)."""
         if self.model is not None and cfg.share_every > 1:
-            self.pending = Pending(
-                cfg.share_every, batch.n_rows, len(self._common_idx), len(self._task_idx),
-                cfg.eta, batch.device,
-            )  # fmt: skip
+            self.pending = Pending(cfg.share_every, self.model)
 
     def row_state(self) -> dict[str, torch.Tensor]:
         if self.model is None:
@@ -138,8 +135,8 @@ class KShare(QTable):
         # the others' wait in `pending` for the exchange after the K-th tick.
         alone = state["alone"]
         self._apply(state, pair, step.qi, step.s_real, r_common, r_task, valid & alone, None)
-        self.pending.record(self.cur, state["row"], pair, step.qi, step.s_real, r_common,
-                            r_task, valid & ~alone)  # fmt: skip
+        self.pending.record(self.cur, self.model, state["row"], pair, step.qi, step.s_real,
+                            r_common, r_task, valid & ~alone)  # fmt: skip
         self.cur += 1
         if self.cur == self.pending.K:
             if self.exchange.distributed:
@@ -234,6 +231,7 @@ class KShare(QTable):
         if self.pending is not None:
             load_tables(self.pending.state_dict(), state["pending"])
             self.cur = int(state["pending"]["cur"])
+            self.pending.rebuild(self.model, self.cur)
 
     # --- the fused engine --------------------------------------------------------------
 
@@ -244,15 +242,12 @@ class KShare(QTable):
             return NoModel(np.float32(0.0))
         if self.exchange.distributed:
             if self.ranks is None:  # K = 1 too: the other ranks' rows arrive at the exchange
-                pending = self.pending or Pending(
-                    1, self.n_rows, len(self._common_idx), len(self._task_idx), self.cfg.eta,
-                    self.group.device,
-                )  # fmt: skip
+                pending = self.pending or Pending(1, self.model)
                 alone = torch.bincount(self.group).index_select(0, self.group) == 1
                 self.ranks = RankSharing(pending, self.model, alone, self.exchange)
             return self.ranks.kernel_tables(tick)
         if self.pending is not None:
-            return delayed_tables(self.pending, self.model, state["alone"], tick)
+            return delayed_tables(self.pending, self.model, state["alone"])
         return count_tables(self.model)
 
     def kernel_tables(self, state, tick: int) -> KShareTables:

@@ -6,7 +6,9 @@ of kshare_torch/model/delay.py, K ticks per call (K = 1 included): an agent's ow
 enter its own view at once, the other members' at the exchange after the period's last
 tick. There `RankSharing.exchange` gathers every rank's pending entries of its home rows
 (one all_gather) and applies every row's, tick by tick in (tick, agent) order, with the
-kernel's own `model_apply`: what one process computes with the same K, bit for bit. With
+kernel's own `model_apply` (`flush_block`): what one process computes with the same K, bit
+for bit. The other ranks' entries are written into their rows' pending entries only, never
+into the views (`own`, `own_avg`, `own_new`): a rank reads only its home rows' views. With
 K = 1 nothing is pending between ticks, and the delayed view is the base: every row's
 tick-t transition enters the model at the tick's end and is seen by all at tick t + 1,
 which is the K = 1 tick.
@@ -40,7 +42,8 @@ from kshare_torch.model.counts import (
 from kshare_torch.model.delay import DelayedTables, Pending, delayed_tables
 
 COLUMNS = 6
-"""An entry on the wire: pair, agent pair, s', valid, the common and the task reward."""
+"""An entry on the wire: pair, agent pair, s', the tick's place in the period, the common and
+the task reward (after the row's count of entries: 1 + K * COLUMNS float64 per row)."""
 
 
 class RankTables(NamedTuple):
@@ -108,26 +111,33 @@ def _scratch(D, n_rows):
 
 @njit(cache=True)
 def _pack(D, home, send):
-    """send[i, j * COLUMNS + c]: entry j of home row home[i] (send [shard, K * COLUMNS])."""
+    """send[i]: home row home[i]'s count of entries, then its entries (send [shard, 1 + K *
+    COLUMNS]; only the count's first are read)."""
+    kc = D.n_common
     for i in range(home.shape[0]):
         n = home[i]
-        for j in range(D.K):
-            o = j * COLUMNS
-            send[i, o] = D.pair[j, n]
-            send[i, o + 1] = D.agent_pair[j, n]
-            send[i, o + 2] = D.s_next[j, n]
-            send[i, o + 3] = 1.0 if D.valid[j, n] else 0.0
-            send[i, o + 4] = D.r_common[j, n, 0]
-            send[i, o + 5] = D.r_task[j, n, 0]
+        held = D.n_entries[n]
+        send[i, 0] = held
+        for c in range(held):
+            o = 1 + c * COLUMNS
+            send[i, o] = D.entries[n, c, 0]
+            send[i, o + 1] = D.entries[n, c, 1]
+            send[i, o + 2] = D.entries[n, c, 2]
+            send[i, o + 3] = D.entries[n, c, 3]
+            send[i, o + 4] = D.rewards[n, c, 0]
+            send[i, o + 5] = D.rewards[n, c, kc]
 
 
 @njit(cache=True)
 def _apply_exchange(D, scratch, recv, homes, me, order, blocks, tick, cover, trials_done):
     """The exchange after tick `tick` (a period's last): the other ranks' entries (recv
-    [world * shard, K * COLUMNS], rank r's rows homes[r], -1 padded) into the pending tables,
-    every shared group's entries into its model (`model_apply`, (tick, agent) order), then
-    the coverage of the home rows' trials that ended at this tick (cover [N, T + 1])."""
+    [world * shard, 1 + K * COLUMNS], rank r's rows homes[r], -1 padded) into the pending
+    entries of their rows (not into views: only a rank's own rows' views are read, and the
+    other rows' stay empty), every shared group's entries into its model (`model_apply`,
+    (tick, agent) order, which forgets the views), then the coverage of the home rows'
+    trials that ended at this tick (cover [N, T + 1])."""
     world, shard = homes.shape
+    kc = D.n_common
     for r in range(world):
         if r == me:
             continue
@@ -136,14 +146,16 @@ def _apply_exchange(D, scratch, recv, homes, me, order, blocks, tick, cover, tri
             if n < 0:
                 continue
             w = recv[r * shard + i]
-            for j in range(D.K):
-                o = j * COLUMNS
-                D.pair[j, n] = np.int64(w[o])
-                D.agent_pair[j, n] = np.int64(w[o + 1])
-                D.s_next[j, n] = np.int64(w[o + 2])
-                D.valid[j, n] = w[o + 3] != 0.0
-                D.r_common[j, n, 0] = np.float32(w[o + 4])
-                D.r_task[j, n, 0] = np.float32(w[o + 5])
+            held = np.int32(w[0])
+            for c in range(held):
+                o = 1 + c * COLUMNS
+                D.entries[n, c, 0] = np.int32(w[o])
+                D.entries[n, c, 1] = np.int32(w[o + 1])
+                D.entries[n, c, 2] = np.int32(w[o + 2])
+                D.entries[n, c, 3] = np.int32(w[o + 3])
+                D.rewards[n, c, 0] = np.float32(w[o + 4])
+                D.rewards[n, c, kc] = np.float32(w[o + 5])
+            D.n_entries[n] = held
     for b in range(blocks.shape[0] - 1):
         rows = order[blocks[b] : blocks[b + 1]]
         if not D.alone[rows[0]]:
@@ -180,8 +192,9 @@ class RankSharing:
         self.home = exchange.home.numpy()
         world, shard = homes.shape
         # The wire: preallocated, so an exchange allocates nothing (K = 1: one per tick).
-        self.send = torch.zeros(shard, self.K * COLUMNS, dtype=torch.float64)
-        self.recv = torch.zeros(world * shard, self.K * COLUMNS, dtype=torch.float64)
+        width = 1 + self.K * COLUMNS
+        self.send = torch.zeros(shard, width, dtype=torch.float64)
+        self.recv = torch.zeros(world * shard, width, dtype=torch.float64)
         self._send, self._recv = self.send.numpy(), self.recv.numpy()
         self.tables: DelayedTables | None = None
         self._scratch = None
@@ -189,7 +202,7 @@ class RankSharing:
 
     def kernel_tables(self, tick: int) -> RankTables:
         """The kernel's tables at `tick` (the exchange works on the same arrays)."""
-        self.tables = delayed_tables(self.pending, self.model, self.alone, tick)
+        self.tables = delayed_tables(self.pending, self.model, self.alone)
         self._scratch = _scratch(self.tables, len(self.alone))
         self._pack = self._apply = None
         return RankTables(self.tables)

@@ -146,6 +146,28 @@ class FusedEngine:
         self._every_block = np.arange(n_blocks)
         self._entry = None  # run_blocks' compiled entry for these tables (`_kernel`)
 
+    def kernel_name(self) -> str:
+        """The composition the kernel is compiled for: the learner tables' classes."""
+        names, todo = [], [self.L]
+        while todo:
+            t = todo.pop(0)
+            if hasattr(t, "_fields"):
+                if type(t).__name__ not in names:
+                    names.append(type(t).__name__)
+                todo.extend(getattr(t, f) for f in t._fields)
+        return "/".join(names)
+
+    def compile(self) -> None:
+        """Compile the kernel for this batch's tables, or load it from numba's cache (so
+        that a first call's time is its ticks' alone)."""
+        from numba import typeof
+
+        b = self.batch
+        args = (self.order, self.blocks, np.arange(len(self.block_rows)), b.tick, 1)
+        sig = tuple(typeof(a) for a in args + (self.R, self.X, self.C, self.W, self.L))
+        if sig not in run_blocks.overloads:
+            run_blocks.compile(sig)
+
     def _kernel(self, n_ticks: int) -> np.ndarray:
         """One kernel call of n_ticks ticks over every block: [blocks] 1 + each block's last
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
@@ -241,10 +263,13 @@ class FusedEngine:
         """`run` of one rank of a distributed run (trainers/distributed.py): sync by sync, as
         `Batch.run`, with one collective per sync (the counts), so that every rank stops at
         the first sync after the last row of any rank finished, as one process does.
-        progress runs where any rank's clock says CHUNK_SECONDS have passed (the same syncs
-        on every rank: its checkpoints are collective)."""
+        progress runs where any rank's clock says CHUNK_SECONDS have passed, and at the
+        first sync where a checkpoint by trials is due (`trials_due(done)` of a
+        `Checkpointer`: the trials of every rank, so the same syncs on every rank, whatever
+        the clocks; its checkpoints are collective)."""
         b = self.batch
         reported = time.perf_counter()
+        trials_due = getattr(progress, "trials_due", None)
         while True:
             self._advance(SYNC_EVERY, align=False)
             b.learner.check()
@@ -252,6 +277,8 @@ class FusedEngine:
             counts = torch.stack([b.n_trials, b.n_real, b.n_imag, b.state["active"].sum(),
                                   torch.tensor(int(due))])  # fmt: skip
             done, real, imag, n_active, due = b.exchange.total(counts).tolist()
+            if trials_due is not None and n_active and trials_due(done):
+                due = True
             if progress is not None and (due or not n_active):
                 progress(done, real, imag)
                 reported = time.perf_counter()
