@@ -1,14 +1,19 @@
 """Agents in separate processes, sharing their models through torch.distributed.
 
 Each rank runs a shard of the batch's rows (`shard_rows`: round robin over (run, agent) rows,
-so the members of one group sit on different ranks) with the torch engine. Once per tick the
-ranks exchange the tick's real transitions (`kshare_torch.model.exchange.Collective`: one
-all_gather), and every rank applies every row, in batch-row order, to its replica of the
-group models: the replicas agree bit for bit, and the run folder equals the one-process
-run's byte for byte (`trials.csv`, `final.pt`; tests/test_distributed.py, N = 2 and 4).
-Sharing happens every tick (the paper's reading), or every K ticks with `--share-every K`
-(kshare_torch/model/delay.py): the pending rows of every rank are then gathered at each
-exchange, and N processes compute what one process computes with the same K (a test).
+so the members of one group sit on different ranks), on the fused engine where one process
+would run it (`rank_config`), else on the torch engine (`--engine torch`, the dense model,
+CUDA). Every rank applies every row, in (tick, agent) order, to its replica of the group
+models: the replicas agree bit for bit, and the run folder equals the one-process run's
+byte for byte (`trials.csv`, `final.pt`; tests/test_distributed.py).
+- Torch ranks exchange the tick's real transitions once per tick
+  (`kshare_torch.model.exchange.Collective.observed`: one all_gather), or with
+  `--share-every K` (kshare_torch/model/delay.py) the pending rows at each period's end.
+- Fused ranks run the kernel one sharing period per call (K = 1 included) with the delayed
+  tables, and exchange every rank's pending entries at the period's end
+  (kshare_torch/model/ranks.py): the ranks of one machine through shared memory
+  (`SharedMemory`), the others through the process group.
+N processes compute what one process computes with the same K.
 
 Two ways to start it:
 - `kshare run ... --nprocs N`: N local processes, gloo on 127.0.0.1 (`launch`);
@@ -32,6 +37,7 @@ import json
 import os
 import socket
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,7 +45,7 @@ import torch
 import torch.distributed as dist
 
 from kshare_torch.learners import registry
-from kshare_torch.model.exchange import Collective
+from kshare_torch.model.exchange import Collective, SharedMemory
 from kshare_torch.runs import trials_frame, write_run
 from trainers import checkpoint
 from trainers.config import ConfigError, ResolvedConfig, TrainConfig, run_config_dict
@@ -85,9 +91,36 @@ def recorded_processes(out: Path) -> int:
     return int(json.loads(info.read_text())["nprocs"]) if info.is_file() else 1
 
 
-def torch_engine(cfg: ResolvedConfig) -> ResolvedConfig:
-    """The config the ranks run: the torch engine (the fused one is one process)."""
-    return dataclasses.replace(cfg, engine="torch")
+def rank_engine_reason(cfg: ResolvedConfig) -> str | None:
+    """Why the ranks of `cfg` cannot run the fused engine (None: they can): where one
+    process could not (`registry.fused_reason`), and the dense model, whose rows the fused
+    ranks cannot hold back for the exchange (the delayed tables are the slot model's)."""
+    why = registry.fused_reason(cfg)
+    if why is None and cfg.model == "dense" and registry.info(cfg).imagines:
+        why = "the fused engine's ranks share the slot model"
+    return why
+
+
+def rank_config(cfg: ResolvedConfig) -> ResolvedConfig:
+    """The config the ranks run: the fused engine where the config chose it and the ranks
+    can run it (`rank_engine_reason`), else the torch engine."""
+    fused = cfg.engine == "fused" and rank_engine_reason(cfg) is None
+    return dataclasses.replace(cfg, engine="fused" if fused else "torch")
+
+
+def backend(cfg: ResolvedConfig) -> str:
+    """The process group's backend: nccl for CUDA rows where a GPU is present, else gloo."""
+    return "nccl" if str(cfg.device).startswith("cuda") and torch.cuda.is_available() else "gloo"
+
+
+def _own_rows(batch: Batch, home: torch.Tensor, exchange) -> None:
+    """The fused engine's form of `Batch.restrict`: the kernel indexes its state by batch
+    row, so the state stays whole and the other ranks' rows are made inactive here (they
+    never act; their tables are made whole at the end, `_gather_home_rows`)."""
+    batch.exchange = batch.learner.exchange = exchange
+    mine = torch.zeros(batch.n_rows, dtype=torch.bool)
+    mine[home] = True
+    batch.state["active"] &= mine.to(batch.device)
 
 
 # --- one rank -------------------------------------------------------------------------------
@@ -99,16 +132,30 @@ def run_rank(
     progress: bool = False,
     every_trials: int = 0,
     minutes: float = 5.0,
+    rows_file: str | None = None,
+    timeout: float = 120.0,
 ) -> None:
     """Train this rank's shard of `cfg` in an initialised process group; rank 0 writes the
-    run folder. Resumes from this rank's checkpoint when all ranks have one."""
+    run folder. Resumes from this rank's checkpoint when all ranks have one. rows_file: the
+    fused ranks of one machine exchange their rows through this file in shared memory
+    (`SharedMemory`; None: through the process group)."""
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.set_num_threads(1)
     batch = Batch([cfg])
     home = shard_rows(batch.n_rows, world, rank)
-    batch.restrict(home, Collective(batch.n_rows, home))
+    fused = cfg.engine == "fused"
+    if fused and rows_file is not None:
+        exchange = SharedMemory(batch.n_rows, home, rows_file, timeout)
+    else:
+        exchange = Collective(batch.n_rows, home, batch.device)
+    if fused:
+        _own_rows(batch, home, exchange)
+    else:
+        batch.restrict(home, exchange)
     path = checkpoint_path(out, rank, world)
     elapsed = _resume(batch, path, out)
+    if fused:  # a checkpoint holds every row's state (a torch rank's: the others active)
+        _own_rows(batch, home, exchange)
     bar = Progress(cfg.runs * cfg.n_agents * cfg.trials, f"{cfg.label()} x{world}", progress)
     t0 = time.perf_counter()
 
@@ -117,11 +164,17 @@ def run_rank(
 
     saver = checkpoint.Checkpointer(batch, path, bar, every_trials, minutes, extra)
     try:
-        batch.run(saver)
+        if fused:
+            from trainers.fused import FusedEngine  # numba loads only when the engine is used
+
+            FusedEngine(batch, threads=1).run(saver)  # one core per rank
+        else:
+            batch.run(saver)
     finally:
         bar.close()
     wall = elapsed + time.perf_counter() - t0
     _gather_home_rows(batch, world)
+    batch.learner.gather_replicas(torch.arange(batch.n_rows) % world)  # shard_rows' owners
     if rank == 0:
         cols, final = batch.member_results(batch.members[0])
         summary = {**batch.summary(cols, wall), "processes": world}
@@ -133,7 +186,8 @@ def run_rank(
 def _resume(batch: Batch, path: Path, out: Path) -> float:
     """Load this rank's checkpoint if every rank has one of the same tick; the elapsed
     seconds it records (0 when starting afresh)."""
-    have = torch.tensor([int(path.is_file())])
+    dev = batch.exchange.device
+    have = torch.tensor([int(path.is_file())], device=dev)
     dist.all_reduce(have, op=dist.ReduceOp.MIN)
     if not int(have):
         return 0.0
@@ -142,7 +196,7 @@ def _resume(batch: Batch, path: Path, out: Path) -> float:
         batch.load_state_dict(state)
     except ConfigError as err:
         raise ConfigError(f"{path}: the checkpoint {err}; delete it to start again") from None
-    ticks = torch.tensor([batch.tick, -batch.tick])
+    ticks = torch.tensor([batch.tick, -batch.tick], device=dev)
     dist.all_reduce(ticks, op=dist.ReduceOp.MAX)
     if int(ticks[0]) != -int(ticks[1]):
         raise ConfigError(
@@ -174,17 +228,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rank_main(cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout):
+def _rank_main(
+    cfg, out, rank, world, init_method, progress, every_trials, minutes, timeout, rows_file
+):
     """A process started by `launch`: one rank."""
     try:
+        if backend(cfg) == "nccl":
+            torch.cuda.set_device(rank % torch.cuda.device_count())
         dist.init_process_group(
-            "gloo",
+            backend(cfg),
             init_method=init_method,
             rank=rank,
             world_size=world,
             timeout=datetime.timedelta(seconds=timeout),
         )
-        run_rank(cfg, out, progress and rank == 0, every_trials, minutes)
+        run_rank(cfg, out, progress and rank == 0, every_trials, minutes, rows_file, timeout)
         dist.destroy_process_group()
     except ConfigError as err:
         print(f"error: rank {rank}: {err}", file=sys.stderr)
@@ -217,16 +275,20 @@ def launch(
     RankFailed names the first one that died.
     """
     check_distributable(cfg, nprocs)
-    cfg = torch_engine(cfg)
+    cfg = rank_config(cfg)
     out = Path(out)
-    init_method = f"tcp://127.0.0.1:{_free_port()}"
+    port = _free_port()
+    init_method = f"tcp://127.0.0.1:{port}"
+    # The fused ranks of this machine exchange their rows in shared memory (a gloo round
+    # trip between local processes is over a millisecond here; docs/distributed.md).
+    rows_file = None
+    if cfg.engine == "fused" and backend(cfg) == "gloo" and SharedMemory.usable():
+        shm = Path("/dev/shm")
+        rows_file = str((shm if shm.is_dir() else Path(tempfile.gettempdir())) / f"kshare-{port}")
     ctx = worker_context()
+    args = (init_method, progress, every_trials, minutes, timeout, rows_file)
     procs = [
-        ctx.Process(
-            target=_rank_main,
-            args=(cfg, out, r, nprocs, init_method, progress, every_trials, minutes, timeout),
-        )
-        for r in range(nprocs)
+        ctx.Process(target=_rank_main, args=(cfg, out, r, nprocs, *args)) for r in range(nprocs)
     ]
     for p in procs:
         p.start()
@@ -253,6 +315,8 @@ def launch(
             if p.is_alive():
                 p.terminate()
             p.join()
+        if rows_file is not None:  # rank 0 removes it once mapped; not if a rank died first
+            Path(rows_file).unlink(missing_ok=True)
     (out / INFO).unlink(missing_ok=True)
     return out
 
@@ -276,11 +340,13 @@ def torchrun_rank(
     ends the rank with "error: rank r: ..." and exit status 2."""
     cfg = cfg.resolved()
     timeout = float(os.environ.get("KSHARE_DIST_TIMEOUT", "120"))
-    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout))
+    if backend(cfg) == "nccl":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group(backend(cfg), timeout=datetime.timedelta(seconds=timeout))
     rank, world = dist.get_rank(), dist.get_world_size()
     try:
         check_distributable(cfg, world)
-        cfg = torch_engine(cfg)
+        cfg = rank_config(cfg)
         out = Path(out)
         if rank == 0 and not any(out.glob("checkpoint-rank*")):
             check_out(out, force)

@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 from envs.world import kernel_tables
-from kshare_torch.compiled import numpy_view
+from kshare_torch.compiled import entry_for, numpy_view
 from kshare_torch.learners import registry
-from trainers.engine import SYNC_EVERY, Batch
+from trainers.engine import COVERAGE, SYNC_EVERY, Batch
 from trainers.fused.kernel import Constants, Rows, Ticking, run_blocks
 
 CHUNK_SECONDS = 1.0
@@ -51,10 +51,23 @@ class KernelCall:
     """[blocks] 1 + the last tick a row of each block acted in (tick0: none did)."""
     block_rows: list[torch.Tensor]
     """Each block's batch rows, in agent order."""
-    finished: torch.Tensor
-    """[N] bool: the rows whose last trial ended in the call."""
+    finished_rows: np.ndarray
+    """[N] bool: the rows whose last trial ended in the call (`finished`: as a tensor)."""
     acted_at_end: bool
     """Some row acted in the call's last tick."""
+    order: np.ndarray
+    """[N] the batch rows block by block, in agent order (`block_rows` as one array) ..."""
+    blocks: np.ndarray
+    """[blocks + 1] ... block b being order[blocks[b]:blocks[b + 1]]."""
+    coverage: np.ndarray
+    """[N, T + 1] the trials' coverage column of `Batch.metrics` (a view): a learner whose
+    coverage is final only after its turn writes it here (a distributed run's exchange)."""
+    trials_done: np.ndarray
+    """[N] each row's trials done (a view)."""
+
+    @property
+    def finished(self) -> torch.Tensor:
+        return torch.from_numpy(self.finished_rows)
 
 
 def supports(batch: Batch) -> str | None:
@@ -124,11 +137,14 @@ class FusedEngine:
         self.C = Constants(batch.n_states, batch.max_trials + 1, cfg.step_cap, eps)
         self.W = kernel_tables(batch.world)
         self.L = learner.kernel_tables(st, batch.tick)
+        self._coverage = self.X.metrics[:, :, COVERAGE]
         n_blocks = len(self.block_rows)
         n_tasks = min(n_blocks, TASKS_PER_THREAD * self.threads)
         # Interleaved, so that each task holds blocks of every config and run.
         self.tasks = [np.arange(i, n_blocks, n_tasks, dtype=np.int64) for i in range(n_tasks)]
         self._pool: ThreadPoolExecutor | None = None
+        self._every_block = np.arange(n_blocks)
+        self._entry = None  # run_blocks' compiled entry for these tables (`_kernel`)
 
     def kernel_name(self) -> str:
         """The composition the kernel is compiled for: the learner tables' classes."""
@@ -157,14 +173,17 @@ class FusedEngine:
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
         b = self.batch
         args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L)
+        if self._entry is None:  # a distributed run calls once per tick: no type dispatch
+            self._entry = entry_for(run_blocks, self.order, self.blocks, self._every_block, *args)
+        run = self._entry
         if self.threads == 1 or len(self.tasks) == 1 or n_ticks * b.n_rows < THREADS_FROM:
-            last = run_blocks(self.order, self.blocks, np.arange(len(self.block_rows)), *args)
+            last = run(self.order, self.blocks, self._every_block, *args)
         else:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fused")
             last = np.empty(len(self.block_rows), np.int64)
             done = self._pool.map(
-                lambda which: (which, run_blocks(self.order, self.blocks, which, *args)),
+                lambda which: (which, run(self.order, self.blocks, which, *args)),
                 self.tasks,
             )
             for which, got in done:
@@ -177,35 +196,42 @@ class FusedEngine:
         returns 1 + the last tick any row acted in. align: when the last row finished, the
         batch's tick moves to the sync after it, where the torch engine stops."""
         b, st = self.batch, self.batch.state
-        active = st["active"]
+        active = self.X.active  # numpy: a distributed run's calls may be one tick each
         start, end, last_any = b.tick, b.tick + n_ticks, b.tick
         while b.tick < end:
-            tick0, was = b.tick, active.clone()
+            tick0, was = b.tick, active.copy()
             last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
-            last_any = max(last_any, int(last.max()))
+            last_max = int(last.max())
+            last_any = max(last_any, last_max)
             stop = None
-            if align and not bool(active.any()):
+            if align and not active.any():
                 # The torch engine stops at the first sync after the last row finished: the
                 # learner's turn must not see the ticks of the call past it (a sharing period
                 # that ends there is not exchanged).
                 stop = start + SYNC_EVERY * math.ceil((last_any - start) / SYNC_EVERY)
                 b.tick = min(b.tick, stop)
-            self._after(tick0, last, was & ~active)
+            self._after(tick0, last, was & ~active, last_max)
             if stop is not None:
                 if b.tick < stop:  # the ticks up to the sync, in which no row acts: idle
                     tick0, b.tick = b.tick, stop
-                    self._after(tick0, np.full(len(self.block_rows), tick0), torch.zeros_like(was))
+                    self._after(tick0, np.full(len(self.block_rows), tick0), np.zeros_like(was))
                 break
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
         return last_any
 
-    def _after(self, tick0: int, last: np.ndarray, finished: torch.Tensor) -> None:
-        """The learner's turn after a call from tick0 to the batch's tick."""
+    def _after(self, tick0: int, last: np.ndarray, finished: np.ndarray, last_max=None) -> None:
+        """The learner's turn after a call from tick0 to the batch's tick (finished [N];
+        last_max: last.max(), when known)."""
         b = self.batch
-        call = KernelCall(tick0, b.tick, last, self.block_rows, finished, int(last.max()) == b.tick)
+        last_max = int(last.max()) if last_max is None else last_max
+        call = KernelCall(
+            tick0, b.tick, last, self.block_rows, finished, last_max == b.tick, self.order,
+            self.blocks, self._coverage, self.X.trials_done,
+        )  # fmt: skip
         if b.learner.after_kernel(b.state, call):
             self.L = b.learner.kernel_tables(b.state, b.tick)
+            self._entry = None
 
     def ticks(self, n_ticks: int) -> int:
         """Advance the batch by n_ticks ticks (as n_ticks torch steps would); returns 1 + the
@@ -216,6 +242,9 @@ class FusedEngine:
         """Tick until every agent has its trials, as `Batch.run` does (the same final tick);
         `progress(done, real, imag)` runs between chunks."""
         b = self.batch
+        if b.exchange.distributed:
+            self._run_rank(progress)
+            return
         chunk = SYNC_EVERY
         while b.any_active:
             t0 = time.perf_counter()
@@ -229,3 +258,29 @@ class FusedEngine:
             chunk = SYNC_EVERY * max(
                 1, min(4 * chunk // SYNC_EVERY, int(chunk * scale) // SYNC_EVERY)
             )
+
+    def _run_rank(self, progress) -> None:
+        """`run` of one rank of a distributed run (trainers/distributed.py): sync by sync, as
+        `Batch.run`, with one collective per sync (the counts), so that every rank stops at
+        the first sync after the last row of any rank finished, as one process does.
+        progress runs where any rank's clock says CHUNK_SECONDS have passed, and at the
+        first sync where a checkpoint by trials is due (`trials_due(done)` of a
+        `Checkpointer`: the trials of every rank, so the same syncs on every rank, whatever
+        the clocks; its checkpoints are collective)."""
+        b = self.batch
+        reported = time.perf_counter()
+        trials_due = getattr(progress, "trials_due", None)
+        while True:
+            self._advance(SYNC_EVERY, align=False)
+            b.learner.check()
+            due = time.perf_counter() - reported >= CHUNK_SECONDS
+            counts = torch.stack([b.n_trials, b.n_real, b.n_imag, b.state["active"].sum(),
+                                  torch.tensor(int(due))])  # fmt: skip
+            done, real, imag, n_active, due = b.exchange.total(counts).tolist()
+            if trials_due is not None and n_active and trials_due(done):
+                due = True
+            if progress is not None and (due or not n_active):
+                progress(done, real, imag)
+                reported = time.perf_counter()
+            if not n_active:
+                break
