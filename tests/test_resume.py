@@ -50,12 +50,12 @@ FUSED_ARGS = [
     "--engine",
     "fused",
 ]
-# The DQN learner's ticks cost ~10x the tabular one's: fewer trials keep the test short
-# (two runs of ~10 s here) while its checkpoints still come before the end.
+# The DQN learner's ticks cost several times the tabular one's: fewer trials keep the test
+# short (two runs of a few seconds here) while its checkpoints still come before the end.
 DQN_ARGS = [
     *ARGS[: ARGS.index("--trials")],
     "--trials",
-    "4",
+    "10",
     "--step-cap",
     "200",
     "--seed",
