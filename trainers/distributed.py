@@ -167,7 +167,10 @@ def run_rank(
         if fused:
             from trainers.fused import FusedEngine  # numba loads only when the engine is used
 
-            FusedEngine(batch, threads=1).run(saver)  # one core per rank
+            engine = FusedEngine(batch, threads=1)  # one core per rank
+            with bar.compiling(engine.kernel_name()):
+                engine.compile()
+            engine.run(saver)
         else:
             batch.run(saver)
     finally:
