@@ -304,20 +304,20 @@ def hand_step_paths(args, sync) -> None:
 
     print(f"\nuptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
     print(f"the two in the same state after every block: {same}")
-    base, base_min = stat(ticks["autograd step"])
-    print(f"\nthe tick (ms, median (min) of {args.rounds} blocks of {args.ticks} ticks):")
-    print("| path | ms/tick | ratio to autograd |")
-    print("|---|---|---|")
-    for name, xs in ticks.items():
-        m, lo = stat(xs)
-        print(f"| {name} | {m:.3f} ({lo:.3f}) | {base / m:.2f}x ({base_min / lo:.2f}x) |")
-    base, base_min = stat(updates["autograd step"])
-    print(f"\nthe update (ms, median (min) of {args.rounds} x 50 calls):")
-    print("| path | ms/update | ratio to autograd |")
-    print("|---|---|---|")
-    for name, xs in updates.items():
-        m, lo = stat(xs)
-        print(f"| {name} | {m:.3f} ({lo:.3f}) | {base / m:.2f}x ({base_min / lo:.2f}x) |")
+
+    def ratio_table(title, unit, times):
+        base, base_min = stat(times["autograd step"])
+        print(f"\n{title}:")
+        print(f"| path | ms/{unit} | ratio to autograd |")
+        print("|---|---|---|")
+        for name, xs in times.items():
+            m, lo = stat(xs)
+            print(f"| {name} | {m:.3f} ({lo:.3f}) | {base / m:.2f}x ({base_min / lo:.2f}x) |")
+
+    ratio_table(
+        f"the tick (ms, median (min) of {args.rounds} blocks of {args.ticks} ticks)", "tick", ticks
+    )
+    ratio_table(f"the update (ms, median (min) of {args.rounds} x 50 calls)", "update", updates)
     print("\nthe hand step by part (ms, median of rounds):")
     for k, xs in parts.items():
         print(f"- {k}: {statistics.median(xs):.3f}")
