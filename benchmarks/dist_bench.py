@@ -58,6 +58,18 @@ def _one_process(runs: int, K: int, ticks: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _round_trip_us(exchange, args: tuple, repeat: int) -> float:
+    """us per call of `exchange(*args)` (a collective between the ranks), after 100 untimed
+    calls and a barrier."""
+    for _ in range(100):
+        exchange(*args)
+    dist.barrier()
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        exchange(*args)
+    return (time.perf_counter() - t0) / repeat * 1e6
+
+
 def _rank(rank, world, port, runs, ticks, repeat, out):
     dist.init_process_group(
         "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world,
@@ -68,23 +80,13 @@ def _rank(rank, world, port, runs, ticks, repeat, out):
     for size in (1, 8 * 6):  # float64 per rank: the smallest, a K = 1 exchange of 8 rows
         send = torch.zeros(size, dtype=torch.float64)
         recv = torch.zeros(world * size, dtype=torch.float64)
-        for _ in range(100):
-            dist.all_gather_single(recv, send)
-        dist.barrier()
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            dist.all_gather_single(recv, send)
-        res[("gloo", size * 8)] = (time.perf_counter() - t0) / repeat * 1e6
+        res[("gloo", size * 8)] = _round_trip_us(dist.all_gather_single, (recv, send), repeat)
         shm = SharedMemory(world * 8, shard_rows(world * 8, world, rank), _file(port, size))
         send = torch.zeros(8, size // 8 or 1, dtype=torch.float64)
         recv = torch.zeros(world * 8, size // 8 or 1, dtype=torch.float64)
-        for _ in range(100):
-            shm.gather_into(send, recv)
-        dist.barrier()
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            shm.gather_into(send, recv)
-        res[("shared memory", 8 * (size // 8 or 1) * 8)] = (time.perf_counter() - t0) / repeat * 1e6
+        res[("shared memory", 8 * (size // 8 or 1) * 8)] = _round_trip_us(
+            shm.gather_into, (send, recv), repeat
+        )
     for transport in ("shared memory", "gloo"):
         for K in PERIODS:
             batch = Batch([_config(runs, K)])
