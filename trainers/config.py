@@ -227,7 +227,24 @@ class TrainConfig:
     step_cap: int = 5000
     """Steps after which a trial (real or imaginary) is cut off; it still counts as a trial."""
     planning_steps: int = 10
-    """Dyna-Q's planning updates per real step."""
+    """Planning updates per real step of Dyna-Q, Dyna-Q+ and prioritized sweeping (n)."""
+    kappa: float | None = None
+    """The exploration bonus of Dyna-Q+ (Sutton & Barto 8.3): a planning update's reward is
+    r + kappa * sqrt(tau), tau the agent's real steps since it last tried the pair for real
+    (since the run's start for a pair never tried). Default: 1e-3 for --learner dyna-plus,
+    0 (no bonus) for the others."""
+    theta: float = 1e-4
+    """Prioritized sweeping's threshold: a pair enters the queue when its priority
+    |target - Q(s, a)| exceeds theta."""
+    world_change: tuple[str, ...] = ()
+    """TICK:MAP, may be repeated: after TICK ticks every run's world becomes MAP (a shipped
+    map name or a map file; each of the same size, every agent's start and goal free). The
+    learned models are not told. For learners that never imagine a tick is one real step of
+    each agent."""
+    real_steps: int | None = None
+    """A budget of real steps per agent in place of --trials: each agent's run ends after N
+    real steps; after a goal it starts a new trial at its start, and the trial the budget
+    cuts is recorded as not reaching the goal."""
     share_every: int = 1
     """K: ticks between the exchanges of a group's model. An agent's own real
     observations enter its view at once, the other members' at the next exchange, every K
@@ -410,8 +427,29 @@ class ResolvedConfig(TrainConfig):
             [
                 (0 < self.alpha <= 1, f"--alpha {self.alpha}: must be in (0, 1]"),
                 (self.planning_steps >= 0, f"--planning-steps {self.planning_steps}: must be >= 0"),
+                (
+                    math.isfinite(self.theta) and self.theta >= 0,
+                    f"--theta {self.theta}: must be a finite number >= 0",
+                ),
             ]
         )
+        kappa = self.kappa if self.kappa is not None else info.default_kappa
+        raise_failed(
+            [
+                (
+                    math.isfinite(kappa) and kappa >= 0,
+                    f"--kappa {kappa}: must be a finite number >= 0",
+                ),
+                (
+                    kappa == 0 or info.takes_kappa,
+                    f"--kappa {kappa} --learner {self.learner}: the exploration bonus is on "
+                    "a model's planning reward; use --learner "
+                    + " or ".join(k for k in registry.selectable()
+                                  if registry.info_of(k).takes_kappa),  # fmt: skip
+                ),
+            ]
+        )
+        object.__setattr__(self, "kappa", float(kappa))
         object.__setattr__(self, "specs", specs)
         object.__setattr__(self, "group_ids", group_ids)
 
@@ -567,7 +605,20 @@ def config_dict(cfg: TrainConfig) -> dict:
         out["dqn"]["hidden"] = list(cfg.dqn.hidden)
     else:  # the other learners ignore them
         del out["dqn"]
+    # Settings that are off say nothing, so that folders made before they existed still
+    # hold their config exactly.
+    for name, off in OFF_SETTINGS.items():
+        if out[name] in off:
+            del out[name]
+    if not registry.info(cfg).takes_theta:
+        del out["theta"]
+    if cfg.world_change:
+        out["world_change"] = list(cfg.world_change)
     return out
+
+
+OFF_SETTINGS = {"kappa": (None, 0.0), "world_change": ((),), "real_steps": (None,)}
+"""Fields that config.json leaves out when they are off (their defaults fill them back)."""
 
 
 def config_from_dict(data: dict) -> TrainConfig:
@@ -575,6 +626,7 @@ def config_from_dict(data: dict) -> TrainConfig:
     kwargs = {k: v for k, v in data.items() if k in fields}
     kwargs["snapshot_trials"] = tuple(kwargs.get("snapshot_trials", ()))
     kwargs["q_snapshot_trials"] = tuple(kwargs.get("q_snapshot_trials", ()))
+    kwargs["world_change"] = tuple(kwargs.get("world_change", ()))
     if isinstance(kwargs.get("dqn"), dict):
         net = {f.name for f in dataclasses.fields(DQNSettings)}
         settings = {k: v for k, v in kwargs["dqn"].items() if k in net}

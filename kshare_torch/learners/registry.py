@@ -59,6 +59,12 @@ class LearnerInfo:
     """The TrainConfig field that holds its own settings (validated with the config)."""
     label: str = ""
     """Suffix of a case's run-folder label (`case6-dqn`)."""
+    takes_kappa: bool = False
+    """`--kappa` (an exploration bonus on the planning reward) applies to it."""
+    default_kappa: float = 0.0
+    """Its `--kappa` when none is given."""
+    takes_theta: bool = False
+    """`--theta` (prioritized sweeping's queue threshold) applies to it."""
 
 
 REGISTRY: dict[str, LearnerInfo] = {
