@@ -23,6 +23,10 @@ AGENT_SETS: dict[str, tuple[AgentSpec, ...]] = {
     "case7": (((2, 2), (22, 22)), ((2, 2), (22, 22))),
     "case8": (((2, 2), (22, 22)), ((22, 22), (2, 2))),
     "case9": TABLE1[:4],
+    # Sutton & Barto (2nd ed.), chapter 8: one agent, S to G (envs/maps.py names the maps).
+    "dyna_maze": (((0, 3), (8, 5)),),
+    "blocking": (((3, 0), (8, 5)),),
+    "shortcut": (((3, 0), (8, 5)),),
 }
 
 

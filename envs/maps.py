@@ -18,6 +18,12 @@ Shipped maps (``envs/maps/*.txt``):
   by value iteration on the true MDP.
 - ``maze9``: a 9 x 9 maze with walls and one puddle, for tests of walls; `MAZE9_AGENTS` gives
   agents for it.
+- Sutton & Barto's chapter 8 mazes (2nd ed.), 9 x 6, run with ``--slip 0``: ``dyna_maze``
+  (Figure 8.2, agents ``dyna_maze``), ``blocking_before`` and ``blocking_after`` (Figure 8.4,
+  agents ``blocking``), ``shortcut_before`` and ``shortcut_after`` (Figure 8.5, agents
+  ``shortcut``): the book's walls, start S and goal G, with the book's row 0 as the top line.
+  The world pays 200 at the goal where the book pays 1, so the book's kappa is 200 times
+  smaller than the same bonus here.
 """
 
 from __future__ import annotations
@@ -102,6 +108,42 @@ def reachable(world: World, start: int) -> np.ndarray:
                 seen[t] = True
                 queue.append(int(t))
     return seen
+
+
+def shortest_steps(world: World, start: int, goal: int) -> int | None:
+    """The fewest moves from `start` to `goal` (None: unreachable). Every step of the world,
+    slipped or not, is one move, so no trial from start to goal is shorter."""
+    nxt = world.next_state.cpu().numpy()
+    dist = {start: 0}
+    queue = deque([start])
+    while queue:
+        s = queue.popleft()
+        if s == goal:
+            return dist[s]
+        for t in nxt[s]:
+            if int(t) not in dist:
+                dist[int(t)] = dist[s] + 1
+                queue.append(int(t))
+    return None
+
+
+def check_changed_map(
+    world: World, base: World, agents: Sequence[tuple[tuple[int, int], tuple[int, int]]]
+) -> None:
+    """Raise MapError unless `world` can replace `base` in a run (`--world-change`): the same
+    size, and every agent's start and goal a free cell in it."""
+    if (world.width, world.height) != (base.width, base.height):
+        raise MapError(
+            f"map {world.name!r} is {world.width} x {world.height}, map {base.name!r} "
+            f"{base.width} x {base.height}: the maps of a run must be the same size"
+        )
+    cells = world.cells.cpu().numpy()
+    for number, (start, goal) in enumerate(agents, start=1):
+        for what, (x, y) in (("start", start), ("goal", goal)):
+            if cells[world.state(x, y)] != FREE:
+                raise MapError(
+                    f"agent {number}: {what} ({x}, {y}) is not a free cell of map {world.name!r}"
+                )
 
 
 def validate_agents(

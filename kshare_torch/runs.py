@@ -138,7 +138,9 @@ def load_run(path: str | Path) -> Run:
     if absent:
         raise RunFolderError(f"{path / 'trials.csv'}: missing columns {absent}")
     expected = config["runs"] * len(config["agents"]) * config["trials"]
-    if len(trials) != expected:
+    # With a budget of real steps, agents make different numbers of trials (at most trials).
+    ragged = config.get("real_steps") is not None
+    if len(trials) > expected if ragged else len(trials) != expected:
         raise RunFolderError(
             f"{path / 'trials.csv'}: {len(trials)} rows, expected {expected} "
             "(runs x agents x trials); the file is truncated"

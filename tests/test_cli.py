@@ -110,6 +110,23 @@ def test_same_seed_gives_byte_identical_trials_csv(tmp_path):
         (["--out", "/proc/kshare/run"], "cannot create"),
         (["--case", "2", "--learner", "dqn"], "--case 2 --learner dqn: Dyna-Q has no DQN variant"),
         (["--learner", "dqn", "--dqn.lr", "0"], "--dqn.lr 0.0: must be > 0"),
+        (["--world-change", "blocking_after"], "write TICK:MAP"),
+        (["--world-change", "0:puddle25"], "the tick must be at least 1"),
+        (["--world-change", "9:puddle25", "--world-change", "5:puddle25"], "ticks must increase"),
+        (["--world-change", "5:maze9"], "the maps of a run must be the same size"),
+        (["--world-change", "5:nosuchmap"], "nosuchmap"),
+        (
+            [
+                "--map",
+                "blocking_after",
+                "--agents",
+                "0,2:8,5",
+                "--world-change",
+                "5:blocking_before",
+            ],
+            "start (0, 2) is not a free cell",
+        ),  # fmt: skip
+        (["--real-steps", "0"], "--real-steps 0: must be a whole number >= 1"),
     ],
 )
 def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args, message):

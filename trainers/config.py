@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
+import tyro
 
 import kshare_torch
 from envs.agents import AgentSpec, parse_agents
@@ -236,7 +237,7 @@ class TrainConfig:
     theta: float = 1e-4
     """Prioritized sweeping's threshold: a pair enters the queue when its priority
     |target - Q(s, a)| exceeds theta."""
-    world_change: tuple[str, ...] = ()
+    world_change: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """TICK:MAP, may be repeated: after TICK ticks every run's world becomes MAP (a shipped
     map name or a map file; each of the same size, every agent's start and goal free). The
     learned models are not told. For learners that never imagine a tick is one real step of
@@ -349,6 +350,8 @@ class ResolvedConfig(TrainConfig):
     """The agents' (start, goal) cells, parsed from `agents`."""
     group_ids: tuple[int, ...] = field(init=False, repr=False, compare=False)
     """Each agent's 0-based sharing group, parsed from `groups`."""
+    world_changes: tuple[tuple[int, str], ...] = field(init=False, repr=False, compare=False)
+    """(tick, map) of each `world_change`, parsed, in tick order."""
 
     def __post_init__(self) -> None:
         if self.backup not in ("sample", "expected"):
@@ -444,14 +447,54 @@ class ResolvedConfig(TrainConfig):
                     kappa == 0 or info.takes_kappa,
                     f"--kappa {kappa} --learner {self.learner}: the exploration bonus is on "
                     "a model's planning reward; use --learner "
-                    + " or ".join(k for k in registry.selectable()
-                                  if registry.info_of(k).takes_kappa),  # fmt: skip
+                    + " or ".join(
+                        k for k in registry.selectable() if registry.info_of(k).takes_kappa
+                    ),  # fmt: skip
                 ),
             ]
         )
         object.__setattr__(self, "kappa", float(kappa))
         object.__setattr__(self, "specs", specs)
         object.__setattr__(self, "group_ids", group_ids)
+        object.__setattr__(self, "world_changes", parse_world_changes(self.world_change))
+        if self.world_changes or self.real_steps is not None:
+            self._check_worlds()
+
+    def _check_worlds(self) -> None:
+        """The maps of `world_change` fit the run's, and with a real-step budget `trials`
+        becomes the most trials that budget allows (what the trial records are sized to)."""
+        from envs.maps import MapError, check_changed_map, load_map, shortest_steps
+
+        try:
+            base = load_map(self.map, slip=self.slip)
+            worlds = [base]
+            for _tick, name in self.world_changes:
+                worlds.append(load_map(name, slip=self.slip))
+                check_changed_map(worlds[-1], base, self.specs)
+        except MapError as err:
+            raise ConfigError(f"--world-change: {err}") from None
+        if self.real_steps is None:
+            return
+        if (
+            isinstance(self.real_steps, bool)
+            or not isinstance(self.real_steps, int)
+            or (self.real_steps < 1)
+        ):
+            raise ConfigError(f"--real-steps {self.real_steps}: must be a whole number >= 1")
+        # A trial takes at least the fewest moves to its goal in some map in force (or the
+        # step cap), and at most one trial spans each change.
+        fewest = [
+            d
+            for w in worlds
+            for start, goal in self.specs
+            if (d := shortest_steps(w, w.state(*start), w.state(*goal))) is not None
+        ]
+        shortest = max(1, min(min(fewest, default=1), self.step_cap))
+        trials = self.real_steps // shortest + 1 + len(self.world_changes)
+        if trials != self.trials:
+            if self.snapshot_trials == default_snapshots(self.trials):
+                object.__setattr__(self, "snapshot_trials", default_snapshots(trials))
+            object.__setattr__(self, "trials", trials)
 
     def _engine(self) -> str:
         """The engine that runs: `auto` is the fused engine wherever it runs the config
@@ -550,6 +593,28 @@ def check_shared_fields(cfg, p_note: str) -> tuple[tuple[AgentSpec, ...], tuple[
     except ValueError as err:
         raise ConfigError(f"--agents: {err}") from None
     return agents, tuple(parse_groups(cfg.groups, len(agents)))
+
+
+def parse_world_changes(entries: tuple[str, ...]) -> tuple[tuple[int, str], ...]:
+    """(tick, map) pairs from `--world-change TICK:MAP` entries; ConfigError (one line) for a
+    malformed entry, a tick below 1 or ticks out of order."""
+    out = []
+    for entry in entries:
+        tick, sep, name = str(entry).partition(":")
+        try:
+            number = int(tick)
+        except ValueError:
+            number = None
+        if not sep or not name or number is None:
+            raise ConfigError(f"--world-change {entry!r}: write TICK:MAP, e.g. 1000:blocking_after")
+        if number < 1:
+            raise ConfigError(f"--world-change {entry!r}: the tick must be at least 1")
+        if out and number <= out[-1][0]:
+            raise ConfigError(
+                f"--world-change {entry!r}: ticks must increase ({out[-1][0]} comes before it)"
+            )
+        out.append((number, name))
+    return tuple(out)
 
 
 def default_snapshots(trials: int) -> tuple[int, ...]:

@@ -88,6 +88,7 @@ ROW_KEYS = (
     "trial_mode",
     "horizon",
     "budget",
+    "real_budget",
     "uses_model",
     "run",
     "agent",
@@ -109,6 +110,9 @@ ROW_KEYS = (
     "visit_base",
 )
 """The engine's per-row vectors in `state` (the learner may add its own)."""
+
+NO_BUDGET = 2**62
+"""`real_budget` of a row whose run ends after its trials (no real-step budget)."""
 
 SYNC_EVERY = 256
 """Ticks between syncs of `run` (progress, checkpoints, compaction); the fused engine calls
@@ -164,9 +168,14 @@ class Batch:
         self.cfg = base
         self.device = dev = torch.device(base.device)
         self.world = world or load_map(base.map, slip=base.slip, device=dev)
+        self.worlds = ((0, self.world),) + tuple(
+            (tick, load_map(name, slip=base.slip, device=dev)) for tick, name in base.world_changes
+        )
+        """(tick, World): the world in force from each tick on (`--world-change`); the first is
+        `world`, whose size and walls the tables and the coverage are measured by."""
         S = self.world.n_states
         keys = ("start", "goal", "group", "run", "agent", "p", "trial_mode", "horizon")
-        rows: dict[str, list] = {k: [] for k in (*keys, "budget", "uses_model")}
+        rows: dict[str, list] = {k: [] for k in (*keys, "budget", "real_budget", "uses_model")}
         snaps = []
         self.members: list[Member] = []
         n_rows, n_groups = 0, 0
@@ -191,6 +200,8 @@ class Batch:
                     rows["trial_mode"].append(cfg.mode == "trial")
                     rows["horizon"].append(cfg.horizon if cfg.mode == "step" else cfg.step_cap)
                     rows["budget"].append(cfg.trials)
+                    rows["real_budget"].append(NO_BUDGET if cfg.real_steps is None
+                                               else cfg.real_steps)  # fmt: skip
                     rows["uses_model"].append(imagines)
                     snaps.append(list(cfg.snapshot_trials))
             size = cfg.runs * len(agents)
@@ -359,10 +370,20 @@ class Batch:
 
     # --- one tick -------------------------------------------------------------------------
 
+    def world_index(self, tick: int) -> int:
+        """The entry of `worlds` in force once `tick` ticks are done."""
+        return sum(1 for t, _ in self.worlds[1:] if tick >= t)
+
+    def next_change(self, tick: int) -> int | None:
+        """The first tick after `tick` at which the world changes (None: it never does)."""
+        return next((t for t, _ in self.worlds[1:] if t > tick), None)
+
     def world_step(self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor):
-        """The real step of every row: the world's kernel. A subclass may route it elsewhere
-        (the benchmark drives it through PuddleWorldEnv.step to time the TorchRL path)."""
-        return transition(self.world, s, a, self.state["goal"], u)
+        """The real step of every row: the world's kernel, on the map in force. A subclass may
+        route it elsewhere (the benchmark drives it through PuddleWorldEnv.step to time the
+        TorchRL path)."""
+        world = self.worlds[self.world_index(self.tick - 1)][1]
+        return transition(world, s, a, self.state["goal"], u)
 
     def _uniforms(self) -> torch.Tensor:
         """[n, P] this tick's uniforms, sliced from a block of U_BLOCK ticks drawn at once.
@@ -457,7 +478,9 @@ class Batch:
         acc[:, PUDDLE_HITS] += real_act & (rewards[:, _PUDDLE] != 0)
         acc[:, REACHED_GOAL] = term
         acc[:, COVERAGE] = learner.coverage(st)
-        ended = real_act & (term | (acc[:, STEPS] >= cfg.step_cap))
+        ended = real_act & (
+            term | (acc[:, STEPS] >= cfg.step_cap) | (st["real_steps"] >= st["real_budget"])
+        )
         # Every row writes its record; rows whose trial goes on write to the dummy column.
         row_trials, trials_done = st["row_trials"], st["trials_done"]
         self.metrics.view(-1, len(METRICS)).index_copy_(
@@ -472,7 +495,7 @@ class Batch:
             # real w.p. p.
             new_trial = trial_mode & (ended | (imag & rollout_end))
             st["trial_real"] = torch.where(new_trial, choice, st["trial_real"])
-        active = trials_done < st["budget"]
+        active = (trials_done < st["budget"]) & (st["real_steps"] < st["real_budget"])
         st["active"] = active
         learner.after_tick(st, step, ended, self.tick)
 
@@ -583,6 +606,10 @@ class Batch:
         }
         for i, name in enumerate(METRICS):
             cols[name] = rec[..., i]
+        if cfg.real_steps is not None:  # budgets of real steps: each agent's trials, as many
+            done = st["trials_done"][rows].cpu()
+            keep = cols["trial"] < done[:, None]
+            cols = {k: v[keep] for k, v in cols.items()}
         visits = self.visits[:-1].view(self.n_rows, self.n_bands, S)[rows].cpu()
         n_snap = len(cfg.snapshot_trials)
         learnt = self.learner.export(m, st)

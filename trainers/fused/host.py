@@ -115,6 +115,7 @@ class FusedEngine:
             v(st["trial_mode"]),
             v(st["horizon"]),
             v(st["budget"]),
+            v(st["real_budget"]),
             v(batch.visit_bases),
             v(batch.streams.purpose_key),
         )
@@ -135,7 +136,8 @@ class FusedEngine:
         cfg = batch.cfg
         eps = np.float32(cfg.epsilon)
         self.C = Constants(batch.n_states, batch.max_trials + 1, cfg.step_cap, eps)
-        self.W = kernel_tables(batch.world)
+        self.world_tables = [kernel_tables(w) for _, w in batch.worlds]
+        self.W = self.world_tables[batch.world_index(batch.tick)]
         self.L = learner.kernel_tables(st, batch.tick)
         self._coverage = self.X.metrics[:, :, COVERAGE]
         n_blocks = len(self.block_rows)
@@ -200,7 +202,12 @@ class FusedEngine:
         start, end, last_any = b.tick, b.tick + n_ticks, b.tick
         while b.tick < end:
             tick0, was = b.tick, active.copy()
-            last = self._kernel(self.batch.learner.kernel_ticks(tick0, end - tick0))
+            n = self.batch.learner.kernel_ticks(tick0, end - tick0)
+            change = b.next_change(tick0)  # a call runs on one map (`--world-change`)
+            if change is not None:
+                n = min(n, change - tick0)
+            self.W = self.world_tables[b.world_index(tick0)]
+            last = self._kernel(n)
             last_max = int(last.max())
             last_any = max(last_any, last_max)
             stop = None

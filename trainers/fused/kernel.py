@@ -56,6 +56,7 @@ class Rows(NamedTuple):
     trial_mode: np.ndarray
     horizon: np.ndarray
     budget: np.ndarray
+    real_budget: np.ndarray
     visit_bases: np.ndarray
     """[N * (T + 1)] `Batch.visit_bases`: a row's visit counts for its trial count's band."""
     purpose_key: np.ndarray
@@ -95,7 +96,7 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
     none did). block, q4 and the rest: scratch (`run_blocks` allocates it: this loop counts
     no references, which would cost a count per array read out of a tuple)."""
     S, T1, step_cap, eps0 = C.n_states, C.T1, C.step_cap, C.epsilon
-    key, start, goal, p, trial_mode, horizon, budget, visit_bases, purpose_key = R
+    key, start, goal, p, trial_mode, horizon, budget, real_budget, visit_bases, purpose_key = R
     s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps = X[:9]
     known_goal, metrics, visits = X[9:]
     dreams = imagines(L)  # a constant of the learner: the imaginary branch compiles away
@@ -168,7 +169,7 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
                 acc[n, RETURN] += reward
                 if r_puddle != 0:
                     acc[n, PUDDLE_HITS] += 1.0
-                if stop or acc[n, STEPS] >= step_cap:
+                if stop or acc[n, STEPS] >= step_cap or real_steps[n] >= real_budget[n]:
                     ended[i] = True
                     ended_term[i] = stop
                     new_trial_choice[i] = choice
@@ -210,7 +211,7 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
             s[n] = start[n]
             if dreams and trial_mode[n]:
                 trial_real[n] = new_trial_choice[i]
-            active[n] = trials_done[n] < budget[n]
+            active[n] = trials_done[n] < budget[n] and real_steps[n] < real_budget[n]
     return last
 
 
