@@ -25,6 +25,8 @@ AGENT_SETS: dict[str, tuple[AgentSpec, ...]] = {
     "case9": TABLE1[:4],
     # Sutton & Barto (2nd ed.), chapter 8: one agent, S to G (envs/maps.py names the maps).
     "dyna_maze": (((0, 3), (8, 5)),),
+    "dyna_maze_x2": (((0, 7), (16, 11)),),  # envs.maps.scaled_cell of S and G
+    "dyna_maze_x3": (((0, 11), (24, 17)),),
     "blocking": (((3, 0), (8, 5)),),
     "shortcut": (((3, 0), (8, 5)),),
 }

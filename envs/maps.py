@@ -21,7 +21,9 @@ Shipped maps (``envs/maps/*.txt``):
 - Sutton & Barto's chapter 8 mazes (2nd ed.), 9 x 6, run with ``--slip 0``: ``dyna_maze``
   (Figure 8.2, agents ``dyna_maze``), ``blocking_before`` and ``blocking_after`` (Figure 8.4,
   agents ``blocking``), ``shortcut_before`` and ``shortcut_after`` (Figure 8.5, agents
-  ``shortcut``): the book's walls, start S and goal G, with the book's row 0 as the top line.
+  ``shortcut``): the book's walls, start S and goal G, with the book's row 0 as the top line;
+  ``dyna_maze_x2`` and ``dyna_maze_x3`` (Example 8.4: `scaled_cells`, agents of the same
+  names).
   The world pays 200 at the goal where the book pays 1, so the book's kappa is 200 times
   smaller than the same bonus here.
 """
@@ -108,6 +110,19 @@ def reachable(world: World, start: int) -> np.ndarray:
                 seen[t] = True
                 queue.append(int(t))
     return seen
+
+
+def scaled_cells(cells: np.ndarray, factor: int) -> np.ndarray:
+    """A map at `factor` times the resolution: each cell becomes a factor x factor block (the
+    book's larger Dyna mazes of Example 8.4, shipped as ``dyna_maze_x2`` and ``_x3``)."""
+    return np.kron(cells, np.ones((factor, factor), dtype=cells.dtype))
+
+
+def scaled_cell(x: int, y: int, height: int, factor: int) -> tuple[int, int]:
+    """Where cell (x, y) of a map `height` cells high lies at `factor` times the resolution:
+    the block's top-left cell, as the book scales S and G (its rows count from the top)."""
+    row = height - 1 - y  # the book's row, from the top
+    return x * factor, height * factor - 1 - row * factor
 
 
 def shortest_steps(world: World, start: int, goal: int) -> int | None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from envs.agents import AGENT_SETS
-from envs.maps import load_map, shortest_steps
+from envs.maps import MAP_DIR, load_map, parse_map, scaled_cell, scaled_cells, shortest_steps
 from kshare_torch.runs import load_run
 from trainers.config import TrainConfig
 from trainers.engine import Batch
@@ -114,3 +114,17 @@ def test_the_books_mazes_have_its_shortest_paths(maps, agents, fewest):
         world = load_map(name, slip=0.0)
         assert (world.width, world.height) == (9, 6)
         assert shortest_steps(world, world.state(*start), world.state(*goal)) == steps
+
+
+@pytest.mark.parametrize("factor", [2, 3])
+def test_the_larger_dyna_mazes_are_the_maze_at_a_finer_resolution(factor):
+    base = parse_map((MAP_DIR / "dyna_maze.txt").read_text())
+    name = f"dyna_maze_x{factor}"
+    assert np.array_equal(
+        parse_map((MAP_DIR / f"{name}.txt").read_text()), scaled_cells(base, factor)
+    )
+    ((start, goal),) = AGENT_SETS["dyna_maze"]
+    assert AGENT_SETS[name] == ((scaled_cell(*start, 6, factor), scaled_cell(*goal, 6, factor)),)
+    world = load_map(name, slip=0.0)
+    ((s, g),) = AGENT_SETS[name]
+    assert shortest_steps(world, world.state(*s), world.state(*g)) >= 14 * factor

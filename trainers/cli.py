@@ -1,4 +1,4 @@
-"""The `kshare` command: run, reproduce, sweep, share-delay, report, map, bench, dqn,
+"""The `kshare` command: run, reproduce, sweep, share-delay, chapter8, report, map, bench, dqn,
 dqn-experiment, and rank (one rank of a torchrun job). Flags come from the dataclasses.
 
     torchrun --nproc-per-node N -m trainers.cli rank <kshare run flags> --out DIR
@@ -23,6 +23,7 @@ from kshare_torch.runs import RunFolderError
 from trainers.config import ConfigError, LearnerName, TrainConfig
 from trainers.distributed import RankFailed, torchrun_rank
 from trainers.run import Interrupted, resume, train
+from trainers.studies.chapter8 import Chapter8Job, chapter8
 from trainers.studies.dqn_experiment import dqn_experiment
 from trainers.studies.reproduce import ReproduceConfig, reproduce
 from trainers.studies.share_delay import SHARE_DELAY_CASES, SHARE_DELAY_PERIODS, share_delay
@@ -181,6 +182,45 @@ class ShareDelayCommand:
 
 
 @dataclass(frozen=True)
+class Chapter8Command:
+    """Sutton & Barto's chapter 8 on their mazes: Figure 8.2 (Dyna-Q, n = 0, 5, 50), 8.4 and
+    8.5 (Dyna-Q against Dyna-Q+ on the blocking and shortcut mazes) and Example 8.4
+    (prioritized sweeping against Dyna-Q); writes run folders, figures and CHAPTER8.md
+    (trainers/studies/chapter8.py)."""
+
+    out: Path = Path("results-chapter8")
+    """The study's folder."""
+    runs: int = 20
+    """Independent runs per arm."""
+    episodes: int = 50
+    """Episodes of Figure 8.2 and of Example 8.4."""
+    seed: int = 0
+    """Seed of the random streams (run r of every arm shares its streams)."""
+    engine: str = "auto"
+    """auto, torch or fused (see kshare run --help)."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    workers: int = 0
+    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
+    force: bool = False
+    """Retrain every folder, even those that are complete."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def execute(self) -> None:
+        if self.runs < 2 or self.episodes < 2:
+            raise ConfigError(
+                f"--runs {self.runs} --episodes {self.episodes}: the bands need at least 2 "
+                "runs, Figure 8.2 at least 2 episodes"
+            )
+        job = Chapter8Job(self.runs, self.seed, self.episodes, self.engine, self.device,
+                          self.force, self.progress)  # fmt: skip
+        path, lines = chapter8(job, self.out, self.workers)
+        print("\n".join(lines))
+        print(f"chapter 8: {path}")
+
+
+@dataclass(frozen=True)
 class ReportCommand:
     """Rebuild the figures and REPORT.md of a results folder without training."""
 
@@ -323,6 +363,7 @@ COMMANDS = {
     "reproduce": ReproduceCommand,
     "sweep": SweepCommand,
     "share-delay": ShareDelayCommand,
+    "chapter8": Chapter8Command,
     "report": ReportCommand,
     "map": MapCommand,
     "bench": BenchCommand,

@@ -45,6 +45,16 @@ DQN_JSON = "dqn_experiment.json"
 SMALL_MAP_FILE = "small11.txt"
 """The file under which the DQN experiment writes its small world into its folder."""
 
+CHAPTER8_MD = "CHAPTER8.md"
+CHAPTER8_JSON = "chapter8.json"
+"""`kshare chapter8 --out DIR` writes these beside its run folders, and its figures:"""
+CHAPTER8_FIGURES = {
+    "fig8_2": "fig8_2_steps_per_episode",
+    "fig8_4": "fig8_4_blocking_maze",
+    "fig8_5": "fig8_5_shortcut_maze",
+    "ex8_4": "ex8_4_updates_until_optimal",
+}
+
 # The figures' file stems (the files are <stem>.png, under FIGURE_DIR in a results folder).
 FIG2_MAP = "fig2_map"
 FIG4_GAIN = "fig4_gain_cases_1_3"

@@ -1,0 +1,172 @@
+"""CHAPTER8.md and its figures: the chapter 8 study's run folders (trainers/studies/chapter8.py)
+read as Sutton & Barto's Figures 8.2, 8.4, 8.5 and Example 8.4, with 95% bands over runs.
+
+The numbers are `kshare_torch.analysis.chapter8`'s; the intervals are percentile bootstraps
+over runs (`analysis.stats`), and run i of every arm shares its random streams, so the
+differences are paired by run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from envs.agents import AGENT_SETS
+from envs.maps import load_map, shortest_steps
+from kshare_torch.analysis import chapter8 as numbers
+from kshare_torch.analysis import stats
+from kshare_torch.report import layout
+from kshare_torch.report import markdown as md
+from kshare_torch.runs import load_run
+
+LEARNER_WORDS = {"dyna": "Dyna-Q", "dyna-plus": "Dyna-Q+", "prioritized": "prioritized sweeping"}
+CHANGES = {"fig8_4": ("blocking", 1000, 3000), "fig8_5": ("shortcut", 3000, 6000)}
+"""Figure -> (maze, the step of the change, the real-step budget), as the study runs them."""
+
+
+def _maze(name: str):
+    """(world, start, goal, fewest moves) of a shipped maze and its agent set."""
+    world = load_map(name if name != "blocking" and name != "shortcut" else f"{name}_before",
+                     slip=0.0)  # fmt: skip
+    ((start, goal),) = AGENT_SETS[name]
+    s, g = world.state(*start), world.state(*goal)
+    return world, s, g, shortest_steps(world, s, g)
+
+
+def chapter8_numbers(root: Path) -> dict:
+    """Every number of the report from the run folders under root: curves and per-run values."""
+    out: dict = {"fig8_2": {}, "fig8_4": {}, "fig8_5": {}, "ex8_4": {}}
+    for n in (0, 5, 50):
+        out["fig8_2"][n] = numbers.steps_per_episode(load_run(root / f"fig8_2/n{n}").trials)
+    for fig, (_, _, steps) in CHANGES.items():
+        for learner in ("dyna", "dyna-plus"):
+            trials = load_run(root / f"{fig}/{learner}").trials
+            out[fig][learner] = numbers.cumulative_goals(trials, steps)
+    for factor in (1, 2, 3):
+        maze = "dyna_maze" if factor == 1 else f"dyna_maze_x{factor}"
+        world, s, g, fewest = _maze(maze)
+        size = int((~world.is_wall).sum())
+        for learner in ("dyna", "prioritized"):
+            run = load_run(root / f"ex8_4/x{factor}/{learner}")
+            q_at = run.final["q_at"][:, 0].numpy()
+            updates, censored = numbers.updates_until_optimal(
+                run.trials, q_at, run.final["q_snapshot_trials"], world, s, g, fewest,
+                real_updates=learner == "dyna",
+            )  # fmt: skip
+            out["ex8_4"][(size, learner)] = (updates, censored)
+    return out
+
+
+def save_figures(nums: dict, out_dir: Path, dpi: int = 110) -> dict[str, Path]:
+    """The study's four figures into out_dir; stem -> path."""
+    from kshare_torch.report import figures  # matplotlib loads only when figures are drawn
+
+    plt = figures.plt
+    paths = {}
+    stems = layout.CHAPTER8_FIGURES
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for n, curves in nums["fig8_2"].items():
+        episodes = np.arange(1, curves.shape[1] + 1)
+        figures._band(ax, episodes[1:], curves[:, 1:], f"{n} planning steps")
+    ax.set(xlabel="episode", ylabel="steps per episode", ylim=(0, 800),
+           title="Figure 8.2: Dyna-Q on the Dyna maze")  # fmt: skip
+    ax.legend()
+    fig.tight_layout()
+    paths[stems["fig8_2"]] = figures.save(fig, out_dir / layout.png(stems["fig8_2"]), dpi)
+
+    for key, title in (("fig8_4", "Figure 8.4: the blocking maze"),
+                       ("fig8_5", "Figure 8.5: the shortcut maze")):  # fmt: skip
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        _, change, steps = CHANGES[key]
+        for learner, curves in nums[key].items():
+            figures._band(ax, np.arange(steps + 1), curves, LEARNER_WORDS[learner])
+        ax.axvline(change, color="grey", lw=0.8, ls="--")
+        ax.set(xlabel="time steps", ylabel="cumulative reward (goals)", title=title)
+        ax.legend()
+        fig.tight_layout()
+        paths[stems[key]] = figures.save(fig, out_dir / layout.png(stems[key]), dpi)
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for learner in ("dyna", "prioritized"):
+        sizes = sorted(s for s, lr in nums["ex8_4"] if lr == learner)
+        est = [stats.bootstrap_ci(nums["ex8_4"][(s, learner)][0]) for s in sizes]
+        mean = np.array([e[0] for e in est])
+        err = np.array([[e[0] - e[1] for e in est], [e[2] - e[0] for e in est]])
+        ax.errorbar(sizes, mean, yerr=err, marker="o", capsize=3, label=LEARNER_WORDS[learner])
+    ax.set(xscale="log", yscale="log", xlabel="free states", ylabel="updates until optimal",
+           title="Example 8.4: prioritized sweeping against Dyna-Q")  # fmt: skip
+    ax.legend()
+    fig.tight_layout()
+    paths[stems["ex8_4"]] = figures.save(fig, out_dir / layout.png(stems["ex8_4"]), dpi)
+    return paths
+
+
+def chapter8_reading(nums: dict) -> list[str]:
+    """One line per comparison the book's figures make, computed from the runs."""
+    lines = []
+    c = nums["fig8_2"]
+    lines.append(
+        "Figure 8.2: steps in episode 2 for n = 0, 5, 50: "
+        + ", ".join(md.boot(c[n][:, 1], 0) for n in (0, 5, 50))
+        + "; mean steps per episode over the last 10: "
+        + ", ".join(md.boot(c[n][:, -10:].mean(1), 1) for n in (0, 5, 50))
+        + f" (the shortest path is {_maze('dyna_maze')[3]})."
+    )
+    for key in ("fig8_4", "fig8_5"):
+        _, change, steps = CHANGES[key]
+        after = {lr: v[:, steps] - v[:, change] for lr, v in nums[key].items()}
+        diff = stats.bootstrap_diff_ci(after["dyna-plus"], after["dyna"])
+        lines.append(
+            f"Figure {key[3]}.{key[5]}: goals in the {steps - change} steps after the change, "
+            f"Dyna-Q {md.boot(after['dyna'], 1)}, Dyna-Q+ {md.boot(after['dyna-plus'], 1)}; "
+            f"Dyna-Q+ minus Dyna-Q {md.ci(*diff, digits=1)} (paired by run); goals before it: "
+            + ", ".join(
+                f"{LEARNER_WORDS[lr]} {md.boot(v[:, change], 1)}" for lr, v in nums[key].items()
+            )  # fmt: skip
+            + "."
+        )
+    parts = []
+    for size in sorted({s for s, _ in nums["ex8_4"]}):
+        d, dc = nums["ex8_4"][(size, "dyna")]
+        p, pc = nums["ex8_4"][(size, "prioritized")]
+        ratio = stats.bootstrap_ci(np.log(d) - np.log(p))
+        parts.append(
+            f"{size} states: Dyna-Q {md.boot(d, 0)} ({int(dc.sum())} censored), prioritized "
+            f"{md.boot(p, 0)} ({int(pc.sum())} censored), ratio "
+            f"{md.ci(*np.exp(ratio), digits=2)}"
+        )
+    lines.append("Example 8.4, updates until the greedy path is optimal: " + "; ".join(parts) + ".")
+    return lines
+
+
+def write_chapter8(root: Path) -> tuple[Path, list[str]]:
+    """Figures and CHAPTER8.md of a chapter 8 study folder; returns (its path, the reading)."""
+    settings = json.loads((root / layout.CHAPTER8_JSON).read_text())
+    nums = chapter8_numbers(root)
+    figs = save_figures(nums, root)
+    lines = chapter8_reading(nums)
+    text = [
+        "# Sutton & Barto, chapter 8, with this library's learners",
+        "",
+        f"{settings['runs']} runs per arm, one agent per run, no slips, gamma 0.95, epsilon 0.1, "
+        "no step cap; the goal pays 200 where the book's pays 1, so the book's kappa is "
+        f"multiplied by {settings['kappa_scale']:g} (cumulative reward is counted in goals). "
+        "Bands and intervals: 95% percentile bootstrap over runs. Arms: "
+        + "; ".join(
+            f"`{k}` {v['learner']} alpha {v['alpha']} n {v['planning_steps']}"
+            + (f" kappa {v['kappa']:g}" if v["kappa"] else "")
+            for k, v in settings["folders"].items()
+        )  # fmt: skip
+        + ".",
+        "",
+        *[f"- {line}" for line in lines],
+        "",
+        *[md.image(stem, layout.png(stem)) for stem in figs],
+        "",
+    ]
+    path = root / layout.CHAPTER8_MD
+    path.write_text("\n".join(text), encoding="utf-8")
+    return path, lines
