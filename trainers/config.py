@@ -444,6 +444,13 @@ class ResolvedConfig(TrainConfig):
                     f"--kappa {kappa}: must be a finite number >= 0",
                 ),
                 (
+                    kappa == 0
+                    or info.takes_kappa
+                    or not registry.info_of(self.learner).takes_kappa,
+                    f"--kappa {kappa} --backup {self.backup}: the exploration bonus is on the "
+                    "sampled planning reward; use --backup sample",
+                ),
+                (
                     kappa == 0 or info.takes_kappa,
                     f"--kappa {kappa} --learner {self.learner}: the exploration bonus is on "
                     "a model's planning reward; use --learner "

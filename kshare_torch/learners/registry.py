@@ -75,7 +75,13 @@ REGISTRY: dict[str, LearnerInfo] = {
     "kshare": LearnerInfo(
         "kshare_torch.learners.kshare:KShare", "tabular", "the proposed method",
         lambda cfg: 1 / cfg.p, imagines=True, step_sizes=("constant", "visits"),
-        shares_late=True, distributable=True,
+        shares_late=True, distributable=True, takes_kappa=True,
+    ),
+    "kshare-bonus": LearnerInfo(
+        "kshare_torch.learners.bonus:BonusKShare", "kshare-bonus",
+        "the proposed method with an exploration bonus", lambda cfg: 1 / cfg.p,
+        imagines=True, selectable=False, step_sizes=("constant", "visits"), shares_late=True,
+        takes_kappa=True,
     ),
     "kshare-expected": LearnerInfo(
         "kshare_torch.learners.expected:ExpectedKShare", "expected",
@@ -104,12 +110,17 @@ REGISTRY: dict[str, LearnerInfo] = {
 
 READINGS = {("kshare", "expected"): "kshare-expected"}
 """(learner, --backup) pairs that name another registry entry."""
+BONUS_READINGS = {"kshare": "kshare-bonus"}
+"""Learners whose exploration bonus (`--kappa` > 0) is another registry entry."""
 
 
 def name_of(cfg) -> str:
     """The registry name of a config's learner: its `learner`, or the entry its reading of the
-    update names (`backup = "expected"`: kshare-expected)."""
-    return READINGS.get((cfg.learner, getattr(cfg, "backup", "sample")), cfg.learner)
+    update names (`backup = "expected"`: kshare-expected; `kappa > 0`: kshare-bonus)."""
+    name = READINGS.get((cfg.learner, getattr(cfg, "backup", "sample")), cfg.learner)
+    if (getattr(cfg, "kappa", None) or 0) > 0:
+        name = BONUS_READINGS.get(name, name)
+    return name
 
 
 def info(cfg) -> LearnerInfo:
