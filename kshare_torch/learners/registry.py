@@ -92,6 +92,10 @@ REGISTRY: dict[str, LearnerInfo] = {
         "kshare_torch.learners.dyna:DynaQ", "dyna", "Dyna-Q",
         lambda cfg: 1.0 + cfg.planning_steps / 4,
     ),
+    "dyna-plus": LearnerInfo(
+        "kshare_torch.learners.dyna_plus:DynaPlus", "dyna-plus", "Dyna-Q+",
+        lambda cfg: 1.0 + cfg.planning_steps / 4, takes_kappa=True, default_kappa=1e-3,
+    ),
     "dqn": LearnerInfo(
         "kshare_torch.learners.dqn:DQN", "dqn", "DQN", lambda cfg: 50.0 / cfg.p,
         imagines=True, modes=("step",), snapshots=False, models=("slot",), trains_alone=True,
