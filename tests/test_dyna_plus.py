@@ -86,7 +86,7 @@ def test_the_planning_reward_is_r_plus_kappa_sqrt_tau(kappa):
 
 def test_without_planning_it_is_dyna_q_byte_for_byte(tmp_path):
     # The bonus and the footnote act on planning only; coverage counts the pairs tried.
-    common = dict(MAZE, planning_steps=0, engine="torch", step_cap=150)
+    common = dict(MAZE, planning_steps=0, engine="torch", trials=1, step_cap=250)
     cfgs = [TrainConfig(learner="dyna", **common).resolved(),
             TrainConfig(learner="dyna-plus", kappa=0.5, **common).resolved()]  # fmt: skip
     outs = [tmp_path / "dyna", tmp_path / "plus"]
@@ -142,13 +142,17 @@ def test_it_learns_the_shortest_route_around_a_wall():
 
 
 def test_it_writes_byte_identical_files_on_both_engines(tmp_path):
-    # Alone in step mode; with groups in trial mode and Q snapshots. Dyna-style learners
-    # neither imagine nor share a model, so neither changes the trials (as for Dyna-Q).
-    names = ("step", "trial_groups")
+    # Alone in step mode; with groups in trial mode and Q snapshots (Dyna-style learners
+    # neither imagine nor share a model, so neither changes the trials, as for Dyna-Q); the
+    # blocking maze of Sutton & Barto's Figure 8.4, changed after 120 of 250 real steps.
+    names = ("step", "trial_groups", "blocking")
     base = {
         "step": TrainConfig(learner="dyna-plus", kappa=0.05, **MAZE),
         "trial_groups": TrainConfig(learner="dyna-plus", kappa=0.05, groups="1,3;2,4",
                                     mode="trial", q_snapshot_trials=(1,), **MAZE),
+        "blocking": TrainConfig(learner="dyna-plus", kappa=0.02, map="blocking_before",
+                                agents="blocking", slip=0.0, runs=2, real_steps=250,
+                                world_change=("120:blocking_after",), seed=1),
     }  # fmt: skip
     for engine in ("torch", "fused"):
         cfgs = [dataclasses.replace(base[n], engine=engine).resolved() for n in names]
@@ -157,7 +161,7 @@ def test_it_writes_byte_identical_files_on_both_engines(tmp_path):
         for file in ("trials.csv", "final.pt"):
             torch_file, fused_file = tmp_path / "torch" / n / file, tmp_path / "fused" / n / file
             assert torch_file.read_bytes() == fused_file.read_bytes(), f"{n}/{file}"
-    step, trial = (tmp_path / "fused" / n / "trials.csv" for n in names)
+    step, trial = (tmp_path / "fused" / n / "trials.csv" for n in names[:2])
     assert step.read_bytes() == trial.read_bytes()
     final = torch.load(tmp_path / "fused" / "step" / "final.pt")
     assert (final["model"]["n_visited"] > final["model"]["n_tried"]).all()
