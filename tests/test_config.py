@@ -40,7 +40,14 @@ def test_the_parsed_fields_stay_out_of_config_dict_repr_and_equality():
     cfg = TrainConfig(case=6, runs=2, trials=5).resolved()
     data = config_dict(cfg)
     assert "specs" not in data and "group_ids" not in data
-    assert list(data) == [f.name for f in dataclasses.fields(TrainConfig) if f.name != "dqn"]
+    # Every field, except the DQN learner's settings and the options that are off.
+    off = {"dqn", "kappa", "theta", "world_change", "real_steps"}
+    assert list(data) == [f.name for f in dataclasses.fields(TrainConfig) if f.name not in off]
+    changed = TrainConfig(case=6, kappa=0.2, world_change=("9:puddle25",), real_steps=50)
+    data = config_dict(changed.resolved())
+    assert (data["kappa"], data["world_change"], data["real_steps"]) == (0.2, ["9:puddle25"], 50)
+    assert config_from_dict(json.loads(json.dumps(data))).resolved() == changed.resolved()
+    data = config_dict(cfg)
     assert "specs=" not in repr(cfg)
     back = config_from_dict(json.loads(json.dumps(data))).resolved()
     assert back == cfg and hash(back) == hash(cfg) and back.group_ids == cfg.group_ids

@@ -54,6 +54,9 @@ def warm_up() -> float:
         TrainConfig(
             learner="expected-sarsa", groups="all", alpha_schedule="visits", share_every=7, **tiny
         ),
+        TrainConfig(learner="dyna-plus", **tiny),
+        TrainConfig(kappa=0.5, **share),
+        TrainConfig(kappa=0.5, share_every=7, **share),
     ]
     cfgs = [cfg.resolved() for cfg in tabular] + [dqn_config(**share), dqn_config(p=1.0, **share)]
     for cfg in cfgs:
