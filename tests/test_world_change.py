@@ -65,6 +65,21 @@ def test_the_world_in_force_is_the_one_the_schedule_names_even_after_a_resume(co
     assert [batch.next_change(t) for t in (0, 4, 8, 9)] == [4, 9, 9, None]
 
 
+def test_the_run_folder_says_where_each_agent_stood_when_the_world_changed(corridor, tmp_path):
+    cfg = corridor_config(corridor, world_change=(f"5:{corridor[1]}", f"4000:{corridor[0]}"),
+                          real_steps=20, runs=8).resolved()  # fmt: skip
+    train_many([cfg], [tmp_path / "run"], progress=False)
+    run = load_run(tmp_path / "run")
+    change = run.final["world_change"]
+    assert change["ticks"] == [5, 4000]
+    # Q-learning makes one real step per tick: 5 real steps at the first change; the runs
+    # ended (20 real steps) before the second one came: -1.
+    assert (change["real_steps"][..., 0] == 5).all() and (change["real_steps"][..., 1] == -1).all()
+    steps = run.trials.groupby("run").steps.apply(np.cumsum)
+    done_at_5 = run.trials.assign(before=steps.to_numpy() <= 5).groupby("run").before.sum()
+    assert change["trials_done"][:, 0, 0].tolist() == done_at_5.tolist()
+
+
 def test_a_budget_of_real_steps_ends_each_run_and_cuts_its_last_trial(corridor, tmp_path):
     cfg = corridor_config(corridor, real_steps=7, runs=32).resolved()
     assert cfg.trials == 7 // 2 + 1  # the fewest moves to the goal are 2

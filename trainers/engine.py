@@ -285,6 +285,11 @@ class Batch:
         """How this process's rows meet the others' (kshare_torch/model/exchange.py)."""
         self.retired = torch.zeros(3, dtype=torch.long, device=dev)
         self._u_block: tuple[int, torch.Tensor] | None = None
+        # Each row's trials done and real steps when the world changed (-1: not yet), so
+        # that a study can find the trials after a change (`note_changes`).
+        self.at_change = torch.full((n_rows, len(self.worlds) - 1, 2), -1, dtype=torch.long,
+                                    device=dev)  # fmt: skip
+        self._noted = 0
 
     # --- counters -------------------------------------------------------------------------
 
@@ -378,6 +383,16 @@ class Batch:
         """The first tick after `tick` at which the world changes (None: it never does)."""
         return next((t for t, _ in self.worlds[1:] if t > tick), None)
 
+    def note_changes(self) -> None:
+        """Record every row's trials done and real steps at each world change the batch's
+        tick has reached (both engines call it where their ticks meet a change, and when a
+        run ends)."""
+        while self._noted < len(self.worlds) - 1 and self.tick >= self.worlds[self._noted + 1][0]:
+            every = self._every_row()
+            self.at_change[:, self._noted, 0] = every["trials_done"]
+            self.at_change[:, self._noted, 1] = every["real_steps"]
+            self._noted += 1
+
     def world_step(self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor):
         """The real step of every row: the world's kernel, on the map in force. A subclass may
         route it elsewhere (the benchmark drives it through PuddleWorldEnv.step to time the
@@ -402,6 +417,8 @@ class Batch:
         docstring, numbered as in its compiled twin, the fused engine's `run_block`
         (trainers/fused/kernel.py)."""
         cfg, st, learner = self.cfg, self.state, self.learner
+        if len(self.worlds) > 1:
+            self.note_changes()
         # 1. the rows' draws of this tick
         u = self._uniforms()
         self.tick += 1
@@ -524,6 +541,7 @@ class Batch:
                 small = here <= COMPACT_BELOW * self.state.batch_size[0]
                 if compact and self.learner.compacts and small:
                     self.compact()
+            self.note_changes()
         finally:
             self.expand()
 
@@ -541,6 +559,7 @@ class Batch:
                 "known_goal": self.known_goal.cpu(),
                 "metrics": self.metrics.cpu(),
                 "visits": self.visits.cpu(),
+                "at_change": self.at_change.cpu(),
             },
             "learner_state": _to_cpu(self.learner.state_dict()),
         }
@@ -567,6 +586,7 @@ class Batch:
         except (KeyError, ValueError) as err:
             raise ConfigError(f"does not fit this config ({err})") from None
         self.tick = state["tick"]
+        self._noted = int((self.at_change[0, :, 0] >= 0).sum()) if self.n_rows else 0
         if self._full is not None:  # the working rows: back to the home rows, as loaded
             self.state = self._full if self.home is None else self._full[self.home]
             if self.home is None:
@@ -591,7 +611,8 @@ class Batch:
         """The tables that hold one entry per batch row in dim 0 (views): what a row's
         process must hand over for the results (trainers/distributed.py)."""
         visits = self.visits[:-1].view(self.n_rows, -1)
-        return {"metrics": self.metrics, "visits": visits, **self.learner.row_tables()}
+        return {"metrics": self.metrics, "visits": visits, "at_change": self.at_change,
+                **self.learner.row_tables()}  # fmt: skip
 
     def member_results(self, m: Member) -> tuple[dict[str, torch.Tensor], dict]:
         """The trial table (as columns) and final.pt contents of one config."""
@@ -621,6 +642,13 @@ class Batch:
             "snapshot_trials": list(cfg.snapshot_trials),
             "model": learnt.get("model", {}),
         }
+        if len(self.worlds) > 1:
+            at = self.at_change[rows].cpu().view(R, A, -1, 2)
+            final["world_change"] = {
+                "ticks": [t for t, _ in self.worlds[1:]],
+                "trials_done": at[..., 0].clone(),
+                "real_steps": at[..., 1].clone(),
+            }
         return cols, final
 
 

@@ -201,6 +201,7 @@ class FusedEngine:
         active = self.X.active  # numpy: a distributed run's calls may be one tick each
         start, end, last_any = b.tick, b.tick + n_ticks, b.tick
         while b.tick < end:
+            b.note_changes()  # calls never cross a change: this is the tick it happens
             tick0, was = b.tick, active.copy()
             n = self.batch.learner.kernel_ticks(tick0, end - tick0)
             change = b.next_change(tick0)  # a call runs on one map (`--world-change`)
@@ -223,6 +224,7 @@ class FusedEngine:
                     tick0, b.tick = b.tick, stop
                     self._after(tick0, np.full(len(self.block_rows), tick0), np.zeros_like(was))
                 break
+        b.note_changes()
         # The next torch step reads visit_base (the visit band of each row's trial count).
         st["visit_base"] = b.visit_bases.index_select(0, st["row_trials"] + st["trials_done"])
         return last_any
