@@ -45,6 +45,11 @@ from kshare_torch.report.share_delay import (
     save_share_delay_figure,
     share_delay_section,
 )
+from kshare_torch.report.world_change import (
+    load_world_change,
+    save_world_change_figure,
+    world_change_section,
+)
 from kshare_torch.runs import load_run
 
 log = logging.getLogger(__name__)
@@ -62,6 +67,7 @@ def write_report(
     sensitivity: Study | None = None,
     readings: Study | None = None,
     share_delay: Study | None = None,
+    world_change: Study | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -76,6 +82,8 @@ def write_report(
             agent, trial, value_ratio) and settings (`readings.json`), or None (no section).
         share_delay: the share-delay study: its table (`share_delay.csv`: case, arm, K, run
             and the measures) and settings (`share_delay.json`), or None (no section).
+        world_change: the changing-world study: its table (`world_change.csv`: arm, case,
+            run, agent and the measures) and settings (`world_change.json`), or None.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -90,6 +98,7 @@ def write_report(
             (save_sensitivity_figures, sensitivity),
             (save_readings_figure, readings),
             (save_share_delay_figure, share_delay),
+            (save_world_change_figure, world_change),
         ):
             if study is not None:
                 figs.update(save(*study, fig_dir))
@@ -116,6 +125,8 @@ def write_report(
         parts += ["", readings_section(*readings, figs, fig_rel, claim5)]
     if share_delay is not None:
         parts += ["", share_delay_section(*share_delay, figs, fig_rel)]
+    if world_change is not None:
+        parts += ["", world_change_section(*world_change, figs, fig_rel)]
     if cases:
         parts += ["", appendix(runs, cases, timings)]
     path = results_dir / layout.REPORT_MD
@@ -179,4 +190,5 @@ def render_report(
         sensitivity=load_sensitivity(results_dir),
         readings=load_readings(results_dir),
         share_delay=load_share_delay(results_dir),
+        world_change=load_world_change(results_dir),
     )

@@ -11,6 +11,7 @@ case6_trial; `kshare_torch.runs`), and:
     readings/                      claim 5's readings study: run folders, readings.csv, .json
     share_delay/                   the share-delay study: run folders, share_delay.csv, .json
                                    (and SHARE_DELAY.md, share_delay.png from kshare share-delay)
+    world_change/                  the changing-world study: run folders, world_change.csv, .json
 
 The DQN experiment (`kshare dqn-experiment --out DIR`) writes DQN.md, dqn_gain.png,
 dqn_experiment.json and, for its small world, small11.txt beside its three run folders.
@@ -38,6 +39,9 @@ SHARE_DELAY_DIR = "share_delay"
 SHARE_DELAY_CSV = "share_delay.csv"
 SHARE_DELAY_JSON = "share_delay.json"
 SHARE_DELAY_MD = "SHARE_DELAY.md"
+WORLD_CHANGE_DIR = "world_change"
+WORLD_CHANGE_CSV = "world_change.csv"
+WORLD_CHANGE_JSON = "world_change.json"
 
 DQN_MD = "DQN.md"
 DQN_FIGURE = "dqn_gain.png"
@@ -68,6 +72,7 @@ FIG13_VISITS = "fig13_visits_cases_7_9"
 FIG_STEP_VS_TRIAL = "fig_step_vs_trial"
 READINGS_FIGURE = "readings_value_ratio"
 SHARE_DELAY_FIGURE = "share_delay"
+WORLD_CHANGE_FIGURE = "world_change_agent1"
 
 
 def sensitivity_figure(field: str) -> str:

@@ -29,6 +29,7 @@ from trainers.studies.common import CHECKPOINT_MINUTES, study_base
 from trainers.studies.readings import run_readings
 from trainers.studies.sensitivity import run_sensitivity
 from trainers.studies.share_delay import run_share_delay
+from trainers.studies.world_change import run_world_change
 from trainers.tracking import Logger, check_logger, log_reproduction
 
 QUICK = {
@@ -41,6 +42,8 @@ QUICK = {
     "readings_trials": 20,
     "share_delay_runs": 2,
     "share_delay_trials": 20,
+    "world_change_runs": 2,
+    "world_change_steps": 1000,
 }
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
 
@@ -102,6 +105,14 @@ class ReproduceConfig:
     """Runs per case and arm of the share-delay study (at most --runs)."""
     share_delay_trials: int = 300
     """Real trials per agent in the share-delay study (at most --trials)."""
+    world_change: bool = True
+    """Also run the changing-world study: cases 3 and 6 with the proposed method, with its
+    exploration bonus and with prioritized sweeping, in a puddle world that changes under
+    them halfway (folders under --out/world_change; trainers/studies/world_change.py)."""
+    world_change_runs: int = 16
+    """Runs per arm and case of the changing-world study (at most --runs)."""
+    world_change_steps: int = 20_000
+    """Real steps per agent before the world changes; each agent makes 2.5 times as many."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
@@ -156,6 +167,8 @@ STUDIES = (
           "wall clock"),
     Study("share_delay", run_share_delay, "share-delay folders",
           "share-delay study, training {n} run folders, wall clock"),
+    Study("world_change", run_world_change, "changing-world folders",
+          "changing-world study, training {n} run folders, wall clock"),
 )  # fmt: skip
 """The studies after the cases, in order."""
 
