@@ -24,6 +24,18 @@ from kshare_torch.learners import base
 from kshare_torch.learners.kshare import KShare, KShareTables, pair_of
 
 
+def expected_target(learner, row_base, pair, agent_pair, succ) -> torch.Tensor:
+    """[n] sum_k P_hat_k (R_hat_k + gamma V(s'_k)) over the successor cells of each row's
+    pair in the learner's model, no bootstrap at a known own goal (compiled twin:
+    `_expected_target`). row_base [n]: row * S; pair, agent_pair, succ as in
+    `_ModelBase.successors`; the learner's `model`, `state_value` and `known_goal`."""
+    succ, prob, r = learner.model.successors(pair, agent_pair, succ)  # [n, K]
+    rs = row_base[:, None] + succ
+    best = learner.state_value(rs.view(-1)).view_as(prob)
+    at_goal = learner.known_goal.index_select(0, rs.view(-1)).view_as(prob)
+    return (prob * (r + learner.cfg.gamma * torch.where(at_goal, 0.0, best))).sum(1)
+
+
 class ExpectedKShare(KShare):
     def __init__(self, batch):
         super().__init__(batch)
@@ -34,11 +46,7 @@ class ExpectedKShare(KShare):
         if step.dream is None:
             return sampled
         sample, pair = step.dream
-        succ, prob, r = self.model.successors(pair, step.qi, sample.succ)  # [n, K]
-        rs = state["row_base"][:, None] + succ
-        best = self.state_value(rs.view(-1)).view_as(prob)
-        at_goal = self.known_goal.index_select(0, rs.view(-1)).view_as(prob)
-        expected = (prob * (r + self.cfg.gamma * torch.where(at_goal, 0.0, best))).sum(1)
+        expected = expected_target(self, state["row_base"], pair, step.qi, sample.succ)
         # Real rows: the sampled rule (eq. 1). Imaginary rows: the expectation.
         return torch.where(step.real, sampled, expected)
 

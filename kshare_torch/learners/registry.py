@@ -102,6 +102,15 @@ REGISTRY: dict[str, LearnerInfo] = {
         "kshare_torch.learners.dyna_plus:DynaPlus", "dyna-plus", "Dyna-Q+",
         lambda cfg: 1.0 + cfg.planning_steps / 4, takes_kappa=True, default_kappa=1e-3,
     ),
+    "prioritized": LearnerInfo(
+        "kshare_torch.learners.prioritized:PrioritizedSweeping", "prioritized",
+        "prioritized sweeping", lambda cfg: 1.0 + cfg.planning_steps / 2, takes_theta=True,
+    ),
+    "prioritized-expected": LearnerInfo(
+        "kshare_torch.learners.prioritized:ExpectedPrioritizedSweeping",
+        "prioritized-expected", "prioritized sweeping with the expected backup",
+        lambda cfg: 1.0 + cfg.planning_steps, selectable=False, takes_theta=True,
+    ),
     "dqn": LearnerInfo(
         "kshare_torch.learners.dqn:DQN", "dqn", "DQN", lambda cfg: 50.0 / cfg.p,
         imagines=True, modes=("step",), snapshots=False, models=("slot",), trains_alone=True,
@@ -112,7 +121,10 @@ REGISTRY: dict[str, LearnerInfo] = {
 }  # fmt: skip
 """Every learner, by the name `name_of(cfg)` gives it."""
 
-READINGS = {("kshare", "expected"): "kshare-expected"}
+READINGS = {
+    ("kshare", "expected"): "kshare-expected",
+    ("prioritized", "expected"): "prioritized-expected",
+}
 """(learner, --backup) pairs that name another registry entry."""
 BONUS_READINGS = {"kshare": "kshare-bonus"}
 """Learners whose exploration bonus (`--kappa` > 0) is another registry entry."""
