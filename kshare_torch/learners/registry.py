@@ -104,12 +104,12 @@ REGISTRY: dict[str, LearnerInfo] = {
     ),
     "prioritized": LearnerInfo(
         "kshare_torch.learners.prioritized:PrioritizedSweeping", "prioritized",
-        "prioritized sweeping", lambda cfg: 1.0 + cfg.planning_steps / 2, takes_theta=True,
+        "prioritized sweeping", lambda cfg: 1.0 + 2 * cfg.planning_steps, takes_theta=True,
     ),
     "prioritized-expected": LearnerInfo(
         "kshare_torch.learners.prioritized:ExpectedPrioritizedSweeping",
         "prioritized-expected", "prioritized sweeping with the expected backup",
-        lambda cfg: 1.0 + cfg.planning_steps, selectable=False, takes_theta=True,
+        lambda cfg: 1.0 + 3 * cfg.planning_steps, selectable=False, takes_theta=True,
     ),
     "dqn": LearnerInfo(
         "kshare_torch.learners.dqn:DQN", "dqn", "DQN", lambda cfg: 50.0 / cfg.p,
