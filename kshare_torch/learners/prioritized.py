@@ -338,13 +338,15 @@ class Predecessors:
         return {k: getattr(self, k) for k in self.TABLES}
 
 
-def predecessor_capacity(world) -> int:
-    """Predecessor pairs a state can have: 4 actions from each of the cells that can move into
-    it (itself and its neighbours on a grid; more if a world's moves jump)."""
-    nxt = world.next_state.cpu()
-    S = world.n_states
+def predecessor_capacity(worlds) -> int:
+    """Predecessor pairs a state can have in the model of any of `worlds` (one map, or the
+    maps of `--world-change`): 4 actions from each of the cells that can move into it (itself
+    and its neighbours on a grid; more if a world's moves jump)."""
+    S = worlds[0].n_states
     sources = torch.zeros(S, S, dtype=torch.bool)
-    sources[torch.arange(S)[:, None].expand_as(nxt), nxt] = True
+    for world in worlds:
+        nxt = world.next_state.cpu()
+        sources[torch.arange(S)[:, None].expand_as(nxt), nxt] = True
     most = int(sources.sum(0).max())
     return min(N_ACTIONS * max(most, NEIGHBOURS), S * N_ACTIONS)
 
@@ -367,7 +369,8 @@ class PrioritizedSweeping(KShare):
         self.extra_purposes = cfg.planning_steps
         self.theta = torch.tensor(np.float32(cfg.theta), device=batch.device)
         self.queue = PriorityQueue(batch.n_rows, batch.n_states * N_ACTIONS, batch.device)
-        self.pred = Predecessors(self.model, predecessor_capacity(batch.world))
+        worlds = [w for _, w in getattr(batch, "worlds", ((0, batch.world),))]
+        self.pred = Predecessors(self.model, predecessor_capacity(worlds))
 
     @staticmethod
     def fused_reason(cfg) -> str | None:
