@@ -358,8 +358,6 @@ class PrioritizedSweeping(KShare):
     """Prioritized sweeping on the group model (the module docstring); `--backup expected`
     is `ExpectedPrioritizedSweeping`."""
 
-    expected = False
-
     def __init__(self, batch):
         QTable.__init__(self, batch)
         self._init_model(batch, True)
@@ -507,8 +505,6 @@ class PrioritizedSweeping(KShare):
 class ExpectedPrioritizedSweeping(PrioritizedSweeping):
     """`--learner prioritized --backup expected`: the planning updates and the predecessors'
     priorities take the expectation over the model's successors (`expected_target`)."""
-
-    expected = True
 
     def _succ(self, pair) -> torch.Tensor:
         md = self.model
