@@ -13,6 +13,7 @@ from nbclient import NotebookClient
 import trainers.studies.readings
 import trainers.studies.sensitivity
 import trainers.studies.share_delay
+import trainers.studies.world_change
 from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
 from trainers.cli import main
@@ -45,6 +46,8 @@ SMALL_REPRODUCE = [
     "40",
     "--optimality-episodes",
     "4",
+    "--world-change-steps",
+    "300",
     "--no-progress",
 ]
 """A reproduction small enough for a test: every case, short trials."""
@@ -137,6 +140,24 @@ def test_reproduce_runs_the_share_delay_study_and_reports_it(results):
     assert (results / "figures" / "share_delay.png").stat().st_size > 5_000
 
 
+def test_reproduce_runs_the_changing_world_study_and_reports_it(results):
+    root = results / "world_change"
+    arms = trainers.studies.world_change.ARMS
+    for arm in arms:
+        for case in ("case3", "case6"):
+            run = load_run(root / arm / case)
+            assert run.config["world_change"] == [
+                f"{300 if arm == 'prioritized' else 3300}:puddle25_changed"
+            ]
+            assert (run.trials.groupby(["run", "agent"]).steps.sum() == 750).all()
+    table = pd.read_csv(root / "world_change.csv")
+    assert set(table["arm"]) == set(arms) and len(table) == len(arms) * 2 * 2 * 8
+    assert (table["recovery_steps"] >= 0).all()
+    report = (results / "REPORT.md").read_text()
+    assert "## A world that changes" in report
+    assert "![agent 1's gain around the change](figures/world_change_agent1.png)" in report
+
+
 def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     before = (results / "REPORT.md").read_bytes()
     main(["report", str(results)])
@@ -151,6 +172,7 @@ def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys, m
         results / "sensitivity" / "case6" / "base",
         results / "readings" / "expected" / "case6",
         results / "share_delay" / "case6" / "K10",
+        results / "world_change" / "kshare_bonus" / "case3",
     ]
     stamps = [(p / "trials.csv").stat().st_mtime_ns for p in kept]
     main([*SMALL_REPRODUCE, "--out", str(results)])

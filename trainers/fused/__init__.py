@@ -55,6 +55,8 @@ def warm_up() -> float:
             learner="expected-sarsa", groups="all", alpha_schedule="visits", share_every=7, **tiny
         ),
         TrainConfig(learner="dyna-plus", **tiny),
+        TrainConfig(learner="prioritized", groups="all", **tiny),
+        TrainConfig(learner="prioritized", backup="expected", groups="all", **tiny),
         TrainConfig(kappa=0.5, **share),
         TrainConfig(kappa=0.5, share_every=7, **share),
     ]
