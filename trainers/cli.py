@@ -193,7 +193,9 @@ class Chapter8Command:
     runs: int = 20
     """Independent runs per arm."""
     episodes: int = 50
-    """Episodes of Figure 8.2 and of Example 8.4."""
+    """Episodes of Figure 8.2."""
+    example_episodes: int = 150
+    """Episodes of Example 8.4's runs (Q is copied after each)."""
     seed: int = 0
     """Seed of the random streams (run r of every arm shares its streams)."""
     engine: str = "auto"
@@ -208,13 +210,14 @@ class Chapter8Command:
     """Show a progress bar."""
 
     def execute(self) -> None:
-        if self.runs < 2 or self.episodes < 2:
+        if self.runs < 2 or self.episodes < 10 or self.example_episodes < 1:
             raise ConfigError(
-                f"--runs {self.runs} --episodes {self.episodes}: the bands need at least 2 "
-                "runs, Figure 8.2 at least 2 episodes"
+                f"--runs {self.runs} --episodes {self.episodes} --example-episodes "
+                f"{self.example_episodes}: the bands need at least 2 runs, Figure 8.2's "
+                "reading at least 10 episodes, Example 8.4 at least 1"
             )
-        job = Chapter8Job(self.runs, self.seed, self.episodes, self.engine, self.device,
-                          self.force, self.progress)  # fmt: skip
+        job = Chapter8Job(self.runs, self.seed, self.episodes, self.example_episodes,
+                          self.engine, self.device, self.force, self.progress)  # fmt: skip
         path, lines = chapter8(job, self.out, self.workers)
         print("\n".join(lines))
         print(f"chapter 8: {path}")

@@ -18,6 +18,11 @@ import pandas as pd
 
 from envs.world import World
 
+PATH_TOLERANCE = 1.2
+"""Example 8.4's "optimal": a greedy path to the goal within 1.2 times the fewest moves. With
+alpha 0.5 and 50 episodes a quarter of the runs settle on a path of 16 moves where 14 is
+the fewest, so the exact optimum would censor them; the book does not say its tolerance."""
+
 
 def steps_per_episode(trials: pd.DataFrame) -> np.ndarray:
     """[R, T] the real steps of each run's episodes (its one agent's trials)."""
@@ -37,12 +42,12 @@ def cumulative_goals(trials: pd.DataFrame, horizon: int) -> np.ndarray:
     return np.stack(out)
 
 
-def greedy_path_is_optimal(q: np.ndarray, world: World, start: int, goal: int, fewest: int) -> bool:
+def greedy_path_is_optimal(q: np.ndarray, world: World, start: int, goal: int, moves: int) -> bool:
     """Whether following argmax_a Q(s, a) from start (ties: the first action, as np.argmax)
-    in the world without slips reaches the goal in `fewest` moves. q: [S, 4]."""
+    in the world without slips reaches the goal within `moves` moves. q: [S, 4]."""
     nxt = world.next_state.cpu().numpy()
     s = start
-    for _ in range(fewest):
+    for _ in range(moves):
         s = int(nxt[s, int(np.argmax(q[s]))])
         if s == goal:
             return True
@@ -51,10 +56,11 @@ def greedy_path_is_optimal(q: np.ndarray, world: World, start: int, goal: int, f
 
 def updates_until_optimal(
     trials: pd.DataFrame, q_at: np.ndarray, snapshot_trials, world: World, start: int,
-    goal: int, fewest: int, real_updates: bool,
+    goal: int, moves: int, real_updates: bool,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Example 8.4's measure, per run: the Q updates made up to the end of the first episode
-    after which the greedy path is optimal (episodes: the Q snapshots' trials). A run whose
+    after which the greedy path is optimal, within `moves` moves (episodes: the Q snapshots'
+    trials). A run whose
     greedy path is never optimal counts all its updates and is censored.
 
     Args:
@@ -73,7 +79,7 @@ def updates_until_optimal(
         total = np.cumsum(per_trial)
         hit = next(
             (t for k, t in enumerate(snapshot_trials)
-             if greedy_path_is_optimal(q_at[r, k], world, start, goal, fewest)),
+             if greedy_path_is_optimal(q_at[r, k], world, start, goal, moves)),
             None,
         )  # fmt: skip
         updates.append(total[(hit or len(total)) - 1])

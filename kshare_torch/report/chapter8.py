@@ -51,8 +51,9 @@ def chapter8_numbers(root: Path) -> dict:
         for learner in ("dyna", "prioritized"):
             run = load_run(root / f"ex8_4/x{factor}/{learner}")
             q_at = run.final["q_at"][:, 0].numpy()
+            moves = int(numbers.PATH_TOLERANCE * fewest)
             updates, censored = numbers.updates_until_optimal(
-                run.trials, q_at, run.final["q_snapshot_trials"], world, s, g, fewest,
+                run.trials, q_at, run.final["q_snapshot_trials"], world, s, g, moves,
                 real_updates=learner == "dyna",
             )  # fmt: skip
             out["ex8_4"][(size, learner)] = (updates, censored)
@@ -128,18 +129,88 @@ def chapter8_reading(nums: dict) -> list[str]:
             )  # fmt: skip
             + "."
         )
+        last = {lr: v[:, steps] - v[:, steps - 1000] for lr, v in nums[key].items()}
+        lines.append(
+            f"Figure {key[3]}.{key[5]}: goals in the last 1000 steps, "
+            + ", ".join(f"{LEARNER_WORDS[lr]} {md.boot(v, 1)}" for lr, v in last.items())
+            + f" (at most {1000 / _fewest(key, 'after'):.0f} on the shortest path after the "
+            f"change, {_fewest(key, 'after')} moves; {_fewest(key, 'before')} before it)."
+        )
     parts = []
     for size in sorted({s for s, _ in nums["ex8_4"]}):
         d, dc = nums["ex8_4"][(size, "dyna")]
         p, pc = nums["ex8_4"][(size, "prioritized")]
-        ratio = stats.bootstrap_ci(np.log(d) - np.log(p))
         parts.append(
             f"{size} states: Dyna-Q {md.boot(d, 0)} ({int(dc.sum())} censored), prioritized "
             f"{md.boot(p, 0)} ({int(pc.sum())} censored), ratio "
-            f"{md.ci(*np.exp(ratio), digits=2)}"
+            f"{md.ci(*_ratio(nums, size), digits=2)}"
         )
     lines.append("Example 8.4, updates until the greedy path is optimal: " + "; ".join(parts) + ".")
     return lines
+
+
+def _fewest(key: str, when: str) -> int:
+    """The fewest moves from S to G in a changing maze's map before or after the change."""
+    maze = CHANGES[key][0]
+    world = load_map(f"{maze}_{when}", slip=0.0)
+    ((start, goal),) = AGENT_SETS[maze]
+    return shortest_steps(world, world.state(*start), world.state(*goal))
+
+
+def _ratio(nums: dict, size: int) -> tuple[float, float, float]:
+    """Dyna-Q's updates over prioritized sweeping's at one size: the geometric mean over
+    runs, with its 95% interval."""
+    d, p = nums["ex8_4"][(size, "dyna")][0], nums["ex8_4"][(size, "prioritized")][0]
+    return tuple(float(np.exp(v)) for v in stats.bootstrap_ci(np.log(d) - np.log(p)))
+
+
+def against_the_book(nums: dict) -> list[str]:
+    """Where the runs' shapes meet Sutton & Barto's figures and where they part, each
+    comparison computed from the runs."""
+    c = nums["fig8_2"]
+    order = [c[n][:, 1].mean() for n in (0, 5, 50)]
+    _, change, steps = CHANGES["fig8_4"]
+    after = {lr: v[:, steps] - v[:, change] for lr, v in nums["fig8_4"].items()}
+    recovers = (
+        stats.interval_direction(stats.bootstrap_diff_ci(after["dyna-plus"], after["dyna"])) > 0
+    )
+    stuck_runs = nums["fig8_4"]["dyna"][:, steps] - nums["fig8_4"]["dyna"][:, steps - 1000]
+    stuck = int((stuck_runs == 0).sum())
+    short = nums["fig8_5"]
+    pace = {lr: 1000 / max(float((v[:, -1] - v[:, -1001]).mean()), 1e-9) for lr, v in short.items()}
+    old = _fewest("fig8_5", "before")
+    ratios = {s: _ratio(nums, s) for s in sorted({s for s, _ in nums["ex8_4"]})}
+    sizes = list(ratios)
+    takes = pace["dyna"] >= old > pace["dyna-plus"]
+    return [
+        "- Figure 8.2: more planning steps, shorter second episodes "
+        + ("(as in the book)" if order[0] > order[1] > order[2] else "(NOT as in the book)")
+        + f"; every curve ends a few steps above the shortest path ({_maze('dyna_maze')[3]}), "
+        "as epsilon = 0.1 explores in every episode.",
+        "- Figure 8.4: after the wall moves, Dyna-Q+ reaches the goal more often than Dyna-Q "
+        + ("(separated, as in the book)" if recovers else "(NOT separated)")
+        + f". Here Dyna-Q reaches no goal in the last 1000 steps in {stuck} of {len(stuck_runs)} "
+        "runs, where the book's average Dyna-Q recovers, more slowly. In a stuck run the "
+        "cells behind the wall keep small positive values (planning keeps gamma times the best "
+        "neighbour's, so a closed loop fades only geometrically), while the actions never "
+        "tried at the new gap stay at 0, below them: only epsilon's random moves find it.",
+        f"- Figure 8.5: over the last 1000 steps Dyna-Q takes {pace['dyna']:.1f} steps per "
+        f"goal and Dyna-Q+ {pace['dyna-plus']:.1f}; the old shortest path is {old} moves, so "
+        + (
+            "Dyna-Q never takes the shortcut and Dyna-Q+ does, as in the book"
+            if takes
+            else "the book's reading does NOT hold"
+        )  # fmt: skip
+        + ". The book's kappa multiplies a reward of 1; it is scaled here by the goal's 200.",
+        "- Example 8.4: prioritized sweeping needs fewer updates at every size "
+        + ("(as in the book)" if all(r[1] > 1 for r in ratios.values()) else "(NOT at every size)")
+        + f", {ratios[sizes[0]][0]:.1f}x at {sizes[0]} states and {ratios[sizes[-1]][0]:.1f}x "
+        f"at {sizes[-1]} (geometric means over runs). The book's gap widens with the maze's "
+        "size, up to 6,016 states; here the mazes stop at 3x the resolution, and 'optimal' is "
+        f"a greedy path within {numbers.PATH_TOLERANCE:g} times the fewest moves, checked "
+        "after each episode, so a count includes the rest of the episode in which the path "
+        "became optimal.",
+    ]
 
 
 def write_chapter8(root: Path) -> tuple[Path, list[str]]:
@@ -163,6 +234,10 @@ def write_chapter8(root: Path) -> tuple[Path, list[str]]:
         + ".",
         "",
         *[f"- {line}" for line in lines],
+        "",
+        "## Against the book",
+        "",
+        *against_the_book(nums),
         "",
         *[md.image(stem, layout.png(stem)) for stem in figs],
         "",

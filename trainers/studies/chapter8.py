@@ -42,7 +42,10 @@ class Chapter8Job:
     runs: int = 20
     seed: int = 0
     episodes: int = 50
-    """Episodes of Figure 8.2 and of Example 8.4's runs."""
+    """Episodes of Figure 8.2."""
+    example_episodes: int = 150
+    """Episodes of Example 8.4's runs (its measure needs a greedy path within 1.2 times the
+    shortest: at 3x, a third of the runs still lack one after 50 episodes)."""
     engine: str = "auto"
     device: str = "cpu"
     force: bool = False
@@ -69,13 +72,13 @@ def chapter8_configs(job: Chapter8Job) -> dict[str, ResolvedConfig]:
                 planning_steps=n, real_steps=steps, world_change=(f"{change}:{maze}_after",),
                 kappa=kappa * KAPPA_SCALE if learner == "dyna-plus" else None, **common,
             )  # fmt: skip
-    snapshots = tuple(range(1, job.episodes + 1))
+    snapshots = tuple(range(1, job.example_episodes + 1))
     for factor in (1, 2, 3):  # Example 8.4: the Dyna maze at 1x, 2x, 3x the resolution
         maze = "dyna_maze" if factor == 1 else f"dyna_maze_x{factor}"
         for learner in ("dyna", "prioritized"):
             out[f"ex8_4/x{factor}/{learner}"] = TrainConfig(
                 learner=learner, map=maze, agents=maze, alpha=0.5, planning_steps=5,
-                trials=job.episodes, q_snapshot_trials=snapshots, **common,
+                trials=job.example_episodes, q_snapshot_trials=snapshots, **common,
             )  # fmt: skip
     return {k: v.resolved() for k, v in out.items()}
 
@@ -91,6 +94,7 @@ def chapter8(job: Chapter8Job, out: Path, workers: int = 0) -> tuple[Path, list[
     settings = {
         "runs": job.runs,
         "episodes": job.episodes,
+        "example_episodes": job.example_episodes,
         "kappa_scale": KAPPA_SCALE,
         "folders": {k: {"learner": c.learner, "map": c.map, "alpha": c.alpha,
                         "planning_steps": c.planning_steps, "kappa": c.kappa,
