@@ -149,7 +149,7 @@ def test_reproduce_runs_the_changing_world_study_and_reports_it(results):
             assert run.config["world_change"] == [
                 f"{300 if arm == 'prioritized' else 3300}:puddle25_changed"
             ]
-            assert (run.trials.groupby(["run", "agent"]).steps.sum() == 750).all()
+            assert (run.trials.groupby(["run", "agent"]).steps.sum() == 600).all()
     table = pd.read_csv(root / "world_change.csv")
     assert set(table["arm"]) == set(arms) and len(table) == len(arms) * 2 * 2 * 8
     assert (table["recovery_steps"] >= 0).all()

@@ -109,10 +109,10 @@ class ReproduceConfig:
     """Also run the changing-world study: cases 3 and 6 with the proposed method, with its
     exploration bonus and with prioritized sweeping, in a puddle world that changes under
     them halfway (folders under --out/world_change; trainers/studies/world_change.py)."""
-    world_change_runs: int = 16
+    world_change_runs: int = 12
     """Runs per arm and case of the changing-world study (at most --runs)."""
-    world_change_steps: int = 20_000
-    """Real steps per agent before the world changes; each agent makes 2.5 times as many."""
+    world_change_steps: int = 40_000
+    """Real steps per agent before the world changes; each agent makes twice as many."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True

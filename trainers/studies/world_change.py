@@ -7,7 +7,9 @@ its mirror image, along the bottom and up the right side, dries up. The new best
 as long as the old one and as dry, so an agent that has recovered gains what it gained
 before. No model is told. Cases 3 (each agent alone) and 6 (one group) run with the
 proposed method, the proposed method with Dyna-Q+'s bonus on its planning reward
-(`--kappa`), and prioritized sweeping on the same model.
+(`--kappa`), and prioritized sweeping on the same model, with expected backups: with
+sampled ones its queue fills with the noise of the slips and puddle draws and it learns
+little here (docs/studies.md).
 
     OUT/world_change/{arm}/case{c}/   one run folder per arm and case
     OUT/world_change/world_change.csv one row per arm, case, run and agent: the measures
@@ -37,16 +39,19 @@ from trainers.folders import make_folder
 from trainers.studies.common import study_base, train_missing
 
 CHANGED_MAP = "puddle25_changed"
-BUDGET_FACTOR = 2.5
+BUDGET_FACTOR = 2
 """Real steps per agent in all, as a multiple of the real steps before the change (the
-job's world_change_steps: 20,000 by default, about 100 trials of agent 1 in case 3)."""
+job's world_change_steps: 40,000 by default, about 140 trials of agent 1 in case 3)."""
 BONUS_KAPPA = 0.02
 """The bonus arm's kappa: the book's 1e-4 of the blocking maze, times the 200 this world's
 goal pays (one setting, not tuned)."""
 ARMS: dict[str, tuple[str, dict]] = {
     "kshare": ("the proposed method", {}),
     "kshare_bonus": (f"the proposed method, bonus kappa = {BONUS_KAPPA}", {"kappa": BONUS_KAPPA}),
-    "prioritized": ("prioritized sweeping on the same model", {"learner": "prioritized"}),
+    "prioritized": (
+        "prioritized sweeping, expected backups, on the same model",
+        {"learner": "prioritized", "backup": "expected"},
+    ),
 }
 """Arm folder -> (its words, the config fields it sets)."""
 REFERENCE_ARM = "kshare"
