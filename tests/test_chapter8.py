@@ -8,6 +8,7 @@ import pandas as pd
 from envs.agents import AGENT_SETS
 from envs.maps import load_map, shortest_steps
 from kshare_torch.analysis import chapter8 as numbers
+from kshare_torch.runs import load_run
 
 
 def test_cumulative_goals_count_the_goals_reached_by_each_step():
@@ -57,3 +58,22 @@ def test_updates_until_optimal_sum_to_the_first_optimal_snapshot_and_censor_the_
         trials, q_at, [1, 2, 3], world, s, g, fewest, real_updates=True
     )
     assert both.tolist() == [165, 209]
+
+
+def test_the_chapter8_command_writes_its_folders_figures_and_report(tmp_path):
+    from trainers.cli import main
+
+    out = tmp_path / "ch8"
+    main(["chapter8", "--runs", "2", "--episodes", "10", "--example-episodes", "4",
+          "--out", str(out), "--no-progress"])  # fmt: skip
+    for folder in ("fig8_2/n0", "fig8_2/n50", "fig8_4/dyna-plus", "fig8_5/dyna",
+                   "ex8_4/x3/prioritized"):  # fmt: skip
+        assert (out / folder / "trials.csv").is_file(), folder
+    report = (out / "CHAPTER8.md").read_text()
+    assert "## Against the book" in report and "Example 8.4" in report
+    for stem in ("fig8_2_steps_per_episode", "fig8_4_blocking_maze", "fig8_5_shortcut_maze",
+                 "ex8_4_updates_until_optimal"):  # fmt: skip
+        assert (out / f"{stem}.png").stat().st_size > 5_000
+    # The blocking maze's runs make exactly their budget of real steps, in trials.
+    trials = load_run(out / "fig8_4" / "dyna").trials
+    assert (trials.groupby("run").steps.sum() == 3000).all()
