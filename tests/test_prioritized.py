@@ -117,9 +117,9 @@ def _reach(batch, world, start, goal, advance, ticks):
     for _ in range(ticks // 4):
         advance()
         for r in range(cfg.runs):
-            if reached[r] is None and greedy_route(world, q[r], start, goal)[-1] == goal:
+            if reached[r] is None and greedy_route(world, q[r].numpy(), start, goal)[-1] == goal:
                 reached[r] = int(batch.state["real_steps"][r])
-    return reached, [len(greedy_route(world, q[r], start, goal)) for r in range(cfg.runs)]
+    return reached, [len(greedy_route(world, q[r].numpy(), start, goal)) for r in range(cfg.runs)]
 
 
 def test_it_finds_the_optimal_route_with_fewer_real_steps_than_q_learning():

@@ -100,12 +100,13 @@ def test_both_engines_write_the_same_bytes_with_changes_and_budgets(learner, tmp
     maze = dict(map="blocking_before", agents="blocking", slip=0.0, runs=2, seed=1, p=0.5,
                 step_cap=150,
                 world_change=("150:blocking_after", "260:blocking_before"))  # fmt: skip
+    maze["planning_steps"] = 3  # Dyna-Q's torch tick plans in a Python loop: keep it short
     cfgs = {
         "budget": TrainConfig(learner=learner, real_steps=300, **maze),
-        "trials": TrainConfig(learner=learner, trials=4, **maze),
+        "trials": TrainConfig(learner=learner, trials=3, **maze),
     }
     if learner == "kshare":
-        cfgs["trial_mode"] = TrainConfig(learner=learner, trials=4, mode="trial", **maze)
+        cfgs["trial_mode"] = TrainConfig(learner=learner, trials=2, mode="trial", **maze)
     for engine in ("torch", "fused"):
         resolved = [dataclasses.replace(c, engine=engine).resolved() for c in cfgs.values()]
         train_many(resolved, [tmp_path / engine / n for n in cfgs], progress=False)
