@@ -83,21 +83,45 @@ def _agent1(table: pd.DataFrame, arm: str, case: str) -> pd.DataFrame:
     return part.sort_values("run")
 
 
+def _per_run(table: pd.DataFrame, arm: str, case: str) -> np.ndarray:
+    """[R] each run's real steps to recover, the mean over its agents."""
+    part = table[(table["arm"] == arm) & (table["case"] == case)]
+    return part.groupby("run")["recovery_steps"].mean().sort_index().to_numpy()
+
+
 def world_change_reading(table: pd.DataFrame, settings: Mapping) -> list[str]:
     """The computed lines: case 6 against case 3 per arm, and each arm against the proposed
     method per case, in agent 1's real steps to recover and its gain after the change."""
     lines = []
     arms, cases = list(settings["arms"]), settings["cases"]
+    words = {-1: "faster", 1: "slower", 0: "not separated"}
+    spread = []
     for arm in arms:
         a, b = _agent1(table, arm, cases[-1]), _agent1(table, arm, cases[0])
         d = stats.bootstrap_diff_ci(a["recovery_steps"].to_numpy(), b["recovery_steps"].to_numpy())
         g = stats.bootstrap_diff_ci(a["gain_after"].to_numpy(), b["gain_after"].to_numpy())
-        word = {-1: "faster", 1: "slower", 0: "not separated"}[stats.interval_direction(d)]
-        lines.append(
-            f"- {settings['arms'][arm]}: agent 1 recovers in {cases[-1]} minus {cases[0]} "
-            f"{md.ci(*d, digits=0)} real steps ({word}); its gain after the change "
-            f"{md.ci(*g, digits=3)}."
+        every = stats.bootstrap_diff_ci(
+            _per_run(table, arm, cases[-1]), _per_run(table, arm, cases[0])
         )
+        spread.append(stats.interval_direction(every))
+        lines.append(
+            f"- {settings['arms'][arm]}, {cases[-1]} minus {cases[0]}: agent 1 recovers in "
+            f"{md.ci(*d, digits=0)} real steps ({words[stats.interval_direction(d)]}), its "
+            f"gain after the change {md.ci(*g, digits=3)}; the mean over all agents recovers "
+            f"in {md.ci(*every, digits=0)} ({words[stats.interval_direction(every)]})."
+        )
+    answer = (
+        "the shared model spreads the news: with every arm the group's agents recover sooner"
+        if all(x < 0 for x in spread)
+        else "the shared model spreads stale knowledge: with every arm the group's agents "
+        "recover later"
+        if all(x > 0 for x in spread)
+        else "no single answer: the group's agents recover sooner with "
+        + (" and ".join(settings["arms"][a] for a, x in zip(arms, spread, strict=True) if x < 0)
+           or "no arm")
+        + "; with the others the two cases are not separated, or the group is slower"
+    )  # fmt: skip
+    lines.insert(0, f"- The answer, over all agents: {answer}.")
     for arm in arms[1:]:
         for case in cases:
             a, b = _agent1(table, arm, case), _agent1(table, arms[0], case)

@@ -47,9 +47,12 @@ BONUS_KAPPA = 0.02
 goal pays (one setting, not tuned)."""
 ARMS: dict[str, tuple[str, dict]] = {
     "kshare": ("the proposed method", {}),
-    "kshare_bonus": (f"the proposed method, bonus kappa = {BONUS_KAPPA}", {"kappa": BONUS_KAPPA}),
+    "kshare_bonus": (
+        f"the proposed method with a bonus (kappa {BONUS_KAPPA})",
+        {"kappa": BONUS_KAPPA},
+    ),
     "prioritized": (
-        "prioritized sweeping, expected backups, on the same model",
+        "prioritized sweeping (expected backups)",
         {"learner": "prioritized", "backup": "expected"},
     ),
 }
