@@ -70,6 +70,20 @@ def test_n_processes_write_the_one_process_run_folder_byte_for_byte(tmp_path, np
     assert not list(many.glob("checkpoint-*")) and not (many / INFO).exists()
 
 
+def test_ranks_write_the_one_process_folder_when_the_world_changes_and_steps_are_budgeted(
+    tmp_path,
+):
+    # Every agent's own number of trials (a real-step budget) and where each stood when the
+    # wall moved come from the rows of other ranks too.
+    args = ["--map", "blocking_before", "--agents", "3,0:8,5;3,0:8,5;0,5:8,0", "--groups",
+            "all", "--slip", "0.1", "--runs", "2", "--real-steps", "300", "--world-change",
+            "150:blocking_after"]  # fmt: skip
+    one, many = tmp_path / "one", tmp_path / "many"
+    _run(one, *args)
+    _run(many, *args, "--nprocs", "2")
+    _same_folder(one, many)
+
+
 @pytest.mark.parametrize(
     "args, words",
     [

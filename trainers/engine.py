@@ -628,8 +628,9 @@ class Batch:
         for i, name in enumerate(METRICS):
             cols[name] = rec[..., i]
         if cfg.real_steps is not None:  # budgets of real steps: each agent's trials, as many
-            done = st["trials_done"][rows].cpu()
-            keep = cols["trial"] < done[:, None]
+            # A recorded trial has at least one step (the metrics, unlike the row state, are
+            # whole in every process of a distributed run).
+            keep = rec[..., STEPS] > 0
             cols = {k: v[keep] for k, v in cols.items()}
         visits = self.visits[:-1].view(self.n_rows, self.n_bands, S)[rows].cpu()
         n_snap = len(cfg.snapshot_trials)
