@@ -59,3 +59,23 @@ def test_trials_of_a_dearer_batch_weigh_more(clock):
     _feed(bar, clock, 50.0, 0, 30, 1)  # 9 work units/s: 30 trials, 270 units
     # 4230 units left at the last 30 s's 9 units/s = 470 s
     assert bar.left() == "left ~07:50"
+
+
+def test_a_real_step_budget_is_counted_in_real_steps(tmp_path, monkeypatch):
+    import trainers.run
+    from trainers.config import TrainConfig
+    from trainers.progress import Progress
+
+    seen = {}
+
+    class Recording(Progress):
+        def close(self):
+            seen.update(n=self.n, total=self.bar.total, unit=self.bar.unit)
+            super().close()
+
+    monkeypatch.setattr(trainers.run, "Progress", Recording)
+    cfg = TrainConfig(learner="q", map="maze9", agents="0,0:8,8;8,8:0,0", runs=2,
+                      real_steps=120).resolved()  # fmt: skip
+    trainers.run.train_many([cfg], [tmp_path / "r"], progress=True)
+    # Every agent makes exactly its budget; `trials` is only the bound the records hold.
+    assert seen == {"n": 2 * 2 * 120, "total": 2 * 2 * 120, "unit": "real step"}

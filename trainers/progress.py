@@ -30,31 +30,40 @@ class Progress:
     (`start_batch`'s weight: a proposed-method trial costs several Q-learning trials). Until
     STABLE_SHARE of the work is done the bar says so rather than guess.
 
-    Args: total trials, the bar's label, enabled; work: the job's total work (default: the
-    trials, each of weight 1).
+    Args: total trials (or real steps: `unit`), the bar's label, enabled; work: the job's
+    total work (default: the total, each of weight 1).
     """
 
-    def __init__(self, total: int, desc: str, enabled: bool = True, work: float | None = None):
+    def __init__(
+        self,
+        total: int,
+        desc: str,
+        enabled: bool = True,
+        work: float | None = None,
+        unit: str = "trial",
+    ):
         self.bar = tqdm(
             total=total,
             desc=desc,
-            unit="trial",
+            unit=unit,
             disable=not enabled,
             dynamic_ncols=True,
             mininterval=1.0,
             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",
         )
         self.work = float(work if work is not None else total)
-        self.n = 0  # trials done (a disabled tqdm bar counts nothing)
+        self.n = 0  # trials (or real steps) done (a disabled tqdm bar counts nothing)
         self.base, self.base_work, self.weight = 0, 0.0, 1.0
+        self.counts_real = False
         self.t0 = self.trained_from = time.perf_counter()
         self.excluded = 0.0  # seconds of compiling, not training
         self.samples: deque[tuple[float, float]] = deque()  # (training seconds, work done)
 
-    def start_batch(self, weight: float = 1.0) -> None:
-        """A new batch starts; each of its trials is `weight` of the job's work."""
+    def start_batch(self, weight: float = 1.0, counts_real: bool = False) -> None:
+        """A new batch starts; each of its trials (its real steps, when `counts_real`: a
+        batch with a real-step budget) is `weight` of the job's work."""
         self.base_work += (self.n - self.base) * self.weight
-        self.base, self.weight = self.n, weight
+        self.base, self.weight, self.counts_real = self.n, weight, counts_real
         self.t0 = time.perf_counter()
 
     def compiling(self, what: str):
@@ -77,6 +86,7 @@ class Progress:
         return f"left ~{_clock(max(self.work - done, 0.0) / rate)}"
 
     def __call__(self, done: int, real: int, imag: int) -> None:
+        done = real if self.counts_real else done
         dt = max(time.perf_counter() - self.t0, 1e-9)
         self.bar.update(self.base + done - self.n)
         self.n = self.base + done

@@ -58,12 +58,16 @@ def train_many(
     is there. Returns the wall seconds of the batch each folder was trained in.
     """
     checkpoints = checkpoints or Checkpointing()
-    total = sum(c.trials * c.runs * c.n_agents for c in cfgs)
+    total = sum(progress_units(c) for c in cfgs)
     fused = all(c.engine == "fused" for c in cfgs)
-    # The time left is estimated from the work done, each trial weighed by its learner's
-    # cost (lanes of the torch engine report trials alone).
+    # The time left is estimated from the work done, each trial (or real step) weighed by
+    # its learner's cost (lanes of the torch engine report trials alone).
     work = sum(estimated_cost(c) for c in cfgs) if fused else None
-    bar = Progress(total, desc, progress, work=work)
+    budgets = {c.real_steps is not None for c in cfgs}
+    unit = {frozenset({True}): "real step", frozenset({False}): "trial"}.get(
+        frozenset(budgets), "trial or real step"
+    )
+    bar = Progress(total, desc, progress, work=work, unit=unit)
     try:
         if fused:
             # The fused engine spreads the runs of one batch over `workers` threads, which
@@ -120,8 +124,11 @@ def _train_lane(
             with bar.compiling(engine.kernel_name()):
                 engine.compile()
         members_cfgs = [cfgs[i] for i in members]
-        trials = sum(c.trials * c.runs * c.n_agents for c in members_cfgs)
-        bar.start_batch(sum(estimated_cost(c) for c in members_cfgs) / max(trials, 1))
+        units = sum(progress_units(c) for c in members_cfgs)
+        bar.start_batch(
+            sum(estimated_cost(c) for c in members_cfgs) / max(units, 1),
+            counts_real=batch.cfg.real_steps is not None,
+        )
         t0 = time.perf_counter()
 
         def extra(names=names, elapsed=elapsed, t0=t0):
@@ -147,10 +154,23 @@ def _train_lane(
     return seconds
 
 
+STEPS_PER_TRIAL = 100
+"""A planning guess of a trial's real steps, to weigh a real-step budget against trials."""
+
+
+def progress_units(cfg: ResolvedConfig) -> int:
+    """What the progress bar counts of a config: its agents' trials, or their real steps
+    under a real-step budget (where `trials` is only a bound)."""
+    per_row = cfg.trials if cfg.real_steps is None else cfg.real_steps
+    return cfg.runs * cfg.n_agents * per_row
+
+
 def estimated_cost(cfg: ResolvedConfig) -> float:
-    """Relative cost of a config: rows x trials x ticks per real step (a planning guess)."""
+    """Relative cost of a config: rows x trials x ticks per real step (a planning guess;
+    a real-step budget counts as budget / STEPS_PER_TRIAL trials)."""
     per_step = registry.info(cfg).cost_per_step(cfg)
-    return cfg.runs * cfg.n_agents * cfg.trials * per_step
+    trials = cfg.trials if cfg.real_steps is None else cfg.real_steps / STEPS_PER_TRIAL
+    return cfg.runs * cfg.n_agents * trials * per_step
 
 
 def split_lanes(cfgs: list[ResolvedConfig], lanes: int) -> list[list[int]]:
@@ -169,15 +189,16 @@ class _QueueProgress:
 
     def __init__(self, queue, lane: int):
         self.queue, self.lane, self.base, self.done = queue, lane, 0, 0
+        self.counts_real = False
 
-    def start_batch(self, weight: float = 1.0) -> None:
-        self.base = self.done
+    def start_batch(self, weight: float = 1.0, counts_real: bool = False) -> None:
+        self.base, self.counts_real = self.done, counts_real
 
     def compiling(self, what: str):
         return contextlib.nullcontext()
 
     def __call__(self, done: int, real: int, imag: int) -> None:
-        self.done = self.base + done
+        self.done = self.base + (real if self.counts_real else done)
         self.queue.put(("progress", self.lane, self.done, real, imag))
 
     def write(self, text: str) -> None:
