@@ -79,6 +79,38 @@ def test_an_agents_view_is_the_base_model_plus_its_own_pending_rows_in_order():
     assert torch.equal(cov, base.coverage(group))  # the pair was seen already: no new pair
 
 
+def test_a_flush_after_k_ticks_is_the_every_tick_sharing_in_tick_and_agent_order():
+    # Two agents of one group record 3 ticks of rows (both on one cell in a tick, new
+    # successors, an idle row), then the exchange; the reference shares every tick at once.
+    S, eta, K = 6, 0.9, 3
+    group = torch.tensor([0, 0])
+    model = SlotModel(group, S, S * 4, eta, 1, 1)
+    model.observe(torch.tensor([0, 1]), torch.tensor([1, 1]), torch.tensor([1, 2]),
+                  torch.tensor([[-1.0], [-1.5]]), torch.tensor([[0.0], [0.0]]),
+                  torch.tensor([True, True]))  # fmt: skip
+    reference = copy.deepcopy(model)
+    pending = Pending(K, model)
+    rows = torch.tensor([0, 1])
+    ticks = [  # per tick: states, actions, successors, common and task rewards, acting
+        ([1, 1], [2, 2], [3, 3], [-5.0, -3.0], [1.0, 0.0], [True, True]),
+        ([1, 2], [2, 0], [3, 5], [-7.0, 0.0], [2.0, 9.0], [True, False]),
+        ([0, 1], [1, 2], [2, 3], [-2.0, -4.0], [0.0, 0.5], [True, True]),
+    ]
+    for j, (s, a, s2, rc, rt, act) in enumerate(ticks):
+        s, a = torch.tensor(s), torch.tensor(a)
+        pair, agent_pair = model.pair_index(s, a), model.agent_pair_index(s, a)
+        args = (torch.tensor(s2), torch.tensor(rc)[:, None], torch.tensor(rt)[:, None],
+                torch.tensor(act))  # fmt: skip
+        pending.record(j, model, rows, pair, agent_pair, *args)
+        reference.observe_pairs(pair, agent_pair, *args)
+    pending.flush(model)
+    assert int(model.pair_count[:-1].sum()) == 2 + 5  # every acting row entered
+    # Every table but the dummy entry that rows which do not act write to (never read).
+    for name, table in reference.state_dict().items():
+        got = model.state_dict()[name]
+        assert torch.equal(got[:-1], table[:-1]) if table.dim() else torch.equal(got, table), name
+
+
 def test_the_views_reward_is_the_one_of_the_views_successor():
     # Base successors 2 and 3 (one count each); agent 0's two own rows go to a new s' = 5.
     # At u = 0.3 the view draws s' = 3 (target 1 of 4) where the base alone draws s' = 2.
