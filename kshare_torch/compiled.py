@@ -62,7 +62,8 @@ warnings.filterwarnings("ignore", category=NumbaIRAssumptionWarning)
 def generic(name: str, doc: str, allocates: bool = False):
     """A compiled generic function; `doc` starts with its parameters, "(tables, a, b) -> ...".
     `.register(cls, ...)` adds a piece as its implementation for a tables class (and its
-    subclasses that register none of their own).
+    subclasses, and the tables that name it as `PIECES_FROM`, that register none of their
+    own; `lineage`).
 
     Outside compiled code it cannot be called (it has no Python implementation). Its
     dispatch costs nothing at run time: numba compiles the piece's code into the caller (a
@@ -76,7 +77,7 @@ def generic(name: str, doc: str, allocates: bool = False):
 
     def implementation(tables):
         cls = getattr(tables, "instance_class", None)
-        for base in getattr(cls, "__mro__", ()):
+        for base in lineage(cls) if cls is not None else ():
             if base in impls:
                 return impls[base].py_func  # the piece's code, compiled into the caller
         return None  # numba then reports "no implementation" for these types
@@ -105,6 +106,16 @@ def generic(name: str, doc: str, allocates: bool = False):
     stub.register = register
     stub.implementations = impls
     return stub
+
+
+def lineage(cls: type) -> list[type]:
+    """The classes whose pieces a tables class takes, nearest first: its own class and
+    parents, then those of the class it names as `PIECES_FROM` (a NamedTuple cannot extend
+    another's fields: a learner's tables with more fields name the tables whose pieces they
+    reuse), then the defaults registered for `tuple`."""
+    own = [c for c in cls.__mro__ if c not in (tuple, object)]
+    parent = getattr(cls, "PIECES_FROM", None)
+    return own + (lineage(parent) if parent is not None else [tuple, object])
 
 
 def numpy_view(t):

@@ -28,12 +28,9 @@ from kshare_torch.learners import base
 from kshare_torch.learners.base import QTables
 from kshare_torch.learners.kshare import (
     KShare,
-    group_model_coverage,
+    KShareTables,
     group_model_imagine,
-    group_model_imagines,
     group_model_observe,
-    group_model_scratch,
-    group_model_tick_end,
 )
 
 
@@ -101,20 +98,7 @@ class BonusTables(NamedTuple):
     kappa: np.float32
     n_real: np.ndarray
     last_tried: np.ndarray
-
-
-for generic, piece_of in (
-    (base.values, base.tabular_values),
-    (base.learn, base.tabular_learn),
-    (base.target, base.tabular_target),
-    (base.state_value, base.tabular_state_value),
-    (base.trial_end, base.tabular_trial_end),
-    (base.imagines, group_model_imagines),
-    (base.tick_end, group_model_tick_end),
-    (base.coverage, group_model_coverage),
-    (base.scratch, group_model_scratch),
-):
-    generic.register(BonusTables)(piece_of)
+    PIECES_FROM = KShareTables  # every piece but `imagine` and `observe` (below)
 
 
 @base.imagine.register(BonusTables)

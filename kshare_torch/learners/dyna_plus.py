@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from kshare_torch.compiled import numpy_view, piece, uniform
-from kshare_torch.learners import base, dyna
+from kshare_torch.learners import base
 from kshare_torch.learners.base import N_ACTIONS
 from kshare_torch.learners.dyna import DynaQ, DynaTables, LastObservationModel
 from kshare_torch.rng import U_PLAN
@@ -169,23 +169,10 @@ class DynaPlusTables(NamedTuple):
     last_tried: np.ndarray
     steps: np.ndarray
     kappa: np.float32
+    PIECES_FROM = DynaTables  # Dyna-Q's pieces on the same fields, but `learn` and `coverage`
 
 
 assert DynaPlusTables._fields[: len(DynaTables._fields)] == DynaTables._fields
-
-# Dyna-Q's pieces, on the same fields: no imagining, no model step of the tick's end.
-for _generic, _piece in (
-    (base.imagines, dyna._imagines),
-    (base.imagine, dyna._imagine),
-    (base.observe, dyna._observe),
-    (base.tick_end, dyna._tick_end),
-    (base.scratch, dyna._scratch),
-    (base.values, base.tabular_values),
-    (base.target, base.tabular_target),
-    (base.state_value, base.tabular_state_value),
-    (base.trial_end, base.tabular_trial_end),
-):
-    _generic.register(DynaPlusTables)(_piece)
 
 
 @base.learn.register(DynaPlusTables)
