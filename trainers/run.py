@@ -64,8 +64,10 @@ def train_many(
     # its learner's cost (lanes of the torch engine report trials alone).
     work = sum(estimated_cost(c) for c in cfgs) if fused else None
     budgets = {c.real_steps is not None for c in cfgs}
-    unit = {frozenset({True}): "real step", frozenset({False}): "trial"}.get(
-        frozenset(budgets), "trial or real step"
+    unit = (
+        {True: "real step", False: "trial"}[budgets.pop()]
+        if len(budgets) == 1
+        else ("trial or real step")
     )
     bar = Progress(total, desc, progress, work=work, unit=unit)
     try:

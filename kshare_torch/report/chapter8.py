@@ -26,11 +26,11 @@ CHANGES = {"fig8_4": ("blocking", 1000, 3000), "fig8_5": ("shortcut", 3000, 6000
 """Figure -> (maze, the step of the change, the real-step budget), as the study runs them."""
 
 
-def _maze(name: str):
-    """(world, start, goal, fewest moves) of a shipped maze and its agent set."""
-    world = load_map(name if name != "blocking" and name != "shortcut" else f"{name}_before",
-                     slip=0.0)  # fmt: skip
-    ((start, goal),) = AGENT_SETS[name]
+def _maze(agents: str, map_name: str | None = None):
+    """(world, start, goal, fewest moves) of a shipped maze (`map_name`, default the agent
+    set's name) and its agent set."""
+    world = load_map(map_name or agents, slip=0.0)
+    ((start, goal),) = AGENT_SETS[agents]
     s, g = world.state(*start), world.state(*goal)
     return world, s, g, shortest_steps(world, s, g)
 
@@ -152,9 +152,7 @@ def chapter8_reading(nums: dict) -> list[str]:
 def _fewest(key: str, when: str) -> int:
     """The fewest moves from S to G in a changing maze's map before or after the change."""
     maze = CHANGES[key][0]
-    world = load_map(f"{maze}_{when}", slip=0.0)
-    ((start, goal),) = AGENT_SETS[maze]
-    return shortest_steps(world, world.state(*start), world.state(*goal))
+    return _maze(maze, f"{maze}_{when}")[3]
 
 
 def _ratio(nums: dict, size: int) -> tuple[float, float, float]:

@@ -72,7 +72,8 @@ def world_change_configs(job) -> dict[str, ResolvedConfig]:
         for case in WORLD_CHANGE_CASES:
             budget = round(BUDGET_FACTOR * change)
             cfg = dataclasses.replace(base, case=case, real_steps=budget, **fields)
-            p = cfg.resolved().p if registry.info(cfg.resolved()).imagines else 1.0
+            resolved = cfg.resolved()
+            p = resolved.p if registry.info(resolved).imagines else 1.0
             tick = round(change / p)
             out[f"{arm}/case{case}"] = dataclasses.replace(
                 cfg, world_change=(f"{tick}:{CHANGED_MAP}",)
