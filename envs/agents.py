@@ -23,6 +23,8 @@ AGENT_SETS: dict[str, tuple[AgentSpec, ...]] = {
     "case7": (((2, 2), (22, 22)), ((2, 2), (22, 22))),
     "case8": (((2, 2), (22, 22)), ((22, 22), (2, 2))),
     "case9": TABLE1[:4],
+    # Four agents with one task (the what-to-share study's set-up b).
+    "one_task4": (((2, 2), (22, 22)),) * 4,
     # Sutton & Barto (2nd ed.), chapter 8: one agent, S to G (envs/maps.py names the maps).
     "dyna_maze": (((0, 3), (8, 5)),),
     "dyna_maze_x2": (((0, 7), (16, 11)),),  # envs.maps.scaled_cell of S and G

@@ -246,11 +246,18 @@ class TrainConfig:
     """A budget of real steps per agent in place of --trials: each agent's run ends after N
     real steps; after a goal it starts a new trial at its start, and the trial the budget
     cuts is recorded as not reaching the goal."""
+    share: Literal["model", "experience", "q"] = "model"
+    """What a sharing group shares (docs/sharing.md): model, the group model (the paper's);
+    experience, every member's real transitions of the tick, which each member learns from
+    as its own (its Q; the model is the group's as with model); q, the members' Q-tables,
+    replaced by their mean every --share-every ticks (each agent's model its own; members
+    must have one goal). Q-learning and the proposed method."""
     share_every: int = 1
     """K: ticks between the exchanges of a group's model. An agent's own real
     observations enter its view at once, the other members' at the next exchange, every K
     ticks (kshare_torch/model/delay.py); 1 is the paper's reading (every tick). K > 1 needs the
-    slot model; both engines run it, byte-identically."""
+    slot model; both engines run it, byte-identically. With --share q: the ticks between the
+    Q-tables' averages."""
     backup: Literal["sample", "expected"] = "sample"
     """The proposed method's imaginary update (eq. 16): sample (one s' drawn from P_hat, the
     paper's wording) or expected (the expectation over P_hat; kshare_torch/learners/
@@ -388,7 +395,7 @@ class ResolvedConfig(TrainConfig):
                 f"--q-snapshot-trials {self.q_snapshot_trials}: each must be in 1..{self.trials}"
             )
         object.__setattr__(self, "q_snapshot_trials", tuple(sorted(set(self.q_snapshot_trials))))
-        if self.share_every != 1:
+        if self.share == "model" and self.share_every != 1:
             raise_failed(
                 [
                     (self.share_every >= 1, f"--share-every {self.share_every}: must be >= 1"),
@@ -464,8 +471,41 @@ class ResolvedConfig(TrainConfig):
         object.__setattr__(self, "specs", specs)
         object.__setattr__(self, "group_ids", group_ids)
         object.__setattr__(self, "world_changes", parse_world_changes(self.world_change))
+        if self.share != "model":
+            self._check_share(info)
         if self.world_changes or self.real_steps is not None:
             self._check_worlds()
+
+    def _check_share(self, info) -> None:
+        """The checks of --share experience and --share q (after the agents are parsed)."""
+        modes = [k for k in registry.selectable() if self.share in registry.info_of(k).shares]
+        raise_failed(
+            [
+                (
+                    self.share in info.shares,
+                    f"--share {self.share} --learner {self.learner}: sharing experience or "
+                    "Q-values is defined for the tabular learners without planning sweeps; "
+                    "use --learner " + " or ".join(modes) + " (with --backup sample)",
+                ),
+                (self.share_every >= 1, f"--share-every {self.share_every}: must be >= 1"),
+                (
+                    self.share == "q" or self.share_every == 1,
+                    f"--share experience --share-every {self.share_every}: experience is "
+                    "shared every tick; use --share-every 1",
+                ),
+            ]
+        )
+        if self.share == "q":
+            goals: dict[int, set] = {}
+            for spec, g in zip(self.specs, self.group_ids, strict=True):
+                goals.setdefault(g, set()).add(spec[1])
+            mixed = [g + 1 for g, v in sorted(goals.items()) if len(v) > 1]
+            if mixed:
+                raise ConfigError(
+                    f"--share q: the members of group {mixed[0]} have different goals, so "
+                    "their Q-values mean different things; share the model or experience, "
+                    "or group agents with one goal"
+                )
 
     def _check_worlds(self) -> None:
         """The maps of `world_change` fit the run's, and with a real-step budget `trials`
@@ -689,7 +729,12 @@ def config_dict(cfg: TrainConfig) -> dict:
     return out
 
 
-OFF_SETTINGS = {"kappa": (None, 0.0), "world_change": ((),), "real_steps": (None,)}
+OFF_SETTINGS = {
+    "kappa": (None, 0.0),
+    "world_change": ((),),
+    "real_steps": (None,),
+    "share": ("model",),
+}
 """Fields that config.json leaves out when they are off (their defaults fill them back)."""
 
 

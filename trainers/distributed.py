@@ -69,6 +69,11 @@ def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
     if nprocs == 1:
         return
+    if cfg.share != "model":
+        raise ConfigError(
+            f"--nprocs {nprocs} --share {cfg.share}: processes exchange the group model's "
+            "rows; run other --share modes in one process (--nprocs 1)"
+        )
     if not registry.info(cfg).distributable:
         runs = [k for k, v in registry.REGISTRY.items() if v.distributable]
         raise ConfigError(
@@ -180,7 +185,7 @@ def run_rank(
     batch.learner.gather_replicas(torch.arange(batch.n_rows) % world)  # shard_rows' owners
     if rank == 0:
         cols, final = batch.member_results(batch.members[0])
-        summary = {**batch.summary(cols, wall), "processes": world}
+        summary = {**batch.summary(batch.members[0], cols, wall), "processes": world}
         write_run(out, run_config_dict(cfg, batch.world), trials_frame(cols), final, summary)
     dist.barrier()
     path.unlink(missing_ok=True)

@@ -32,6 +32,7 @@ from envs import World, agent_tensors, load_map, transition, validate_agents
 from envs.world import N_DRAWS, REWARD_KINDS
 from kshare_torch.learners import registry
 from kshare_torch.learners.base import Step, epsilon_greedy
+from kshare_torch.learners.teams import Teams, team_of
 from kshare_torch.model.exchange import Local
 from kshare_torch.rng import (
     U_ACTION,
@@ -67,6 +68,7 @@ BATCH_FIELDS = (
     "theta",
     "world_change",
     "real_steps",
+    "share",
     "share_every",
     "model",
     "model_slots",
@@ -84,6 +86,7 @@ ROW_KEYS = (
     "start",
     "goal",
     "group",
+    "team",
     "p",
     "trial_mode",
     "horizon",
@@ -174,11 +177,11 @@ class Batch:
         """(tick, World): the world in force from each tick on (`--world-change`); the first is
         `world`, whose size and walls the tables and the coverage are measured by."""
         S = self.world.n_states
-        keys = ("start", "goal", "group", "run", "agent", "p", "trial_mode", "horizon")
+        keys = ("start", "goal", "group", "team", "run", "agent", "p", "trial_mode", "horizon")
         rows: dict[str, list] = {k: [] for k in (*keys, "budget", "real_budget", "uses_model")}
         snaps = []
         self.members: list[Member] = []
-        n_rows, n_groups = 0, 0
+        n_rows, n_groups, n_teams = 0, 0, 0
         for cfg in cfgs:
             agents = cfg.specs
             try:
@@ -186,14 +189,17 @@ class Batch:
             except ValueError as err:
                 raise ConfigError(f"--agents on map {cfg.map}: {err}") from None
             start, goal = agent_tensors(self.world, agents, "cpu")
-            local = cfg.group_ids
+            # With --share q each agent's model is its own: its team alone shares its group.
+            local = list(range(len(agents))) if cfg.share == "q" else cfg.group_ids
             g_count = max(local) + 1
+            teams = team_of(list(cfg.group_ids), len(agents), cfg.runs, n_teams)
             imagines = registry.info(cfg).imagines
             for r in range(cfg.runs):
                 for a in range(len(agents)):
                     rows["start"].append(int(start[a]))
                     rows["goal"].append(int(goal[a]))
                     rows["group"].append(n_groups + r * g_count + local[a])
+                    rows["team"].append(teams[r * len(agents) + a])
                     rows["run"].append(cfg.first_run + r)
                     rows["agent"].append(a)
                     rows["p"].append(cfg.p if imagines else 1.0)
@@ -210,6 +216,7 @@ class Batch:
             )
             n_rows += size
             n_groups += cfg.runs * g_count
+            n_teams = max(teams) + 1
         t = {k: torch.tensor(v, device=dev) for k, v in rows.items()}
         t["p"] = t["p"].float()
         self.run_index, self.agent_index = t["run"], t["agent"]  # [N] every row's (constant)
@@ -217,6 +224,8 @@ class Batch:
         self.group = t["group"]  # [N] every row's group (the learner's model layout)
         self.any_uses_model = bool(t["uses_model"].any())
         self.valid_pairs = int((~self.world.is_wall).sum()) * 4
+        self.teams = Teams(t["team"], base.share, base.share_every, S)
+        """What passes between a team's members besides its model (`--share`)."""
         self.tick = 0
         budget = t["budget"]
         self.max_trials = int(budget.max())
@@ -482,6 +491,8 @@ class Batch:
         self.known_goal[
             torch.where(real_act & term, row_base + s_real, self.known_goal.shape[0] - 1)
         ] = True
+        if self.teams.shares:  # the others' transitions, or the average of the Q-tables
+            self.teams.after_tick(learner, self.known_goal, st, step, self.tick)
         # Rows that did not act count in the dummy entry (never read).
         self.visits.index_put_(
             (torch.where(real_act, st["visit_base"] + x, self.visits.shape[0] - 1),),
@@ -560,6 +571,7 @@ class Batch:
                 "metrics": self.metrics.cpu(),
                 "visits": self.visits.cpu(),
                 "at_change": self.at_change.cpu(),
+                "team_entries": self.team_entries.cpu(),
             },
             "learner_state": _to_cpu(self.learner.state_dict()),
         }
@@ -594,10 +606,19 @@ class Batch:
             self._retire()
         self._u_block = None
 
+    @property
+    def team_entries(self) -> torch.Tensor:
+        """[T] the Q entries each team member has sent so far (`Teams.entries`)."""
+        return self.teams.entries
+
     # --- results ---------------------------------------------------------------------------
 
-    def summary(self, cols: dict[str, torch.Tensor], wall: float) -> dict:
+    def summary(self, m: Member, cols: dict[str, torch.Tensor], wall: float) -> dict:
         """summary.json's entries for one config's trial columns (`member_results`)."""
+        steps = torch.zeros(m.cfg.runs * m.n_agents, dtype=torch.long)
+        place = (cols["run"] - m.cfg.first_run) * m.n_agents + cols["agent"]
+        steps.index_add_(0, place.reshape(-1), cols["steps"].reshape(-1).long())
+        steps = steps.view(m.cfg.runs, m.n_agents)
         return {
             "wall_seconds": wall,
             "batch_rows": self.n_rows,
@@ -605,6 +626,7 @@ class Batch:
             "real_steps": int(cols["steps"].sum()),
             "imaginary_steps": int(cols["imaginary_steps"].sum()),
             **self.learner.summary(),
+            "communication": self.teams.communication(m, steps, slice(m.start, m.stop)),
         }
 
     def row_tables(self) -> dict[str, torch.Tensor]:

@@ -146,7 +146,7 @@ def _train_lane(
         wall = elapsed + time.perf_counter() - t0
         for i, m in zip(members, batch.members, strict=True):
             cols, final = batch.member_results(m)
-            summary = batch.summary(cols, wall)
+            summary = batch.summary(m, cols, wall)
             write_run(
                 outs[i], run_config_dict(cfgs[i], batch.world), trials_frame(cols), final, summary
             )

@@ -21,7 +21,7 @@ from numba import njit
 
 from envs.world import COMMON_KINDS
 from kshare_torch.compiled import numpy_view, piece
-from kshare_torch.learners import base
+from kshare_torch.learners import base, teams
 from kshare_torch.learners.base import QTable, QTables, Step
 from kshare_torch.learners.schedule import VisitsStepSize
 from kshare_torch.model.counts import (
@@ -85,7 +85,7 @@ class KShare(QTable):
         self.ranks = None  # the fused engine's exchanges when the rows live in several processes
         self.cur = 0
         """Entries each agent has pending (the ticks since the last exchange)."""
-        if self.model is not None and cfg.share_every > 1:
+        if self.model is not None and cfg.share_every > 1 and cfg.share == "model":
             self.pending = Pending(cfg.share_every, self.model)
 
     def row_state(self) -> dict[str, torch.Tensor]:
@@ -310,6 +310,7 @@ base.learn.register(KShareTables)(base.tabular_learn)
 base.target.register(KShareTables)(base.tabular_target)
 base.state_value.register(KShareTables)(base.tabular_state_value)
 base.trial_end.register(KShareTables)(base.tabular_trial_end)
+teams.average_team.register(KShareTables)(teams.tabular_average)
 
 
 # The group model's parts, for any tables with `model` and `uses_model` fields (the DQN

@@ -65,17 +65,24 @@ class LearnerInfo:
     """Its `--kappa` when none is given."""
     takes_theta: bool = False
     """`--theta` (prioritized sweeping's queue threshold) applies to it."""
+    shares: tuple[str, ...] = ("model",)
+    """`--share` modes it runs (trainers.teams: experience and Q-values need a Q-table that
+    only its own step writes)."""
 
+
+SHARES = ("model", "experience", "q")
+"""Every `--share` mode."""
 
 REGISTRY: dict[str, LearnerInfo] = {
     "q": LearnerInfo(
         "kshare_torch.learners.kshare:KShare", "tabular", "Q-learning",
         lambda cfg: 1.0, step_sizes=("constant", "visits"), distributable=True,
+        shares=SHARES,
     ),
     "kshare": LearnerInfo(
         "kshare_torch.learners.kshare:KShare", "tabular", "the proposed method",
         lambda cfg: 1 / cfg.p, imagines=True, step_sizes=("constant", "visits"),
-        shares_late=True, distributable=True, takes_kappa=True,
+        shares_late=True, distributable=True, takes_kappa=True, shares=SHARES,
     ),
     "kshare-bonus": LearnerInfo(
         "kshare_torch.learners.bonus:BonusKShare", "kshare-bonus",

@@ -24,6 +24,7 @@ import torch
 from envs.world import kernel_tables
 from kshare_torch.compiled import entry_for, numpy_view
 from kshare_torch.learners import registry
+from kshare_torch.learners.teams import MODEL
 from trainers.engine import COVERAGE, SYNC_EVERY, Batch
 from trainers.fused.kernel import Constants, Rows, Ticking, run_blocks
 
@@ -99,6 +100,8 @@ class FusedEngine:
         learner, st, n = batch.learner, batch.state, batch.n_rows
         # Blocks are the rows that share tables (a group's); in agent order inside a block.
         block = learner.kernel_blocks()
+        if batch.teams.code != MODEL:  # a team's rows touch one another's Q-tables
+            block = batch.teams.team.numpy()
         self.order = np.lexsort((np.arange(n), block)).astype(np.int64)
         starts = np.flatnonzero(np.diff(block[self.order])) + 1
         self.blocks = np.concatenate([[0], starts, [n]]).astype(np.int64)
@@ -139,6 +142,7 @@ class FusedEngine:
         self.world_tables = [kernel_tables(w) for _, w in batch.worlds]
         self.W = self.world_tables[batch.world_index(batch.tick)]
         self.L = learner.kernel_tables(st, batch.tick)
+        self.H = batch.teams.kernel_tables(getattr(learner, "q", None))
         self._coverage = self.X.metrics[:, :, COVERAGE]
         n_blocks = len(self.block_rows)
         n_tasks = min(n_blocks, TASKS_PER_THREAD * self.threads)
@@ -166,7 +170,7 @@ class FusedEngine:
 
         b = self.batch
         args = (self.order, self.blocks, np.arange(len(self.block_rows)), b.tick, 1)
-        sig = tuple(typeof(a) for a in args + (self.R, self.X, self.C, self.W, self.L))
+        sig = tuple(typeof(a) for a in args + (self.R, self.X, self.C, self.W, self.L, self.H))
         if sig not in run_blocks.overloads:
             run_blocks.compile(sig)
 
@@ -174,7 +178,7 @@ class FusedEngine:
         """One kernel call of n_ticks ticks over every block: [blocks] 1 + each block's last
         acting tick (the batch's tick moves by n_ticks, as n_ticks torch steps would)."""
         b = self.batch
-        args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L)
+        args = (b.tick, n_ticks, self.R, self.X, self.C, self.W, self.L, self.H)
         if self._entry is None:  # a distributed run calls once per tick: no type dispatch
             self._entry = entry_for(run_blocks, self.order, self.blocks, self._every_block, *args)
         run = self._entry

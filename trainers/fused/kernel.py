@@ -39,6 +39,7 @@ from kshare_torch.learners.base import (
     trial_end,
     values,
 )
+from kshare_torch.learners.teams import COMMON, EXPERIENCE, VALUES, Sent, note_write, team_tick
 from kshare_torch.rng import U_CHOICE, U_MODEL, U_WORLD
 from trainers.engine import COVERAGE, IMAGINARY_STEPS, PUDDLE_HITS, REACHED_GOAL, RETURN, STEPS
 
@@ -90,11 +91,13 @@ class Constants(NamedTuple):
 
 
 @njit(_nrt=False)
-def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, new_trial_choice):
+def run_block(rows, tick0, salts, R, X, C, W, L, H, block, q4, ended, ended_term,
+              new_trial_choice, sent):  # fmt: skip
     """`Batch.step` for ticks tick0.. of one block (salts[t]: tick tick0 + t's hash), `rows`
     in agent order; returns 1 + the last tick in which a row of the block acted (tick0 if
-    none did). block, q4 and the rest: scratch (`run_blocks` allocates it: this loop counts
-    no references, which would cost a count per array read out of a tuple)."""
+    none did). H: the team's sharing (`kshare_torch.learners.teams.TeamTables`). block, q4
+    and the rest: scratch (`run_blocks` allocates it: this loop counts no references, which
+    would cost a count per array read out of a tuple)."""
     S, T1, step_cap, eps0 = C.n_states, C.T1, C.step_cap, C.epsilon
     key, start, goal, p, trial_mode, horizon, budget, real_budget, visit_bases, purpose_key = R
     s, im_s, im_len, trial_real, acc, trials_done, active, real_steps, imag_steps = X[:9]
@@ -109,6 +112,7 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
         for i in range(n_rows):
             n = rows[i]
             ended[i] = False
+            sent.real[i] = False
             if not active[n]:
                 continue
             any_active = True
@@ -153,7 +157,13 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
                 planned = learn(
                     L, n, real, x, a, qi, reward, s_next, stop, base, purpose_key, known_goal
                 )
+                if H.code == VALUES:  # the entry the team's next average looks at
+                    note_write(H, n, qi, S)
             if real:
+                if H.code == EXPERIENCE:  # for the other members, at the tick's end
+                    sent.real[i] = True
+                    sent.move[0, i], sent.move[1, i], sent.move[2, i] = x, a, s_next
+                    sent.common[i] = (r_goal, r_puddle)[COMMON]
                 # 6. the real transition, for the model (it enters at the tick's end)
                 observe(L, block, n, tick, x, a, qi, s_next, (r_goal, r_puddle))
                 if dreams:
@@ -194,8 +204,10 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
         if not any_active:
             break
         last = tick + 1
-        # 6. the tick's real transitions enter the model, in agent order
+        # 6. the tick's real transitions enter the model, in agent order; what else the
+        # team shares (the others' transitions, or the average of the Q-tables)
         tick_end(L, block, rows, tick)
+        team_tick(H, L, rows, tick, S, known_goal, sent, key, salt, purpose_key)
         # 7. the records of the trials that ended
         for i in range(n_rows):
             if not ended[i]:
@@ -216,7 +228,7 @@ def run_block(rows, tick0, salts, R, X, C, W, L, block, q4, ended, ended_term, n
 
 
 @njit(nogil=True, cache=True)
-def run_blocks(order, blocks, which, tick0, n_ticks, R, X, C, W, L):
+def run_blocks(order, blocks, which, tick0, n_ticks, R, X, C, W, L, H):
     """Blocks `which` for n_ticks ticks from tick0; block b is the rows
     order[blocks[b]:blocks[b + 1]]. Returns [len(which)] 1 + the last tick a row of each block
     acted in (tick0 if none did). Releases the GIL, so threads run disjoint blocks at once."""
@@ -230,8 +242,9 @@ def run_blocks(order, blocks, which, tick0, n_ticks, R, X, C, W, L):
         rows = order[blocks[b] : blocks[b + 1]]
         n = rows.shape[0]
         flags = np.zeros((3, n), dtype=np.bool_)  # ended, its terminal, its next trial's choice
-        last[i] = run_block(rows, tick0, salts, R, X, C, W, L, scratch(L, n), q4, flags[0],
-                            flags[1], flags[2])  # fmt: skip
+        sent = Sent(np.zeros(n, np.bool_), np.zeros((3, n), np.int64), np.zeros(n, np.float32))
+        last[i] = run_block(rows, tick0, salts, R, X, C, W, L, H, scratch(L, n), q4, flags[0],
+                            flags[1], flags[2], sent)  # fmt: skip
     return last
 
 
