@@ -128,7 +128,6 @@ def test_same_seed_gives_byte_identical_trials_csv(tmp_path):
         ),  # fmt: skip
         (["--real-steps", "0"], "--real-steps 0: must be a whole number >= 1"),
         (["--case", "6", "--share", "q"], "have different goals"),
-        (["--case", "6", "--share", "experience", "--nprocs", "2"], "--share experience"),
     ],
 )
 def test_bad_input_ends_with_a_message_and_exit_status_2(tmp_path, capsys, args, message):

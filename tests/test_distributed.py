@@ -85,6 +85,28 @@ def test_ranks_write_the_one_process_folder_when_the_world_changes_and_steps_are
 
 
 @pytest.mark.parametrize(
+    "args",
+    [
+        ["--learner", "q", "--share", "experience"],
+        ["--agents", "0,0:8,8;0,0:8,8;8,0:8,8", "--share", "q", "--share-every", "3"],
+    ],
+    ids=["q-experience", "kshare-q"],
+)  # fmt: skip
+def test_ranks_carry_the_transitions_or_the_tables_that_a_sharing_mode_needs(tmp_path, args):
+    # On torch ranks (the fused ranks exchange the group model only): 2 ranks, so a group's
+    # members sit on both. (The learners share Teams' code: one of each mode.)
+    base = ["run", "--map", "maze9", "--agents", "0,0:8,8;8,8:0,0;0,8:8,0;8,0:0,8",
+            "--groups", "all", "--runs", "1", "--trials", "2", "--step-cap", "150", "--p",
+            "0.5", "--no-progress", *args]  # fmt: skip
+    one, many = tmp_path / "one", tmp_path / "many"
+    main([*base, "--out", str(one)])
+    main([*base, "--nprocs", "2", "--out", str(many)])
+    _same_folder(one, many)
+    summaries = [json.loads((f / "summary.json").read_text()) for f in (one, many)]
+    assert summaries[0]["communication"] == summaries[1]["communication"]
+
+
+@pytest.mark.parametrize(
     "args, words",
     [
         (["--learner", "dyna", "--nprocs", "2"], "--learner dyna"),

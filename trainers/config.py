@@ -196,7 +196,8 @@ class TrainConfig:
     1 neural Q-learning without a model, with cases 3-9 the proposed method's model and
     groups); every name of kshare_torch.learners.registry.REGISTRY."""
     agents: str | None = None
-    """Agent set (table1, case7, case8, case9, one_task4) or 'sx,sy:gx,gy;...' (default: the case's)."""
+    """Agent set (table1, case7, case8, case9, one_task4) or 'sx,sy:gx,gy;...' (default: the
+    case's)."""
     groups: str | None = None
     """Sharing groups: none (each agent alone), all, or 1-based agent numbers like '1,2;3,4'."""
     map: str = "puddle25"

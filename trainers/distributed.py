@@ -69,11 +69,6 @@ def check_distributable(cfg: ResolvedConfig, nprocs: int) -> None:
         raise ConfigError(f"--nprocs {nprocs}: must be at least 1")
     if nprocs == 1:
         return
-    if cfg.share != "model":
-        raise ConfigError(
-            f"--nprocs {nprocs} --share {cfg.share}: processes exchange the group model's "
-            "rows; run other --share modes in one process (--nprocs 1)"
-        )
     if not registry.info(cfg).distributable:
         runs = [k for k, v in registry.REGISTRY.items() if v.distributable]
         raise ConfigError(
@@ -103,6 +98,8 @@ def rank_engine_reason(cfg: ResolvedConfig) -> str | None:
     why = registry.fused_reason(cfg)
     if why is None and cfg.model == "dense" and registry.info(cfg).imagines:
         why = "the fused engine's ranks share the slot model"
+    if why is None and cfg.share != "model":
+        why = "the fused engine's ranks exchange the group model only"
     return why
 
 

@@ -331,6 +331,7 @@ class Batch:
         """
         self.home, self.exchange = rows, exchange
         self.learner.exchange = exchange
+        self.teams.restrict(rows, exchange)
         self._full = self._every_row().clone()
         self.state = self._full[rows]
         self._retire()

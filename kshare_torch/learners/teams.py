@@ -33,6 +33,7 @@ from numba import njit
 from envs.world import COMMON_KINDS, GOAL_REWARD
 from kshare_torch.compiled import called_piece, generic, mix32_one, numpy_view, piece
 from kshare_torch.learners.base import learn
+from kshare_torch.model.exchange import Local
 
 MODES = ("model", "experience", "q")
 """`--share` values, in the order of their codes (`MODEL`, `EXPERIENCE`, `VALUES`)."""
@@ -79,6 +80,15 @@ class Teams:
         self.senders = torch.where(senders == self.receivers[:, None], n, senders)
         """[n, G] each receiver's team in agent order, itself replaced by n (none)."""
         self._shared = self.size > 1
+        self.exchange = Local()
+        """Where the other processes' rows come from (`restrict`)."""
+
+    def restrict(self, home: torch.Tensor, exchange) -> None:
+        """This process runs the rows `home` (a distributed run's shard): only they receive
+        here, and the exchange brings the others' transitions or Q-tables."""
+        self.exchange = exchange
+        mine = torch.isin(self.receivers, home)
+        self.receivers, self.senders = self.receivers[mine], self.senders[mine]
 
     @property
     def shares(self) -> bool:
@@ -93,8 +103,21 @@ class Teams:
         if self.code == EXPERIENCE:
             self._experience(learner, known_goal, state, step)
         elif self.code == VALUES and tick % self.every == 0:
+            active = state["active"]
+            if self.exchange.distributed:  # every process's tables, and which rows acted
+                n, flat = learner.q.shape[0], learner.q.view(learner.q.shape[0], -1)
+                rows = state["row"]
+                every = self.exchange.observed(
+                    rows, torch.cat([flat[rows].double(), active[:, None].double()], 1)
+                )
+                sent = every[:, -1] != 0
+                theirs = ~torch.isin(torch.arange(n), self.exchange.home)
+                flat[theirs] = every[theirs, :-1].float()
+                acted_rows = self.team[sent]
+            else:
+                acted_rows = state["team"][active]
             acted = torch.zeros_like(self._shared)
-            acted[state["team"][state["active"]]] = True
+            acted[acted_rows] = True
             self._average(learner.q, acted & self._shared)
 
     def _experience(self, learner, known_goal, state, step) -> None:
@@ -102,13 +125,19 @@ class Teams:
         rows = state["row"]
         sent = torch.zeros(n + 1, dtype=torch.bool, device=rows.device)
         sent[rows] = step.real_act
-        if not bool(sent.any()):
+        if not self.exchange.distributed and not bool(sent.any()):
             return
         x = torch.zeros(n + 1, dtype=torch.long, device=rows.device)
         a, s_next = x.clone(), x.clone()
         r_common = torch.zeros(n + 1, device=rows.device)
         x[rows], a[rows], s_next[rows] = step.x, step.a, step.s_real
         r_common[rows] = step.rewards[:, COMMON]
+        if self.exchange.distributed:  # every process's transitions of the tick
+            mine = torch.stack([sent[rows], x[rows], a[rows], s_next[rows]], 1).double()
+            every = self.exchange.observed(rows, torch.cat([mine, r_common[rows, None]], 1))
+            sent[:n] = every[:, 0] != 0
+            x[:n], a[:n], s_next[:n] = (every[:, k].long() for k in (1, 2, 3))
+            r_common[:n] = every[:, 4].float()
         row_base = self.receivers * S
         view = {"row_base": row_base}
         for k in range(self.senders.shape[1]):
