@@ -118,16 +118,17 @@ def test_claim_3_in_real_steps_are_supporting_parts_outside_the_verdict():
     faster = _cases({"case1": 30.0, "case3": 30.0, "case4": 20.0, "case5": 12.0, "case6": 6.0})
     claims = evaluate_claims(faster)
     by = {c.label: c for c in claims}
-    for label in ("3g", "3h", "3i"):
+    for label in ("3k", "3l", "3m"):
         assert by[label].supporting and by[label].holds is True
         assert "steps_plateau_sum" in by[label].detail
-    assert not any(c.supporting for c in claims if c.label not in ("3g", "3h", "3i"))
-    # A failing supporting part leaves the verdict to the other parts.
+    supporting = {f"3{p}" for p in "efghijklm"}  # the adjacent steps and the real steps
+    assert {c.label for c in claims if c.supporting} == supporting
+    # A contradicted supporting part leaves the verdict to the primary parts.
     fake = [
-        Claim(3, "", 0, 0, 0, True, "", "a"),
-        Claim(3, "", 0, 0, 0, False, "", "g", supporting=True),
+        Claim(3, "", 0, 0, 0, "holds", "", "a"),
+        Claim(3, "", 0, 0, 0, "contradicted", "", "g", supporting=True),
     ]
-    assert claim_verdicts(fake) == {3: True}
+    assert claim_verdicts(fake) == {3: "holds"}
 
 
 def test_fig13_prefers_the_early_snapshots_and_falls_back_to_spread_ones():

@@ -175,8 +175,8 @@ def test_write_report_has_every_section_and_is_identical_when_written_twice(writ
     assert (p1.parent / "figures" / "fig4_gain_cases_1_3.png").is_file()
     assert "censored agent-runs" in text and "V_pi/V*" in text
     assert "non-inferiority" in text
-    # The fake table's ratio 0.9 is below the 0.95 rule: claim 5 is computed, and fails.
-    assert "| 5 | does not hold |" in text
+    # The fake table's ratio 0.9 is below the 0.95 rule: claim 5 is computed, contradicted.
+    assert "| 5 | contradicted |" in text
 
 
 def test_write_report_marks_claims_of_missing_cases_as_not_evaluated(tiny_runs, tmp_path):
@@ -316,7 +316,7 @@ def test_the_claims_table_links_the_figure_that_shows_each_part(written_twice):
     assert "[Fig. 8](figures/fig8_trials_to_plateau.png), left" in rows["1a"]
     assert "[Fig. 4](figures/fig4_gain_cases_1_3.png), left, trials 1-50" in rows["1b"]
     assert "[Fig. 5](figures/fig5_gain_cases_3_6.png)" in rows["3d"]
-    assert "[Fig. 8](figures/fig8_trials_to_plateau.png), right" in rows["3g"]
+    assert "[Fig. 8](figures/fig8_trials_to_plateau.png), right" in rows["3k"]
     assert "[Fig. 12](figures/fig12_cases_7_9.png), bottom left" in rows["4a"]
     assert "optimality table" in rows["5a"]
 

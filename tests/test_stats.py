@@ -3,12 +3,20 @@ kshare_torch.analysis.claims."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
 
 from kshare_torch.analysis import stats
-from kshare_torch.analysis.claims import Claim, claim_verdicts, compare_runs, evaluate_claims
+from kshare_torch.analysis.claims import (
+    Claim,
+    claim_verdicts,
+    compare_runs,
+    decide,
+    evaluate_claims,
+)
 from tests.fixtures import make_synthetic_run
 
 
@@ -132,6 +140,10 @@ N_RUNS = 10
 N_TRIALS = 200
 
 
+PAIRS, FOURS, ONE_GROUP = [0, 0, 1, 1, 2, 2, 3, 3], [0] * 4 + [1] * 4, [0] * 8
+"""The groups of cases 4, 5 and 6 (config.json's per-agent group index)."""
+
+
 def _table1(seed, **kw):
     return make_synthetic_run(n_runs=N_RUNS, n_agents=8, n_trials=N_TRIALS, seed=seed, **kw)
 
@@ -155,9 +167,9 @@ def _paper_like_runs():
         "case1": _table1(1, tau=30.0),
         "case2": _table1(2, tau=8.0, final=3.0),  # fast but settles lower
         "case3": _table1(3, tau=15.0),
-        "case4": _table1(4, tau=11.0),
-        "case5": _table1(5, tau=8.0),
-        "case6": _table1(6, tau=5.0),
+        "case4": _table1(4, groups=PAIRS, tau=11.0),
+        "case5": _table1(5, groups=FOURS, tau=8.0),
+        "case6": _table1(6, groups=ONE_GROUP, tau=5.0),
         "case7": _corner(7, 2, tau=20.0, coverage_tau=20.0),
         "case8": _corner(8, 2, tau=12.0, coverage_tau=10.0),
         "case9": _corner(9, 4, tau=6.0, coverage_tau=5.0),
@@ -170,9 +182,9 @@ def _contrary_runs():
         "case1": _table1(1, tau=10.0),
         "case2": _table1(2, tau=30.0, final=4.5),  # slow, and settles higher
         "case3": _table1(3, tau=30.0, final=3.0),
-        "case4": _table1(4, tau=40.0, final=3.0),
-        "case5": _table1(5, tau=50.0, final=3.0),
-        "case6": _table1(6, tau=60.0, final=3.0),
+        "case4": _table1(4, groups=PAIRS, tau=40.0, final=3.0),
+        "case5": _table1(5, groups=FOURS, tau=50.0, final=3.0),
+        "case6": _table1(6, groups=ONE_GROUP, tau=60.0, final=3.0),
         "case7": _corner(7, 2, tau=6.0, coverage_tau=5.0),
         "case8": _corner(8, 2, tau=12.0, coverage_tau=10.0),
         "case9": _corner(9, 4, tau=20.0, coverage_tau=20.0),
@@ -183,14 +195,55 @@ def test_every_claim_holds_on_curves_shaped_as_the_paper_describes():
     claims = evaluate_claims(_paper_like_runs(), _optimality(0.99))
     failed = [(c.label, c.detail, c.low, c.high) for c in claims if c.holds is not True]
     assert not failed
-    assert claim_verdicts(claims) == {1: True, 2: True, 3: True, 4: True, 5: True}
+    assert claim_verdicts(claims) == {n: "holds" for n in range(1, 6)}
 
 
-def test_every_claim_fails_on_curves_that_contradict_the_paper():
+def test_every_claim_is_contradicted_on_curves_that_go_the_other_way():
     claims = evaluate_claims(_contrary_runs(), _optimality(0.7))
-    held = [(c.label, c.detail) for c in claims if c.holds is not False]
-    assert not held
-    assert set(claim_verdicts(claims).values()) == {False}
+    primary = [(c.label, c.verdict, c.estimate) for c in claims if not c.supporting]
+    # Every agent of cases 3-6 is censored at the last trial there, so case 6 against case 3
+    # in trials to plateau (3a, 3c) has no difference to show; every other part points the
+    # other way.
+    assert all(v == "contradicted" or (label in ("3a", "3c") and est == 0)
+               for label, v, est in primary), primary  # fmt: skip
+    assert set(claim_verdicts(claims).values()) == {"contradicted"}
+
+
+def _noise_runs(effect: float, n_runs: int = 12, seed: int = 0):
+    """Paired runs whose differences have mean `effect` and standard deviation 0.5 exactly."""
+    rng = np.random.default_rng(seed)
+    b = 10.0 + rng.standard_normal(n_runs)
+    z = rng.standard_normal(n_runs)
+    return b + effect + 0.5 * (z - z.mean()) / z.std(ddof=1), b
+
+
+@pytest.mark.parametrize(
+    "effect, verdict", [(2.0, "holds"), (-2.0, "contradicted"), (0.1, "not shown")]
+)
+def test_a_part_holds_is_contradicted_or_is_not_shown_by_its_one_sided_bounds(effect, verdict):
+    a, b = _noise_runs(effect)
+    est, low, high, got, runs = compare_runs(a, b, "above")
+    assert got == verdict, (est, low, high)
+    if verdict == "not shown":
+        # The observed effect is on the claimed side: more runs would show it at 80% power,
+        # and that takes more than the 12 there are.
+        assert low < 0 < high and runs == math.ceil((2.4865 * 0.5 / 0.1) ** 2)
+    else:
+        assert math.isnan(runs)
+    # The same effect read against the opposite claim swaps holds and contradicted.
+    flipped = compare_runs(a, b, "below")[3]
+    assert flipped == {"holds": "contradicted", "contradicted": "holds"}.get(verdict, verdict)
+
+
+def test_a_not_shown_part_whose_effect_points_away_needs_no_finite_number_of_runs():
+    a, b = _noise_runs(-0.1)
+    assert compare_runs(a, b, "above")[3:] == ("not shown", math.inf)
+
+
+def test_the_runs_for_80_percent_power_follow_the_normal_approximation():
+    # A one-sided paired test of effect d with spread sd has 80% power at
+    # ((1.645 + 0.842) sd / d)^2 runs.
+    assert decide(0.1, -0.05, 0.25, 1, 1.0) == ("not shown", math.ceil((2.4865 / 0.1) ** 2))
 
 
 def test_claim_labels_follow_the_spec_order():
@@ -211,6 +264,10 @@ def test_claim_labels_follow_the_spec_order():
         "3g",
         "3h",
         "3i",
+        "3j",
+        "3k",
+        "3l",
+        "3m",
         "4a",
         "4b",
         "4c",
@@ -239,30 +296,32 @@ def test_missing_cases_leave_their_claims_not_evaluated_without_raising():
         assert by[label].holds is None and "not evaluated" in by[label].detail
         assert np.isnan(by[label].estimate)
     verdicts = claim_verdicts(claims)
-    assert verdicts[1] is True and verdicts[2] is None and verdicts[5] is None
+    assert verdicts[1] == "holds" and verdicts[2] == verdicts[5] == "not evaluated"
     assert all(c.holds is None for c in evaluate_claims({}))
 
 
-def test_a_claim_fails_as_a_whole_when_one_part_fails_even_if_another_is_missing():
+def test_a_claim_is_contradicted_when_one_part_is_even_if_another_is_missing():
     claims = [
-        Claim(1, "", 0, 0, 0, True, "", "a"),
-        Claim(1, "", 0, 0, 0, None, "", "b"),
-        Claim(2, "", 0, 0, 0, False, "", "a"),
-        Claim(2, "", 0, 0, 0, None, "", "b"),
+        Claim(1, "", 0, 0, 0, "holds", "", "a"),
+        Claim(1, "", 0, 0, 0, "not evaluated", "", "b"),
+        Claim(2, "", 0, 0, 0, "contradicted", "", "a"),
+        Claim(2, "", 0, 0, 0, "not evaluated", "", "b"),
+        Claim(3, "", 0, 0, 0, "holds", "", "a"),
+        Claim(3, "", 0, 0, 0, "not shown", "", "b"),
     ]
-    assert claim_verdicts(claims) == {1: None, 2: False}
+    assert claim_verdicts(claims) == {1: "not evaluated", 2: "contradicted", 3: "not shown"}
 
 
 def test_compare_runs_applies_each_direction_to_the_bootstrap_interval_of_the_difference():
     rng = np.random.default_rng(0)
     b = 10.0 + rng.standard_normal(12)
     est, low, high = stats.bootstrap_diff_ci(b + 1.0, b)
-    assert compare_runs(b + 1.0, b, "above") == (est, low, high, True)
-    assert compare_runs(b + 1.0, b, "below")[3] is False
-    assert compare_runs(b - 1.0, b, "below")[3] is True
-    # Non-inferiority: 0.3 below b is within 5% of |mean(b)| ~ 0.5, 1.0 below is not.
-    assert compare_runs(b - 0.3, b, "noninf")[3] is True
-    assert compare_runs(b - 1.0, b, "noninf")[3] is False
+    assert compare_runs(b + 1.0, b, "above")[:4] == (est, low, high, "holds")
+    assert compare_runs(b + 1.0, b, "below")[3] == "contradicted"
+    assert compare_runs(b - 1.0, b, "below")[3] == "holds"
+    # Non-inferiority: 0.3 below b is within 5% of |mean(b)| ~ 0.5, 1.0 below is beyond it.
+    assert compare_runs(b - 0.3, b, "noninf")[3] == "holds"
+    assert compare_runs(b - 1.0, b, "noninf")[3] == "contradicted"
     with pytest.raises(ValueError, match="direction"):
         compare_runs(b, b, "sideways")
 

@@ -125,7 +125,7 @@ def test_log_reproduction_logs_each_case_and_the_claims_verdicts(tmp_path):
         got = pd.read_csv(
             logs / "claims" / "scalars" / "claims" / f"{c.label}.csv", names=["t", "v"]
         )
-        assert got.v.tolist() == [float(c.holds)]
+        assert got.v.tolist() == [{"holds": 1.0, "not shown": 0.0, "contradicted": -1.0}[c.verdict]]
     assert (logs / "claims" / "scalars" / "claims" / "1.csv").is_file()
     assert not (logs / "claims" / "scalars" / "claims" / "2.csv").exists()  # not evaluated
     table = (logs / "claims" / "texts" / "verdicts0.txt").read_text()

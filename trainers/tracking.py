@@ -138,10 +138,12 @@ def log_run(
 
 
 def claim_scalars(claims) -> dict[str, float]:
-    """claims/{label} and claims/{number} -> 1.0 holds / 0.0 fails; not evaluated: left out."""
-    out = {f"claims/{c.label}": float(c.holds) for c in claims if c.holds is not None}
+    """claims/{label} and claims/{number} -> 1.0 holds, 0.0 not shown, -1.0 contradicted;
+    not evaluated: left out."""
+    score = {"holds": 1.0, "not shown": 0.0, "contradicted": -1.0}
+    out = {f"claims/{c.label}": score[c.verdict] for c in claims if c.verdict in score}
     out.update(
-        {f"claims/{n}": float(v) for n, v in claim_verdicts(claims).items() if v is not None}
+        {f"claims/{n}": score[v] for n, v in claim_verdicts(claims).items() if v in score}
     )
     return out
 
@@ -150,9 +152,9 @@ def verdict_table(claims) -> str:
     """The claims as a markdown table, the same verdicts REPORT.md shows."""
     rows = ["| claim | verdict | estimate [95% CI] | statement |", "|---|---|---|---|"]
     for c in claims:
-        verdict = {True: "holds", False: "fails", None: "not evaluated"}[c.holds]
         rows.append(
-            f"| {c.label} | {verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] | {c.text} |"
+            f"| {c.label} | {c.verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] | "
+            f"{c.text} |"
         )
     return "\n".join(rows)
 

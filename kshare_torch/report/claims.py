@@ -24,10 +24,11 @@ CLAIM_FIGURES = {
 """Measure -> (figure file stem, panel) of the figure that draws it; the gains of cases 1-6
 are in Fig. 4 (cases 1-3) or Fig. 5 (cases 3-6)."""
 CLAIM3_MEASURES = (
-    "Which measure supports which part of claim 3: summed trials to plateau (Fig. 8, left) "
-    "decides 3a-3c, early gain (Fig. 5) decides 3d-3f, and summed real steps to plateau "
-    "(Fig. 8, right) gives 3g-3i, supporting evidence in real experience that does not enter "
-    "claim 3's verdict."
+    "Which measure supports which part of claim 3: case 6 against case 3 in summed trials to "
+    "plateau (Fig. 8, left; 3a) and early gain (Fig. 5; 3b), and the per-run trend of each "
+    "against log2 of the group size over cases 3-6 (3c, 3d), decide it; the adjacent steps "
+    "(3e-3j) and summed real steps to plateau (Fig. 8, right; 3k-3m) are supporting "
+    "evidence that does not enter claim 3's verdict."
 )
 
 
@@ -97,25 +98,33 @@ def claims_section(
         "Each verdict is computed from the runs by the rule in its row. Differences are "
         "mean(A) - mean(B) of per-run values, bootstrapped over runs, paired by run index "
         "when both cases have the same runs (run i of every case uses the same seed and "
-        "run index: common random numbers). Rules used:",
+        "run index: common random numbers). A part has one of three verdicts: it holds when "
+        "its one-sided 95% bound (the 5th or 95th percentile of the bootstrap) lies on the "
+        "claimed side, it is contradicted when the bound on the other side lies beyond the "
+        "claim's bar, and it is not shown otherwise; for a part not shown the table gives "
+        "the paired runs that would give 80% power at the observed effect. The intervals "
+        "shown are two-sided 95%. Rules used:",
         "",
     ]
     out += [f"- {r}" for r in rules]
     out += [
         "",
-        "A claim holds when all its parts hold; a part whose case is missing is not "
+        "A claim holds when all its primary parts hold, is contradicted when any primary "
+        "part is, and is not shown otherwise; a part whose case is missing is not "
         "evaluated. With few runs the percentile bootstrap is too narrow; trust the "
         "verdicts more the more runs there are. The figure column links the figure (and "
         "panel) that draws each part's measure.",
         "",
         md.table(
-            ["claim", "statement", "estimate [95% CI]", "verdict", "figure", "rule", "compared"],
+            ["claim", "statement", "estimate [95% CI]", "verdict", "runs for 80% power",
+             "figure", "rule", "compared"],  # fmt: skip
             [
                 [
                     c.label,
                     c.text,
                     md.ci(c.estimate, c.low, c.high),
-                    md.verdict(c.holds) + (" (supporting)" if c.supporting else ""),
+                    md.verdict(c.verdict) + (" (supporting)" if c.supporting else ""),
+                    md.runs_needed(c.runs_needed),
                     _figure_cell(c, figs, fig_rel),
                     c.rule,
                     c.detail,

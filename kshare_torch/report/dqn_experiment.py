@@ -85,10 +85,10 @@ def case_measures(run, levels: np.ndarray, n_early: int, window: int) -> dict[st
 def _speedup(a: np.ndarray, b: np.ndarray, higher_is_faster: bool) -> tuple[str, str, int]:
     """Difference mean(a) - mean(b) over runs, its CI, the change in % of mean(b), and the
     verdict: +1 significantly faster, -1 significantly slower, 0 no significant difference
-    (`claims.compare_runs`' "above" and "below")."""
-    est, lo, hi, above = claims.compare_runs(a, b, "above")
-    below = claims.compare_runs(a, b, "below")[3]
-    faster, slower = (above, below) if higher_is_faster else (below, above)
+    (the two-sided 95% interval lies above 0, below 0, or holds 0)."""
+    est, lo, hi = stats.bootstrap_diff_ci(a, b)
+    side = stats.interval_direction((est, lo, hi))
+    faster, slower = (side > 0, side < 0) if higher_is_faster else (side < 0, side > 0)
     base = float(np.mean(b))
     pct = f"{100 * est / abs(base):+.0f}%" if base != 0 else "n/a"
     return f"{est:+.3f} [{lo:+.3f}, {hi:+.3f}]", pct, 1 if faster else -1 if slower else 0
@@ -161,13 +161,13 @@ def dqn_claims(measures: Mapping[str, Mapping[str, np.ndarray]]) -> list[claims.
 
 def _claims_table(tested: list[claims.Claim]) -> str:
     return md.table(
-        ["claim", "estimate (difference of means over runs)", "95% bootstrap CI", "holds"],
+        ["claim", "estimate (difference of means over runs)", "95% bootstrap CI", "verdict"],
         [
             [
                 f"{c.label}: {c.text}",
                 f"{c.estimate:+.3f}",
                 f"[{c.low:+.3f}, {c.high:+.3f}]",
-                "yes" if c.holds else "no",
+                c.verdict,
             ]
             for c in tested
         ],

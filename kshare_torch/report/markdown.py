@@ -45,8 +45,21 @@ def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
-def verdict(holds: bool | None) -> str:
+def verdict(holds: bool | str | None) -> str:
+    """A verdict's words: a claim's (kshare_torch.analysis.claims.VERDICTS) as it is, a
+    yes/no test's as holds / does not hold."""
+    if isinstance(holds, str):
+        return holds
     return {True: "holds", False: "does not hold", None: "not evaluated"}[holds]
+
+
+def runs_needed(n: float) -> str:
+    """A part's runs for 80% power (`Claim.runs_needed`) in words; empty when decided."""
+    if n != n:  # NaN: the part is decided (or not evaluated)
+        return ""
+    if n == float("inf"):
+        return "none: the effect points the other way"
+    return f"{n:.0f}"
 
 
 def separated(apart: bool) -> str:

@@ -44,7 +44,7 @@ def _trial(t: float) -> str:
     return "none" if t < 0 else str(int(t))
 
 
-def readings_reading(summary: pd.DataFrame, settings: Mapping, claim5: bool | None) -> list[str]:
+def readings_reading(summary: pd.DataFrame, settings: Mapping, claim5: str | None) -> list[str]:
     """The computed sentences of the readings section: which readings reach 0.95 of the
     optimum (claim 5's rule) and after how many trials, and what that means for claim 5."""
     level = 1 - OPTIMALITY_TOLERANCE
@@ -80,7 +80,9 @@ def readings_reading(summary: pd.DataFrame, settings: Mapping, claim5: bool | No
         )
         + "."
     )
-    paper_verdict = {True: "holds", False: "does not hold", None: "is not evaluated"}[claim5]
+    paper_verdict = {"holds": "holds", "not evaluated": "is not evaluated"}.get(
+        claim5, f"is {claim5}"
+    )
     reach = numbers.reaching(summary)
     if reach.empty:
         verdict = (
@@ -109,7 +111,7 @@ def readings_section(
     settings: Mapping,
     figs: Mapping[str, Path],
     fig_rel: str,
-    claim5: bool | None,
+    claim5: str | None,
 ) -> str:
     """ "## Claim 5 under the open readings of the update": the study, its figure, the
     computed lines and the table per reading and case. claim5: the paper's own verdict."""
