@@ -121,7 +121,8 @@ def test_claim_3_in_real_steps_are_supporting_parts_outside_the_verdict():
     for label in ("3k", "3l", "3m"):
         assert by[label].supporting and by[label].holds is True
         assert "steps_plateau_sum" in by[label].detail
-    supporting = {f"3{p}" for p in "efghijklm"}  # the adjacent steps and the real steps
+    # Claim 3's adjacent steps and real steps, claim 4's steps from case 7 to 8 to 9.
+    supporting = {f"3{p}" for p in "efghijklm"} | {f"4{p}" for p in "fghi"}
     assert {c.label for c in claims if c.supporting} == supporting
     # A contradicted supporting part leaves the verdict to the primary parts.
     fake = [

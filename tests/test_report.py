@@ -317,7 +317,7 @@ def test_the_claims_table_links_the_figure_that_shows_each_part(written_twice):
     assert "[Fig. 4](figures/fig4_gain_cases_1_3.png), left, trials 1-50" in rows["1b"]
     assert "[Fig. 5](figures/fig5_gain_cases_3_6.png)" in rows["3d"]
     assert "[Fig. 8](figures/fig8_trials_to_plateau.png), right" in rows["3k"]
-    assert "[Fig. 12](figures/fig12_cases_7_9.png), bottom left" in rows["4a"]
+    assert "[Fig. 12](figures/fig12_cases_7_9.png), bottom left" in rows["4f"]
     assert "optimality table" in rows["5a"]
 
 

@@ -173,6 +173,7 @@ def _paper_like_runs():
         "case7": _corner(7, 2, tau=20.0, coverage_tau=20.0),
         "case8": _corner(8, 2, tau=12.0, coverage_tau=10.0),
         "case9": _corner(9, 4, tau=6.0, coverage_tau=5.0),
+        "case10": _corner(10, 4, tau=12.0, coverage_tau=12.0),  # four agents, one side
     }
 
 
@@ -188,6 +189,7 @@ def _contrary_runs():
         "case7": _corner(7, 2, tau=6.0, coverage_tau=5.0),
         "case8": _corner(8, 2, tau=12.0, coverage_tau=10.0),
         "case9": _corner(9, 4, tau=20.0, coverage_tau=20.0),
+        "case10": _corner(10, 4, tau=6.0, coverage_tau=5.0),
     }
 
 
@@ -272,6 +274,11 @@ def test_claim_labels_follow_the_spec_order():
         "4b",
         "4c",
         "4d",
+        "4e",
+        "4f",
+        "4g",
+        "4h",
+        "4i",
         "5a",
         "5b",
     ]

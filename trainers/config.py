@@ -32,8 +32,11 @@ CASES: dict[int, dict[str, str]] = {
     7: {"learner": "kshare", "agents": "case7", "groups": "all"},
     8: {"learner": "kshare", "agents": "case8", "groups": "all"},
     9: {"learner": "kshare", "agents": "case9", "groups": "all"},
+    10: {"learner": "kshare", "agents": "one_task4", "groups": "all"},
 }
-"""SPEC 2 / Tables 2 and 4: the learner, the agents and the sharing groups of each case."""
+"""SPEC 2 / Tables 2 and 4: the learner, the agents and the sharing groups of each case.
+Case 10 is this project's: case 9's four agents, all from (2, 2) to (22, 22), the control
+for numbers in claim 4 (four agents from one side against case 9's four sides)."""
 
 
 @dataclass(frozen=True)
@@ -189,7 +192,8 @@ class TrainConfig:
     """One experiment: R independent runs of A agents, all trained in one tensor batch."""
 
     case: int | None = None
-    """A paper case 1-9 (SPEC 2): sets learner, agents and groups unless those are given."""
+    """A paper case 1-9 (SPEC 2), or 10 (case 9's four agents all from one side, the control
+    of claim 4): sets learner, agents and groups unless those are given."""
     learner: LearnerName | None = None
     """The learner (default: the case's, or kshare): q Q-learning, dyna Dyna-Q, kshare the
     proposed method, dqn a Q-network per agent in place of the Q-table (docs/dqn.md; with case
@@ -301,7 +305,7 @@ class TrainConfig:
         preset = {}
         if self.case is not None:
             if self.case not in CASES:
-                raise ConfigError(f"--case {self.case}: unknown case; choose one of 1-9")
+                raise ConfigError(f"--case {self.case}: unknown case; choose one of 1-{max(CASES)}")
             preset = CASES[self.case]
         learner = self.learner or preset.get("learner", "kshare")
         if learner not in registry.REGISTRY:

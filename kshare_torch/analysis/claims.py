@@ -40,6 +40,7 @@ CASE_ORDER = (
     "case7",
     "case8",
     "case9",
+    "case10",
     "case3_trial",
     "case6_trial",
 )
@@ -85,7 +86,8 @@ class Claim:
     the effect points away from the claim). rule: the decision rule in words. detail: what was
     compared, or why it was not evaluated. supporting: a part reported as supporting
     evidence only, which does not enter the claim's verdict (`claim_verdicts`): claim 3's
-    parts in real steps (3g-3i), beside the trial-based parts the verdict rests on.
+    adjacent steps and its parts in real steps, and claim 4's steps from case 7 to 8 to 9
+    (which add agents as well as sides).
     measure, cases: the compared measure (a key of `stats.run_measures`, or a column of the
     optimality table) and the cases it compares, which the report uses to link the figure
     that draws it.
@@ -337,27 +339,30 @@ def evaluate_claims(
             cmp(3, labels[i], text.format(a=a, b=b) + " (supporting evidence)", key, a, b,
                 direction)  # fmt: skip
             c[-1].supporting = True
-    for i, (a, b) in enumerate([("case8", "case7"), ("case9", "case8")]):
-        cmp(
-            4,
-            "ab"[i],
-            f"a shared model from more sides is complete sooner: agent 1's early "
-            f"coverage, {a} above {b}",
-            "early_coverage",
-            a,
-            b,
-            "above",
-        )
-    for i, (a, b) in enumerate([("case8", "case7"), ("case9", "case8")]):
-        cmp(
-            4,
-            "cd"[i],
-            f"so agent 1 learns faster: agent 1's early gain, {a} above {b}",
-            "agent1_early_gain",
-            a,
-            b,
-            "above",
-        )
+    # Claim 4: four agents from four sides (case 9) against four from one side (case 10),
+    # by SPEC 7's coverage measures and agent 1's early gain; the steps 7 -> 8 -> 9, which
+    # add agents as well as sides, are supporting evidence.
+    primary4 = [
+        ("a", "agent1_trials_to_cov90", "agent 1's real trials to 90% coverage", "below"),
+        ("b", "agent1_trials_to_cov99", "agent 1's real trials to 99% coverage", "below"),
+        ("c", "agent1_steps_to_cov90", "agent 1's real steps to 90% coverage", "below"),
+        ("d", "agent1_steps_to_cov99", "agent 1's real steps to 99% coverage", "below"),
+    ]
+    for part, key, what, direction in primary4:
+        cmp(4, part, f"a shared model from more sides is complete sooner, with as many "
+            f"agents: {what}, case9 below case10", key, "case9", "case10", direction)  # fmt: skip
+    cmp(4, "e", "so agent 1 learns faster, with as many agents: agent 1's early gain, case9 "
+        "above case10", "agent1_early_gain", "case9", "case10", "above")  # fmt: skip
+    adjacent = [("case8", "case7"), ("case9", "case8")]
+    for labels, text, key in [
+        ("fg", "a shared model from more sides is complete sooner: agent 1's early coverage",
+         "early_coverage"),
+        ("hi", "so agent 1 learns faster: agent 1's early gain", "agent1_early_gain"),
+    ]:  # fmt: skip
+        for i, (a, b) in enumerate(adjacent):
+            cmp(4, labels[i], f"{text}, {a} above {b} (supporting evidence: more agents as "
+                "well as more sides)", key, a, b, "above")  # fmt: skip
+            c[-1].supporting = True
     c.extend(_optimality_claims(optimality, n_boot, seed, tolerance))
     return c
 
