@@ -13,6 +13,7 @@ from nbclient import NotebookClient
 import trainers.studies.readings
 import trainers.studies.sensitivity
 import trainers.studies.share_delay
+import trainers.studies.what_to_share
 import trainers.studies.world_change
 from kshare_torch.report import render_report
 from kshare_torch.runs import load_run
@@ -158,6 +159,22 @@ def test_reproduce_runs_the_changing_world_study_and_reports_it(results):
     assert "![agent 1's gain around the change](figures/world_change_agent1.png)" in report
 
 
+def test_reproduce_runs_the_what_to_share_study_and_reports_it(results):
+    root = results / "what_to_share"
+    arms = trainers.studies.what_to_share.what_to_share_arms()
+    for arm in arms:
+        run = load_run(root / arm.folder)
+        assert run.shape[:2] == (2, 8 if arm.setup == "a" else 4)
+        assert run.summary["communication"]["mode"] == ("model" if arm.mode == "none" else arm.mode)
+    table = pd.read_csv(root / "what_to_share.csv")
+    assert len(table) == 2 * (3 * 5 + 9)  # 3 partitions x 5 arms, 9 arms of b, 2 runs each
+    report = (results / "REPORT.md").read_text()
+    assert "## What to share: the model, experience or Q-values" in report
+    assert "![what to share](figures/what_to_share.png)" in report
+    assert "- b, kshare-model minus q-experience (" in report
+    assert (results / "figures" / "what_to_share.png").stat().st_size > 5_000
+
+
 def test_report_on_an_existing_folder_reproduces_the_same_report(results):
     before = (results / "REPORT.md").read_bytes()
     main(["report", str(results)])
@@ -173,6 +190,7 @@ def test_reproduce_keeps_complete_cases_instead_of_retraining(results, capsys, m
         results / "readings" / "expected" / "case6",
         results / "share_delay" / "case6" / "K10",
         results / "world_change" / "kshare_bonus" / "case3",
+        results / "what_to_share" / "b" / "q-q-K100",
     ]
     stamps = [(p / "trials.csv").stat().st_mtime_ns for p in kept]
     main([*SMALL_REPRODUCE, "--out", str(results)])

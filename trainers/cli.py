@@ -1,5 +1,6 @@
-"""The `kshare` command: run, reproduce, sweep, share-delay, chapter8, report, map, bench, dqn,
-dqn-experiment, and rank (one rank of a torchrun job). Flags come from the dataclasses.
+"""The `kshare` command: run, reproduce, sweep, share-delay, what-to-share, chapter8, report,
+map, bench, dqn, dqn-experiment, and rank (one rank of a torchrun job). Flags come from the
+dataclasses.
 
     torchrun --nproc-per-node N -m trainers.cli rank <kshare run flags> --out DIR
 """
@@ -25,9 +26,10 @@ from trainers.distributed import RankFailed, torchrun_rank
 from trainers.run import Interrupted, resume, train
 from trainers.studies.chapter8 import Chapter8Job, chapter8
 from trainers.studies.dqn_experiment import dqn_experiment
-from trainers.studies.reproduce import ReproduceConfig, reproduce
+from trainers.studies.reproduce import QUICK, ReproduceConfig, reproduce
 from trainers.studies.share_delay import SHARE_DELAY_CASES, SHARE_DELAY_PERIODS, share_delay
 from trainers.studies.sweep import CSV, sweep
+from trainers.studies.what_to_share import what_to_share
 from trainers.tracking import Logger, check_logger, log_run
 
 
@@ -179,6 +181,63 @@ class ShareDelayCommand:
         path, lines = share_delay(cfg, self.out, self.workers, self.cases, self.periods)
         print("\n".join(lines))
         print(f"share delay: {path}  (table {path.parent / 'share_delay.csv'})")
+
+
+@dataclass(frozen=True)
+class WhatToShareCommand:
+    """The what-to-share study: Q-learning and the proposed method sharing nothing, their real
+    transitions (experience), the model or the mean of their Q-tables, for Table 1's agents
+    in the partitions of cases 4-6 and for four agents with one task; writes
+    OUT/what_to_share/ (run folders, what_to_share.csv, what_to_share.png, WHAT_TO_SHARE.md)
+    and prints the reading (trainers/studies/what_to_share.py). `kshare reproduce` runs the
+    same study."""
+
+    out: Path = Path("results")
+    """Results folder; the study goes under OUT/what_to_share (as in kshare reproduce, so a
+    later kshare report OUT shows it)."""
+    runs: int = 16
+    """Independent runs per arm."""
+    trials: int = 300
+    """Real trials per agent."""
+    quick: bool = False
+    """A small version (kshare reproduce --quick's sizes: 2 runs x 20 trials, step cap 500)
+    that shows every part working; its numbers are not the study's."""
+    step_cap: int = 5000
+    """Steps after which a trial is cut off."""
+    seed: int = 0
+    """Seed of the random streams (run r of every arm shares its streams)."""
+    engine: str = "auto"
+    """auto, torch or fused (see kshare run --help); auto is the fused engine on the CPU."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    workers: int = 0
+    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
+    force: bool = False
+    """Retrain every folder, even those that are complete."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def execute(self) -> None:
+        runs, trials, step_cap = self.runs, self.trials, self.step_cap
+        if self.quick:
+            runs, trials = QUICK["what_to_share_runs"], QUICK["what_to_share_trials"]
+            step_cap = QUICK["step_cap"]
+        cfg = ReproduceConfig(
+            runs=runs,
+            trials=trials,
+            what_to_share_runs=runs,
+            what_to_share_trials=trials,
+            step_cap=step_cap,
+            seed=self.seed,
+            engine=self.engine,
+            device=self.device,
+            workers=self.workers,
+            force=self.force,
+            progress=self.progress,
+        )
+        path, lines = what_to_share(cfg, self.out, self.workers)
+        print("\n".join(lines))
+        print(f"what to share: {path}  (table {path.parent / 'what_to_share.csv'})")
 
 
 @dataclass(frozen=True)
@@ -366,6 +425,7 @@ COMMANDS = {
     "reproduce": ReproduceCommand,
     "sweep": SweepCommand,
     "share-delay": ShareDelayCommand,
+    "what-to-share": WhatToShareCommand,
     "chapter8": Chapter8Command,
     "report": ReportCommand,
     "map": MapCommand,

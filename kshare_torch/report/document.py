@@ -3,7 +3,8 @@
 The order: the claims of SPEC section 6 with their verdicts and the figures that show
 them; every figure of the cases with the numbers behind it; the optimality check; the
 studies the folder holds (sensitivity of p, eta and H; claim 5 under the open readings;
-the share-delay study); and an appendix with the configuration and the timings.
+the share-delay study; the changing world; what to share); and an appendix with the
+configuration and the timings.
 
 `render_report(results_dir)` (what `kshare report DIR` calls) loads every case folder and
 rewrites the figures and the report. The same folder gives a byte-identical REPORT.md: no
@@ -45,6 +46,11 @@ from kshare_torch.report.share_delay import (
     save_share_delay_figure,
     share_delay_section,
 )
+from kshare_torch.report.what_to_share import (
+    load_what_to_share,
+    save_what_to_share_figure,
+    what_to_share_section,
+)
 from kshare_torch.report.world_change import (
     load_world_change,
     save_world_change_figure,
@@ -68,6 +74,7 @@ def write_report(
     readings: Study | None = None,
     share_delay: Study | None = None,
     world_change: Study | None = None,
+    what_to_share: Study | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -84,6 +91,9 @@ def write_report(
             and the measures) and settings (`share_delay.json`), or None (no section).
         world_change: the changing-world study: its table (`world_change.csv`: arm, case,
             run, agent and the measures) and settings (`world_change.json`), or None.
+        what_to_share: the what-to-share study: its table (`what_to_share.csv`: setup,
+            partition, arm, learner, mode, K, run, the measures and the communication per
+            real step) and settings (`what_to_share.json`), or None.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -99,6 +109,7 @@ def write_report(
             (save_readings_figure, readings),
             (save_share_delay_figure, share_delay),
             (save_world_change_figure, world_change),
+            (save_what_to_share_figure, what_to_share),
         ):
             if study is not None:
                 figs.update(save(*study, fig_dir))
@@ -127,6 +138,8 @@ def write_report(
         parts += ["", share_delay_section(*share_delay, figs, fig_rel)]
     if world_change is not None:
         parts += ["", world_change_section(*world_change, figs, fig_rel)]
+    if what_to_share is not None:
+        parts += ["", what_to_share_section(*what_to_share, figs, fig_rel)]
     if cases:
         parts += ["", appendix(runs, cases, timings)]
     path = results_dir / layout.REPORT_MD
@@ -191,4 +204,5 @@ def render_report(
         readings=load_readings(results_dir),
         share_delay=load_share_delay(results_dir),
         world_change=load_world_change(results_dir),
+        what_to_share=load_what_to_share(results_dir),
     )

@@ -615,6 +615,110 @@ def share_delay_figure(table: Any) -> Figure:
     return fig
 
 
+WHAT_TO_SHARE_LABELS = {
+    **SHARE_DELAY_LABELS,
+    "final_gain": f"final gain (last {stats.FINAL_FRACTION:.0%})",
+}
+COMMUNICATION_FLOOR = 0.1
+"""The what-to-share figure draws mode none (nothing sent) at this fraction of the smallest
+communication per real step of the arms that share, on the log axis, labelled."""
+
+
+def what_to_share_figure(table: Any) -> Figure:
+    """The what-to-share study: early gain, final gain, summed trials and real steps to
+    plateau per mode (one column per mode, q per period K), one series per set-up
+    (partition) and learner, each point the mean over runs with its 95% bootstrap interval;
+    and early gain against the communication per real step (log x axis: transitions, or
+    Q-table entries with q), mode none at a floor, labelled. `table`: the tidy
+    what_to_share.csv (columns setup, partition, arm, learner, mode, K, run, the measures,
+    communication_per_real_step)."""
+    from kshare_torch.analysis import what_to_share as wts
+
+    def column(mode: str, k: float) -> tuple[int, int]:
+        return wts.MODES.index(mode), 0 if np.isnan(k) else int(k)  # none's K is NaN
+
+    places = wts.setups(table)
+    columns = sorted(
+        {column(str(m), float(k)) for m, k in zip(table["mode"], table["K"], strict=True)}
+    )
+    labels = [
+        wts.MODES[m] if wts.MODES[m] != "q" else f"q, K = {_period_label(k)}" for m, k in columns
+    ]
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    markers = {"q": "o", "kshare": "s"}
+    series = [(p, lr) for p in places for lr in wts.LEARNERS]
+    fig, axes = plt.subplots(2, 3, figsize=(14.5, 7.8))
+    panels = axes.ravel()
+    measures = tuple(wts.MEASURES)
+    shared = table.loc[table["mode"] != "none", "communication_per_real_step"]
+    positive = shared[shared > 0]
+    floor = COMMUNICATION_FLOOR * (float(positive.min()) if len(positive) else 1.0)
+    for i, (where, learner) in enumerate(series):
+        part = wts.part_of(table, *where)
+        arms = wts.arms_of(part, learner)
+        if not arms:
+            continue
+        colour = colours[places.index(where) % len(colours)]
+        name = f"{wts.place(*where)}: {'Q-learning' if learner == 'q' else 'proposed method'}"
+        offset = (i / max(len(series) - 1, 1) - 0.5) * 0.5
+        for ax, measure in zip(panels, (*measures, "early_gain"), strict=False):
+            xs, ys, lows, highs = [], [], [], []
+            for arm in arms:
+                row = part.loc[part["arm"].astype(str) == arm].iloc[0]
+                est, low, high = stats.bootstrap_ci(wts.arm_runs(part, arm, measure))
+                if ax is panels[len(measures)]:
+                    comm = wts.mean_communication(part, arm)
+                    xs.append(comm if row["mode"] != "none" else floor)
+                else:
+                    xs.append(columns.index(column(str(row["mode"]), float(row["K"]))) + offset)
+                ys.append(est)
+                lows.append(est - low)
+                highs.append(high - est)
+            ax.errorbar(
+                xs,
+                ys,
+                yerr=[lows, highs],
+                color=colour,
+                marker=markers[learner],
+                mfc="white" if learner == "q" else colour,
+                ls="none",
+                capsize=2,
+                ms=5,
+                label=name,
+            )
+    for ax, measure in zip(panels, measures, strict=False):
+        ax.set_xticks(range(len(columns)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set(ylabel=WHAT_TO_SHARE_LABELS[measure], xlim=(-0.6, len(columns) - 0.4))
+        ax.grid(alpha=0.3)
+    comm_ax = panels[len(measures)]
+    comm_ax.set_xscale("log")
+    comm_ax.axvline(floor, color="grey", ls=":", lw=1)
+    comm_ax.text(
+        floor,
+        0.02,
+        " none (0 sent)",
+        rotation=90,
+        va="bottom",
+        fontsize=8,
+        transform=comm_ax.get_xaxis_transform(),
+    )
+    comm_ax.set(
+        xlabel="sent per real step (transitions; q: table entries)",
+        ylabel=WHAT_TO_SHARE_LABELS["early_gain"],
+    )
+    comm_ax.grid(alpha=0.3)
+    legend_ax = panels[-1]
+    legend_ax.axis("off")
+    handles, names = panels[0].get_legend_handles_labels()
+    legend_ax.legend(handles, names, loc="center", fontsize=9, title="set-up: learner")
+    fig.suptitle(
+        "what to share: mean over runs, 95% bootstrap interval (open: Q-learning, filled: "
+        "the proposed method)"
+    )
+    fig.tight_layout()
+    return fig
+
+
 READINGS_YMIN = -0.5
 """Lower end of the readings figure's y axis: the first trials' ratios (down to about -2.6:
 the greedy policy of a nearly empty table walks into the puddle) would squeeze the part near

@@ -12,6 +12,9 @@ case6_trial; `kshare_torch.runs`), and:
     share_delay/                   the share-delay study: run folders, share_delay.csv, .json
                                    (and SHARE_DELAY.md, share_delay.png from kshare share-delay)
     world_change/                  the changing-world study: run folders, world_change.csv, .json
+    what_to_share/                 the what-to-share study: run folders, what_to_share.csv, .json
+                                   (and WHAT_TO_SHARE.md, what_to_share.png from
+                                   kshare what-to-share)
 
 The DQN experiment (`kshare dqn-experiment --out DIR`) writes DQN.md, dqn_gain.png,
 dqn_experiment.json and, for its small world, small11.txt beside its three run folders.
@@ -42,6 +45,10 @@ SHARE_DELAY_MD = "SHARE_DELAY.md"
 WORLD_CHANGE_DIR = "world_change"
 WORLD_CHANGE_CSV = "world_change.csv"
 WORLD_CHANGE_JSON = "world_change.json"
+WHAT_TO_SHARE_DIR = "what_to_share"
+WHAT_TO_SHARE_CSV = "what_to_share.csv"
+WHAT_TO_SHARE_JSON = "what_to_share.json"
+WHAT_TO_SHARE_MD = "WHAT_TO_SHARE.md"
 
 DQN_MD = "DQN.md"
 DQN_FIGURE = "dqn_gain.png"
@@ -73,6 +80,7 @@ FIG_STEP_VS_TRIAL = "fig_step_vs_trial"
 READINGS_FIGURE = "readings_value_ratio"
 SHARE_DELAY_FIGURE = "share_delay"
 WORLD_CHANGE_FIGURE = "world_change_agent1"
+WHAT_TO_SHARE_FIGURE = "what_to_share"
 
 
 def sensitivity_figure(field: str) -> str:

@@ -1,6 +1,7 @@
 """`kshare reproduce`, the main job: the paper's cases 1-9 (plus step against trial mode),
 then the studies (the sensitivity of p, eta and H, trainers/studies/sensitivity.py; claim 5
-under the open readings, readings.py; the share-delay study, share_delay.py), then the
+under the open readings, readings.py; the share-delay study, share_delay.py; the
+changing-world study, world_change.py; the what-to-share study, what_to_share.py), then the
 figures and REPORT.md (`kshare_torch.report`).
 
 A second call keeps what is complete (cases and study folders with the same settings) and
@@ -29,6 +30,7 @@ from trainers.studies.common import CHECKPOINT_MINUTES, study_base
 from trainers.studies.readings import run_readings
 from trainers.studies.sensitivity import run_sensitivity
 from trainers.studies.share_delay import run_share_delay
+from trainers.studies.what_to_share import run_what_to_share
 from trainers.studies.world_change import run_world_change
 from trainers.tracking import Logger, check_logger, log_reproduction
 
@@ -44,6 +46,8 @@ QUICK = {
     "share_delay_trials": 20,
     "world_change_runs": 2,
     "world_change_steps": 1000,
+    "what_to_share_runs": 2,
+    "what_to_share_trials": 20,
 }
 """--quick: enough to see every part work; its numbers are not the paper's experiment."""
 
@@ -113,6 +117,16 @@ class ReproduceConfig:
     """Runs per arm and case of the changing-world study (at most --runs)."""
     world_change_steps: int = 40_000
     """Real steps per agent before the world changes; each agent makes twice as many."""
+    what_to_share: bool = True
+    """Also run the what-to-share study: Q-learning and the proposed method sharing nothing,
+    their real transitions (experience), the model or the mean of their Q-tables, for Table
+    1's agents in the partitions of cases 4-6 and for four agents with one task (folders
+    under --out/what_to_share; trainers/studies/what_to_share.py; `kshare what-to-share`
+    runs it alone)."""
+    what_to_share_runs: int = 16
+    """Runs per arm of the what-to-share study (at most --runs)."""
+    what_to_share_trials: int = 300
+    """Real trials per agent in the what-to-share study (at most --trials)."""
     optimality_episodes: int = 200
     """Monte Carlo trials per (case, run, agent) for the epsilon-greedy gains of the report."""
     progress: bool = True
@@ -169,6 +183,8 @@ STUDIES = (
           "share-delay study, training {n} run folders, wall clock"),
     Study("world_change", run_world_change, "changing-world folders",
           "changing-world study, training {n} run folders, wall clock"),
+    Study("what_to_share", run_what_to_share, "what-to-share folders",
+          "what-to-share study, training {n} run folders, wall clock"),
 )  # fmt: skip
 """The studies after the cases, in order."""
 
