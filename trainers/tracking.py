@@ -142,9 +142,7 @@ def claim_scalars(claims) -> dict[str, float]:
     not evaluated: left out."""
     score = {"holds": 1.0, "not shown": 0.0, "contradicted": -1.0}
     out = {f"claims/{c.label}": score[c.verdict] for c in claims if c.verdict in score}
-    out.update(
-        {f"claims/{n}": score[v] for n, v in claim_verdicts(claims).items() if v in score}
-    )
+    out.update({f"claims/{n}": score[v] for n, v in claim_verdicts(claims).items() if v in score})
     return out
 
 
@@ -153,8 +151,7 @@ def verdict_table(claims) -> str:
     rows = ["| claim | verdict | estimate [95% CI] | statement |", "|---|---|---|---|"]
     for c in claims:
         rows.append(
-            f"| {c.label} | {c.verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] | "
-            f"{c.text} |"
+            f"| {c.label} | {c.verdict} | {c.estimate:.3g} [{c.low:.3g}, {c.high:.3g}] | {c.text} |"
         )
     return "\n".join(rows)
 

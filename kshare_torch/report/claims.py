@@ -116,8 +116,16 @@ def claims_section(
         "panel) that draws each part's measure.",
         "",
         md.table(
-            ["claim", "statement", "estimate [95% CI]", "verdict", "runs for 80% power",
-             "figure", "rule", "compared"],  # fmt: skip
+            [
+                "claim",
+                "statement",
+                "estimate [95% CI]",
+                "verdict",
+                "runs for 80% power",
+                "figure",
+                "rule",
+                "compared",
+            ],  # fmt: skip
             [
                 [
                     c.label,

@@ -70,6 +70,7 @@ LABELS = {
     "case7": "case 7 (same side)",
     "case8": "case 8 (opposite)",
     "case9": "case 9 (four corners)",
+    "case10": "case 10 (four from one side)",
     "case3_trial": "case 3, trial mode",
     "case6_trial": "case 6, trial mode",
 }

@@ -1,8 +1,8 @@
-"""`kshare reproduce`, the main job: the paper's cases 1-9 (plus step against trial mode),
-then the studies (the sensitivity of p, eta and H, trainers/studies/sensitivity.py; claim 5
-under the open readings, readings.py; the share-delay study, share_delay.py; the
-changing-world study, world_change.py; the what-to-share study, what_to_share.py), then the
-figures and REPORT.md (`kshare_torch.report`).
+"""`kshare reproduce`, the main job: the paper's cases 1-9 and the control case 10 (plus
+step against trial mode), then the studies (the sensitivity of p, eta and H,
+trainers/studies/sensitivity.py; claim 5 under the open readings, readings.py; the
+share-delay study, share_delay.py; the changing-world study, world_change.py; the
+what-to-share study, what_to_share.py), then the figures and REPORT.md (`kshare_torch.report`).
 
 A second call keeps what is complete (cases and study folders with the same settings) and
 trains the rest; --force retrains everything.
@@ -23,7 +23,7 @@ from kshare_torch.report import render_report
 from kshare_torch.report.layout import OPTIMALITY_CSV, TIMINGS_JSON
 from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
-from trainers.config import ResolvedConfig, default_snapshots
+from trainers.config import CASES, ResolvedConfig, default_snapshots
 from trainers.folders import check_folder_path, make_folder
 from trainers.run import Interrupted, train_many
 from trainers.studies.common import CHECKPOINT_MINUTES, study_base
@@ -154,7 +154,7 @@ def reproduce_snapshots(trials: int) -> tuple[int, ...]:
 def case_configs(cfg: ReproduceConfig) -> dict[str, ResolvedConfig]:
     """Folder name -> resolved config, for every case the report reads."""
     base = study_base(cfg, cfg.runs, cfg.trials, snapshot_trials=reproduce_snapshots(cfg.trials))
-    cases = {f"case{c}": dataclasses.replace(base, case=c) for c in range(1, 10)}
+    cases = {f"case{c}": dataclasses.replace(base, case=c) for c in CASES}
     if cfg.trial_mode:
         for c, (_, folder) in zip(TRIAL_MODE_CASES, MODE_PAIRS, strict=True):
             cases[folder] = dataclasses.replace(base, case=c, mode="trial")
