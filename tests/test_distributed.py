@@ -88,7 +88,10 @@ def test_ranks_write_the_one_process_folder_when_the_world_changes_and_steps_are
     "args",
     [
         ["--learner", "q", "--share", "experience"],
-        ["--agents", "0,0:8,8;0,0:8,8;8,0:8,8", "--share", "q", "--share-every", "3"],
+        # The third agent's goal is nearest: it finishes first, and its rank drops it from
+        # the tick while it still takes part in the averages.
+        ["--agents", "0,0:8,8;0,0:8,8;8,6:8,8", "--share", "q", "--share-every", "3",
+         "--trials", "3"],
     ],
     ids=["q-experience", "kshare-q"],
 )  # fmt: skip

@@ -104,16 +104,18 @@ class Teams:
             self._experience(learner, known_goal, state, step)
         elif self.code == VALUES and tick % self.every == 0:
             active = state["active"]
-            if self.exchange.distributed:  # every process's tables, and which rows acted
+            if self.exchange.distributed:
+                # Every process's tables (its home rows', finished ones too: they take part)
+                # and which rows acted in the tick.
                 n, flat = learner.q.shape[0], learner.q.view(learner.q.shape[0], -1)
-                rows = state["row"]
-                every = self.exchange.observed(
-                    rows, torch.cat([flat[rows].double(), active[:, None].double()], 1)
-                )
-                sent = every[:, -1] != 0
-                theirs = ~torch.isin(torch.arange(n), self.exchange.home)
+                home = self.exchange.home
+                acting = torch.zeros(n, dtype=torch.bool)
+                acting[state["row"]] = active
+                mine = torch.cat([flat[home].double(), acting[home, None].double()], 1)
+                every = self.exchange.observed(home, mine)
+                theirs = ~torch.isin(torch.arange(n), home)
                 flat[theirs] = every[theirs, :-1].float()
-                acted_rows = self.team[sent]
+                acted_rows = self.team[every[:, -1] != 0]
             else:
                 acted_rows = state["team"][active]
             acted = torch.zeros_like(self._shared)
