@@ -41,7 +41,7 @@ def test_the_parsed_fields_stay_out_of_config_dict_repr_and_equality():
     data = config_dict(cfg)
     assert "specs" not in data and "group_ids" not in data
     # Every field, except the DQN learner's settings and the options that are off.
-    off = {"dqn", "kappa", "theta", "world_change", "real_steps"}
+    off = {"dqn", "kappa", "theta", "world_change", "real_steps", "share"}
     assert list(data) == [f.name for f in dataclasses.fields(TrainConfig) if f.name not in off]
     changed = TrainConfig(case=6, kappa=0.2, world_change=("9:puddle25",), real_steps=50)
     data = config_dict(changed.resolved())
