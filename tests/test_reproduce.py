@@ -76,13 +76,15 @@ def results(tmp_path_factory) -> Path:
 
 
 def test_reproduce_writes_every_case_every_figure_and_the_report(results):
-    for case in [f"case{c}" for c in range(1, 10)] + ["case3_trial", "case6_trial"]:
+    for case in [f"case{c}" for c in range(1, 11)] + ["case3_trial", "case6_trial"]:
         assert load_run(results / case).shape[0] == 2
     for name in FIGURES:
         assert (results / "figures" / f"{name}.png").stat().st_size > 5_000, name
     report = (results / "REPORT.md").read_text()
-    for section in ("Claim", "holds", "ptimality"):
+    for section in ("Claim", "holds", "ptimality", "a certainty-equivalence control"):
         assert section in report
+    control = pd.read_csv(results / "certainty_equivalence.csv")
+    assert len(control) == 2 * 8 and control["ratio_model_corrected"].notna().all()
 
 
 def test_reproduce_runs_the_sensitivity_study_once_per_distinct_config(results):

@@ -195,3 +195,88 @@ def snapshot_value_ratios(
             )
         )
     return pd.concat(parts, ignore_index=True)
+
+
+CE_TOL = 1e-6
+"""Value iteration on a learned model stops when no value moves by more than this."""
+
+
+def certainty_equivalence_table(
+    run: Any, case: str, world_loader: Callable[[Mapping], Any] = default_world_loader
+) -> pd.DataFrame:
+    """Claim 5's certainty-equivalence control: is it the model or the Q-values that fall
+    short of the optimum?
+
+    Per run and agent of a case whose agents have their own models (groups none: each cell's
+    count is the agent's own), value iteration on the agent's final learned model, and the
+    greedy policy of the result scored on the true MDP from the agent's start (V_pi / V*),
+    for the model as learned (P_hat from the counts, R_hat the sum of the reward averages)
+    and with R_hat corrected for its zero start: an average of n observations by eq. 4
+    holds (1 - eta^n) of their mean, so it is divided by that. Unobserved pairs stay in
+    place with reward 0; the agent's goal ends an episode, as its known goal does.
+
+    Returns one row per (run, agent): case, run, agent, v_star, ratio_q (the learned Q's
+    greedy policy, as `optimality_table`), ratio_model, ratio_model_corrected.
+    """
+    cfg, final = run.config, run.final
+    model = final.get("model") or {}
+    if "count" not in model or "successor" not in model:
+        raise ValueError(f"{case}: final.pt has no slot model to plan on")
+    groups = np.asarray(model["group"])
+    if any(len(set(g)) != len(g) for g in groups.tolist()):
+        raise ValueError(f"{case}: its agents share models (the control needs their own)")
+    world = world_loader(cfg)
+    width = int(cfg["width"])
+    gamma, eta = float(_cfg(cfg, ("gamma",), 0.95)), float(_cfg(cfg, ("eta",), 0.9))
+    count = np.asarray(model["count"], np.float64)  # [R, G, S, 4, w]
+    succ = np.asarray(model["successor"]).astype(np.int64)
+    reward = np.asarray(model["common_reward"], np.float64).sum(-1)  # [R, G, S, 4, w]
+    q_all = np.asarray(final["q"], np.float64)  # [R, A, S, 4]
+    n_runs = count.shape[0]
+    rows = []
+    for a, (sx, sy, gx, gy) in enumerate(cfg["agents"]):
+        start, goal = sy * width + sx, gy * width + gx
+        g = groups[:, a]  # [R] each run's model of agent a
+        n = count[np.arange(n_runs), g]  # [R, S, 4, w]
+        s_next = np.where(succ[np.arange(n_runs), g] >= 0, succ[np.arange(n_runs), g], 0)
+        r_task = np.asarray(model["task_reward"], np.float64)[:, a].sum(-1)
+        r = reward[np.arange(n_runs), g] + r_task
+        total = n.sum(-1, keepdims=True)
+        prob = np.where(total > 0, n / np.maximum(total, 1), 0.0)
+        true = mdp.build_mdp(world, goal)
+        v_star = float(mdp.optimal_q(world, goal, gamma)[start].max())
+        ratios = {}
+        for name, r_hat in (("model", r), ("model_corrected", r / np.where(n > 0, 1 - eta**n, 1))):
+            q = _plan(prob, s_next, (prob * r_hat).sum(-1), goal, gamma)
+            v = mdp.evaluate_policies(true, mdp.greedy_policy(q), gamma, block=world.width)
+            ratios[name] = v[:, start] / v_star
+        v_q = mdp.evaluate_policies(true, mdp.greedy_policy(q_all[:, a]), gamma, block=world.width)
+        for run_i in range(n_runs):
+            rows.append(
+                {
+                    "case": case,
+                    "run": run_i,
+                    "agent": a,
+                    "v_star": v_star,
+                    "ratio_q": float(v_q[run_i, start] / v_star),
+                    "ratio_model": float(ratios["model"][run_i]),
+                    "ratio_model_corrected": float(ratios["model_corrected"][run_i]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def _plan(prob, s_next, r_sa, goal, gamma) -> np.ndarray:
+    """Value iteration on learned models: prob, s_next [R, S, 4, w], r_sa [R, S, 4] the
+    expected reward of each pair; V(goal) = 0. Returns q [R, S, 4]."""
+    n_runs = prob.shape[0]
+    rows = np.arange(n_runs)[:, None, None, None]
+    q = np.zeros(r_sa.shape)
+    for _ in range(100_000):
+        v = q.max(-1)
+        v[:, goal] = 0.0
+        q_new = r_sa + gamma * (prob * v[rows, s_next]).sum(-1)
+        if np.abs(q_new - q).max() < CE_TOL:
+            return q_new
+        q = q_new
+    raise RuntimeError("value iteration on the learned model did not converge")

@@ -29,7 +29,12 @@ import pandas as pd
 from kshare_torch.analysis import claims as paper
 from kshare_torch.analysis import stats
 from kshare_torch.analysis.claims import ordered_cases
-from kshare_torch.analysis.optimality import MC_EPISODES, default_world_loader, optimality_table
+from kshare_torch.analysis.optimality import (
+    MC_EPISODES,
+    certainty_equivalence_table,
+    default_world_loader,
+    optimality_table,
+)
 from kshare_torch.report import layout
 from kshare_torch.report.appendix import appendix
 from kshare_torch.report.cases import cases_section
@@ -75,6 +80,7 @@ def write_report(
     share_delay: Study | None = None,
     world_change: Study | None = None,
     what_to_share: Study | None = None,
+    certainty: pd.DataFrame | None = None,
 ) -> Path:
     """Write `<results_dir>/REPORT.md` (and the figures under `figures/`) and return its path.
 
@@ -94,6 +100,8 @@ def write_report(
         what_to_share: the what-to-share study: its table (`what_to_share.csv`: setup,
             partition, arm, learner, mode, K, run, the measures and the communication per
             real step) and settings (`what_to_share.json`), or None.
+        certainty: claim 5's certainty-equivalence control (`certainty_equivalence_table`
+            of case 3), or None.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -128,7 +136,7 @@ def write_report(
     ]
     if cases:
         parts += ["", cases_section(runs, figs, fig_rel, measures)]
-    parts += ["", optimality_section(optimality)]
+    parts += ["", optimality_section(optimality, certainty)]
     if sensitivity is not None:
         parts += ["", sensitivity_section(*sensitivity, figs, fig_rel)]
     if readings is not None:
@@ -179,6 +187,32 @@ def load_optimality(
     return pd.read_csv(csv)
 
 
+CONTROL_CASE = "case3"
+"""The case whose learned models claim 5's certainty-equivalence control plans on."""
+
+
+def load_certainty(
+    results_dir: Path,
+    runs: Mapping[str, Any],
+    compute: bool,
+    world_loader: Callable[[Mapping], Any],
+) -> pd.DataFrame | None:
+    """Claim 5's certainty-equivalence control: `certainty_equivalence.csv` when present,
+    else computed on case 3 (when `compute` and the case has its models) and written there."""
+    csv = results_dir / layout.CERTAINTY_CSV
+    if csv.is_file():
+        return pd.read_csv(csv)
+    if not compute or CONTROL_CASE not in runs:
+        return None
+    try:
+        table = certainty_equivalence_table(runs[CONTROL_CASE], CONTROL_CASE, world_loader)
+    except (ImportError, ValueError, OSError) as e:
+        log.info("certainty-equivalence control not computed: %s", e)
+        return None
+    table.to_csv(csv, index=False)
+    return pd.read_csv(csv)
+
+
 def render_report(
     results_dir: str | Path,
     optimality: bool = True,
@@ -205,4 +239,5 @@ def render_report(
         share_delay=load_share_delay(results_dir),
         world_change=load_world_change(results_dir),
         what_to_share=load_what_to_share(results_dir),
+        certainty=load_certainty(results_dir, runs, optimality, world_loader),
     )

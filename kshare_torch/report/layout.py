@@ -30,6 +30,8 @@ import pandas as pd
 REPORT_MD = "REPORT.md"
 FIGURE_DIR = "figures"
 OPTIMALITY_CSV = "optimality.csv"
+CERTAINTY_CSV = "certainty_equivalence.csv"
+"""Claim 5's certainty-equivalence control of case 3 (`certainty_equivalence_table`)."""
 TIMINGS_JSON = "timings.json"
 
 SENSITIVITY_DIR = "sensitivity"
