@@ -131,7 +131,31 @@ class ReproduceCommand(ReproduceConfig):
 
 
 @dataclass(frozen=True)
-class ShareDelayCommand:
+class StudyOptions:
+    """What every study command takes besides its sizes (its own fields come after)."""
+
+    seed: int = 0
+    """Seed of the random streams (run r of every arm shares its streams)."""
+    engine: str = "auto"
+    """auto, torch or fused (see kshare run --help); auto is the fused engine on the CPU."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    workers: int = 0
+    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
+    force: bool = False
+    """Retrain every folder, even those that are complete."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def job(self, **sizes) -> ReproduceConfig:
+        """The ReproduceConfig of a study of these sizes with these options."""
+        return ReproduceConfig(**sizes, seed=self.seed, engine=self.engine,
+                               device=self.device, workers=self.workers, force=self.force,
+                               progress=self.progress)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ShareDelayCommand(StudyOptions):
     """The share-delay study: cases 6 and 5 sharing every K ticks (K = 1 up to 10^5) and
     never (each agent alone); writes OUT/share_delay/ (run folders, share_delay.csv,
     share_delay.png, SHARE_DELAY.md) and prints the verdicts (trainers/studies/share_delay.py).
@@ -146,45 +170,21 @@ class ShareDelayCommand:
     """Real trials per agent."""
     step_cap: int = 5000
     """Steps after which a trial is cut off."""
-    seed: int = 0
-    """Seed of the random streams (run r of every arm shares its streams)."""
-    engine: str = "auto"
-    """auto, torch or fused (see kshare run --help); auto is the fused engine on the CPU,
-    which runs every K."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda."""
-    workers: int = 0
-    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
-    force: bool = False
-    """Retrain every folder, even those that are complete."""
-    progress: bool = True
-    """Show a progress bar."""
     cases: tuple[int, ...] = SHARE_DELAY_CASES
     """The cases to run (each with every period and never)."""
     periods: tuple[int, ...] = SHARE_DELAY_PERIODS
     """The sharing periods K; must include 1 (its arm sets the plateau level)."""
 
     def execute(self) -> None:
-        cfg = ReproduceConfig(
-            runs=self.runs,
-            trials=self.trials,
-            share_delay_runs=self.runs,
-            share_delay_trials=self.trials,
-            step_cap=self.step_cap,
-            seed=self.seed,
-            engine=self.engine,
-            device=self.device,
-            workers=self.workers,
-            force=self.force,
-            progress=self.progress,
-        )
+        cfg = self.job(runs=self.runs, trials=self.trials, share_delay_runs=self.runs,
+                       share_delay_trials=self.trials, step_cap=self.step_cap)  # fmt: skip
         path, lines = share_delay(cfg, self.out, self.workers, self.cases, self.periods)
         print("\n".join(lines))
         print(f"share delay: {path}  (table {path.parent / 'share_delay.csv'})")
 
 
 @dataclass(frozen=True)
-class WhatToShareCommand:
+class WhatToShareCommand(StudyOptions):
     """The what-to-share study: Q-learning and the proposed method sharing nothing, their real
     transitions (experience), the model or the mean of their Q-tables, for Table 1's agents
     in the partitions of cases 4-6 and for four agents with one task; writes
@@ -204,44 +204,21 @@ class WhatToShareCommand:
     that shows every part working; its numbers are not the study's."""
     step_cap: int = 5000
     """Steps after which a trial is cut off."""
-    seed: int = 0
-    """Seed of the random streams (run r of every arm shares its streams)."""
-    engine: str = "auto"
-    """auto, torch or fused (see kshare run --help); auto is the fused engine on the CPU."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda."""
-    workers: int = 0
-    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
-    force: bool = False
-    """Retrain every folder, even those that are complete."""
-    progress: bool = True
-    """Show a progress bar."""
 
     def execute(self) -> None:
         runs, trials, step_cap = self.runs, self.trials, self.step_cap
         if self.quick:
             runs, trials = QUICK["what_to_share_runs"], QUICK["what_to_share_trials"]
             step_cap = QUICK["step_cap"]
-        cfg = ReproduceConfig(
-            runs=runs,
-            trials=trials,
-            what_to_share_runs=runs,
-            what_to_share_trials=trials,
-            step_cap=step_cap,
-            seed=self.seed,
-            engine=self.engine,
-            device=self.device,
-            workers=self.workers,
-            force=self.force,
-            progress=self.progress,
-        )
+        cfg = self.job(runs=runs, trials=trials, what_to_share_runs=runs,
+                       what_to_share_trials=trials, step_cap=step_cap)  # fmt: skip
         path, lines = what_to_share(cfg, self.out, self.workers)
         print("\n".join(lines))
         print(f"what to share: {path}  (table {path.parent / 'what_to_share.csv'})")
 
 
 @dataclass(frozen=True)
-class Chapter8Command:
+class Chapter8Command(StudyOptions):
     """Sutton & Barto's chapter 8 on their mazes: Figure 8.2 (Dyna-Q, n = 0, 5, 50), 8.4 and
     8.5 (Dyna-Q against Dyna-Q+ on the blocking and shortcut mazes) and Example 8.4
     (prioritized sweeping against Dyna-Q); writes run folders, figures and CHAPTER8.md
@@ -255,18 +232,6 @@ class Chapter8Command:
     """Episodes of Figure 8.2."""
     example_episodes: int = 150
     """Episodes of Example 8.4's runs (Q is copied after each)."""
-    seed: int = 0
-    """Seed of the random streams (run r of every arm shares its streams)."""
-    engine: str = "auto"
-    """auto, torch or fused (see kshare run --help)."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda."""
-    workers: int = 0
-    """Cores that train the folders side by side (0: one per CPU core, at most 4)."""
-    force: bool = False
-    """Retrain every folder, even those that are complete."""
-    progress: bool = True
-    """Show a progress bar."""
 
     def execute(self) -> None:
         if self.runs < 2 or self.episodes < 10 or self.example_episodes < 1:
