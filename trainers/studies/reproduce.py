@@ -20,7 +20,7 @@ from pathlib import Path
 
 from kshare_torch.analysis.cases import EARLY_SNAPSHOTS, MODE_PAIRS, TRIAL_MODE_CASES
 from kshare_torch.report import render_report
-from kshare_torch.report.layout import OPTIMALITY_CSV, TIMINGS_JSON
+from kshare_torch.report.layout import CERTAINTY_CSV, OPTIMALITY_CSV, TIMINGS_JSON
 from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
 from trainers.config import CASES, ResolvedConfig, default_snapshots
@@ -225,10 +225,12 @@ def reproduce(cfg: ReproduceConfig) -> Path:
             )
         except KeyboardInterrupt:
             raise _interrupted("cases") from None
-        timings[f"training {len(names)} cases, wall clock ({workers} workers)"] = round(
+        cases = "case" if len(names) == 1 else "cases"
+        timings[f"training {len(names)} {cases}, wall clock ({workers} workers)"] = round(
             time.perf_counter() - t_train, 1
         )
-        (out / OPTIMALITY_CSV).unlink(missing_ok=True)  # stale once any case is retrained
+        for stale in (OPTIMALITY_CSV, CERTAINTY_CSV):  # stale once any case is retrained
+            (out / stale).unlink(missing_ok=True)
     for study in STUDIES:
         if not getattr(cfg, study.flag):
             continue
