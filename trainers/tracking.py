@@ -6,8 +6,9 @@ truth and a tracker only ever holds a copy of it.
 Tags (step = trial index, 0-based as in trials.csv; agents numbered from 1 as in the paper):
     {gain,steps,coverage,imaginary_steps}/mean      mean over runs and agents
     {gain,steps,coverage,imaginary_steps}/agent{k}  mean over runs, agent k
-    claims/{1a,1b,...} and claims/{1,...}           1 holds, 0 fails (kshare reproduce;
-                                                    parts not evaluated are left out)
+    claims/{1a,1b,...} and claims/{1,...}           1 holds, 0 not shown, -1 contradicted
+                                                    (kshare reproduce; parts not evaluated
+                                                    are left out)
     text "verdicts"                                 the claim table, in markdown
 
 Examples:
