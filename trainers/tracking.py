@@ -56,12 +56,27 @@ def make_logger(kind: str, logger_dir: str | Path, name: str):
     from torchrl.record.loggers import get_logger  # torchrl's loggers load only when used
 
     logger_dir = Path(logger_dir)
+    if kind == "mlflow":
+        # MLflow's plain-file store is retired (it refuses to open unless told to): the
+        # runs go to a SQLite file in logger_dir, their artifacts beside it.
+        from torchrl.record.loggers.mlflow import MLFlowLogger
+
+        logger_dir.mkdir(parents=True, exist_ok=True)
+        root = logger_dir.resolve()
+        return MLFlowLogger(exp_name=name, tracking_uri=mlflow_uri(logger_dir),
+                            artifact_location=(root / "artifacts").as_uri())  # fmt: skip
     if kind in ("csv", "tensorboard"):
         # The logs are a copy of the folder, so a rerun replaces its experiment whole:
         # the CSV logger appends, and a second copy would double every point.
         shutil.rmtree(logger_dir / name, ignore_errors=True)
     logger_dir.mkdir(parents=True, exist_ok=True)
     return get_logger(kind, str(logger_dir), name)
+
+
+def mlflow_uri(logger_dir: str | Path) -> str:
+    """The MLflow tracking URI of a --logger-dir: its SQLite file (`mlflow ui
+    --backend-store-uri` takes it)."""
+    return f"sqlite:///{(Path(logger_dir).resolve() / 'mlflow.db')}"
 
 
 def trial_scalars(trials) -> dict[str, list[tuple[int, float]]]:
@@ -124,7 +139,8 @@ def log_run(
     """Log a complete run folder: per-trial scalars and config.json as hyperparameters.
 
     logger_dir defaults to the folder's logs/, name to the folder's name. Returns the
-    experiment's folder (None for "none").
+    experiment's folder for csv and tensorboard, logger_dir for wandb (its wandb/ folder)
+    and mlflow (its mlflow.db), None for "none".
     """
     if kind == "none":
         return None
@@ -135,7 +151,7 @@ def log_run(
     logger = make_logger(kind, logger_dir, name)
     _send_run(logger, run)
     _close(logger, kind)
-    return logger_dir / name
+    return logger_dir / name if kind in ("csv", "tensorboard") else logger_dir
 
 
 def claim_scalars(claims) -> dict[str, float]:
