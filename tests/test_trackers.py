@@ -122,12 +122,12 @@ def test_mlflow_logs_a_run_and_a_reproduction_that_read_back(tmp_path, results):
         assert history("run", tag) == pytest.approx(values, rel=1e-12), tag
     (run,) = client.search_runs([client.get_experiment_by_name("run").experiment_id])
     assert run.data.params["map"] == "maze9" and run.data.params["step_cap"] == "100"
-    log_reproduction(results, "mlflow", tmp_path / "reproduction")
-    client = MlflowClient(mlflow_uri(tmp_path / "reproduction"))
+    # The reproduction into the same store (its database is set up once: most of the time).
+    log_reproduction(results, "mlflow", logs)
     assert history("case3", "gain/mean") == pytest.approx(
         _means(load_run(results / "case3").trials)["gain/mean"], rel=1e-12
     )
     claims = claim_scalars(evaluate_claims({c: load_run(results / c) for c in ("case1", "case3")}))
     assert {k: history("claims", k)[0] for k in claims} == claims
-    verdicts = list((tmp_path / "reproduction" / "artifacts").rglob("verdicts.md"))
+    verdicts = list((logs / "artifacts").rglob("verdicts.md"))
     assert len(verdicts) == 1 and "| 1a |" in verdicts[0].read_text()
