@@ -39,7 +39,15 @@ from kshare_torch.learners.base import (
     trial_end,
     values,
 )
-from kshare_torch.learners.teams import COMMON, EXPERIENCE, VALUES, Sent, note_write, team_tick
+from kshare_torch.learners.teams import (
+    COMMON,
+    EXPERIENCE,
+    MODEL,
+    VALUES,
+    Sent,
+    note_write,
+    team_tick,
+)
 from kshare_torch.rng import U_CHOICE, U_MODEL, U_WORLD
 from trainers.engine import COVERAGE, IMAGINARY_STEPS, PUDDLE_HITS, REACHED_GOAL, RETURN, STEPS
 
@@ -112,7 +120,8 @@ def run_block(rows, tick0, salts, R, X, C, W, L, H, block, q4, ended, ended_term
         for i in range(n_rows):
             n = rows[i]
             ended[i] = False
-            sent.real[i] = False
+            if H.code == EXPERIENCE:
+                sent.real[i] = False
             if not active[n]:
                 continue
             any_active = True
@@ -207,7 +216,8 @@ def run_block(rows, tick0, salts, R, X, C, W, L, H, block, q4, ended, ended_term
         # 6. the tick's real transitions enter the model, in agent order; what else the
         # team shares (the others' transitions, or the average of the Q-tables)
         tick_end(L, block, rows, tick)
-        team_tick(H, L, rows, tick, S, known_goal, sent, key, salt, purpose_key)
+        if H.code != MODEL and n_rows > 1:  # a call: only where a team shares more
+            team_tick(H, L, rows, tick, S, known_goal, sent, key, salt, purpose_key)
         # 7. the records of the trials that ended
         for i in range(n_rows):
             if not ended[i]:
