@@ -80,6 +80,12 @@ def mode_words(part: pd.DataFrame, arm: str) -> str:
     return f"q (K = {int(row['K'])})" if row["mode"] == "q" else str(row["mode"])
 
 
+def better(measure: str, diff: tuple[float, float, float]) -> int:
+    """1 when the interval of A - B, diff = (estimate, low, high), excludes 0 on the side
+    where `measure` is better (MEASURES), -1 on the other side, 0 when it holds 0."""
+    return stats.interval_direction(diff) * MEASURES[measure]
+
+
 @dataclass(frozen=True)
 class Contrast:
     """Arm minus base in one measure, paired by run: diff = (estimate, low, high)."""
@@ -91,9 +97,8 @@ class Contrast:
 
     @property
     def better(self) -> int:
-        """1: the arm is better than the base (the interval excludes 0 on the better side),
-        -1: worse, 0: not separated."""
-        return stats.interval_direction(self.diff) * MEASURES[self.measure]
+        """1: the arm is better than the base, -1: worse, 0: not separated (`better`)."""
+        return better(self.measure, self.diff)
 
 
 def contrast(part: pd.DataFrame, arm: str, base: str, measure: str) -> Contrast:
@@ -137,7 +142,7 @@ class Winner:
 
     @property
     def clear(self) -> bool:
-        return stats.interval_direction(self.diff) * MEASURES[self.measure] == 1
+        return better(self.measure, self.diff) == 1
 
 
 def winner(part: pd.DataFrame, measure: str, learner: str | None = None) -> Winner | None:

@@ -53,6 +53,28 @@ def verdict(holds: bool | str | None) -> str:
     return {True: "holds", False: "does not hold", None: "not evaluated"}[holds]
 
 
+POINT_HEADERS = (
+    f"early gain (first {stats.EARLY_TRIALS} trials) [95% CI]",
+    f"final gain (last {stats.FINAL_FRACTION:.0%})",
+    "trials to plateau (sum over agents)",
+    "censored agent-runs",
+    "real steps to plateau (sum over agents)",
+)
+"""The columns of `point_cells`."""
+
+
+def point_cells(runs) -> list:
+    """One study arm's `stats.point_measures` over its runs (a frame, a row per run): each
+    measure's mean with its interval, and the censored agent-runs (POINT_HEADERS' order)."""
+    return [
+        boot(runs["early_gain"].to_numpy()),
+        boot(runs["final_gain"].to_numpy()),
+        boot(runs["trials_to_plateau"].to_numpy(), 1),
+        int(runs["plateau_censored"].sum()),
+        boot(runs["steps_to_plateau"].to_numpy(), 0),
+    ]
+
+
 def runs_needed(n: float) -> str:
     """A part's runs for 80% power (`Claim.runs_needed`) in words; empty when decided."""
     if n != n:  # NaN: the part is decided (or not evaluated)

@@ -133,11 +133,7 @@ def share_delay_section(
                     case,
                     arm if arm == NEVER else f"K = {arm}",
                     pv["run"].nunique(),
-                    md.boot(pv["early_gain"].to_numpy()),
-                    md.boot(pv["final_gain"].to_numpy()),
-                    md.boot(pv["trials_to_plateau"].to_numpy(), 1),
-                    int(pv["plateau_censored"].sum()),
-                    md.boot(pv["steps_to_plateau"].to_numpy(), 0),
+                    *md.point_cells(pv),
                 ]
             )
     out.append(
@@ -146,11 +142,7 @@ def share_delay_section(
                 "case",
                 "arm",
                 "runs",
-                f"early gain (first {stats.EARLY_TRIALS} trials) [95% CI]",
-                f"final gain (last {stats.FINAL_FRACTION:.0%})",
-                "trials to plateau (sum over agents)",
-                "censored agent-runs",
-                "real steps to plateau (sum over agents)",
+                *md.POINT_HEADERS,
             ],
             rows,
         )

@@ -15,10 +15,18 @@ from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
 from trainers.config import ResolvedConfig, TrainConfig, config_dict
 from trainers.folders import make_folder
-from trainers.run import train_many
+from trainers.run import Interrupted, train_many
 
 CHECKPOINT_MINUTES = 3.0
 """How often a study's (and the cases') batch checkpoints, so an interrupted job continues."""
+
+
+def interrupted(kept: str, command: str) -> Interrupted:
+    """The error of a command stopped by Ctrl-C: what it keeps and how to continue."""
+    return Interrupted(
+        f"interrupted; finished {kept} and the last checkpoint are kept: "
+        f"run the same kshare {command} command to continue"
+    )
 
 
 def study_base(job, runs: int, trials: int, **fields) -> TrainConfig:

@@ -25,8 +25,8 @@ from kshare_torch.runs import is_complete
 from trainers.checkpoint import Checkpointing
 from trainers.config import CASES, ResolvedConfig, default_snapshots
 from trainers.folders import check_folder_path, make_folder
-from trainers.run import Interrupted, train_many
-from trainers.studies.common import CHECKPOINT_MINUTES, study_base
+from trainers.run import train_many
+from trainers.studies.common import CHECKPOINT_MINUTES, interrupted, study_base
 from trainers.studies.readings import run_readings
 from trainers.studies.sensitivity import run_sensitivity
 from trainers.studies.share_delay import run_share_delay
@@ -189,13 +189,6 @@ STUDIES = (
 """The studies after the cases, in order."""
 
 
-def _interrupted(kept: str) -> Interrupted:
-    return Interrupted(
-        f"interrupted; finished {kept} and the last checkpoint are kept: "
-        "run the same kshare reproduce command to continue"
-    )
-
-
 def reproduce(cfg: ReproduceConfig) -> Path:
     """Train what is missing, then write figures and REPORT.md into cfg.out."""
     check_logger(cfg.logger)  # a missing extra fails before any case is trained
@@ -224,7 +217,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
                 workers=workers,
             )
         except KeyboardInterrupt:
-            raise _interrupted("cases") from None
+            raise interrupted("cases", "reproduce") from None
         cases = "case" if len(names) == 1 else "cases"
         timings[f"training {len(names)} {cases}, wall clock ({workers} workers)"] = round(
             time.perf_counter() - t_train, 1
@@ -238,7 +231,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
         try:
             trained = study.run(cfg, out, workers)
         except KeyboardInterrupt:
-            raise _interrupted(study.kept) from None
+            raise interrupted(study.kept, "reproduce") from None
         if trained:
             timings[study.label.format(n=trained)] = round(time.perf_counter() - t_study, 1)
     t0 = time.perf_counter()

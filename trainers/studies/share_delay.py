@@ -56,8 +56,7 @@ from kshare_torch.report.share_delay import (
 from kshare_torch.runs import load_run
 from trainers.config import ConfigError, ResolvedConfig
 from trainers.folders import check_folder_path, make_folder
-from trainers.run import Interrupted
-from trainers.studies.common import study_base, train_missing
+from trainers.studies.common import interrupted, study_base, train_missing
 
 SHARE_DELAY_CASES = (6, 5)
 """Case 6 (all 8 agents in one group) and, for contrast, case 5 (two groups of 4)."""
@@ -178,10 +177,7 @@ def share_delay(
     try:
         run_share_delay(job, out, workers or min(os.cpu_count() or 1, 4), cases, periods)
     except KeyboardInterrupt:
-        raise Interrupted(
-            "interrupted; finished share-delay folders and the last checkpoint are kept: "
-            "run the same kshare share-delay command to continue"
-        ) from None
+        raise interrupted("share-delay folders", "share-delay") from None
     table, settings = load_share_delay(out)
     root = out / SHARE_DELAY_DIR
     figs = save_share_delay_figure(table, settings, root)

@@ -70,8 +70,7 @@ from kshare_torch.report.what_to_share import (
 from kshare_torch.runs import load_run
 from trainers.config import ResolvedConfig
 from trainers.folders import check_folder_path, make_folder
-from trainers.run import Interrupted
-from trainers.studies.common import study_base, train_missing
+from trainers.studies.common import interrupted, study_base, train_missing
 
 PARTITIONS = (4, 5, 6)
 """Set-up a: the partitions of cases 4 (pairs), 5 (two groups of 4) and 6 (one group)."""
@@ -240,10 +239,7 @@ def what_to_share(job, out: Path, workers: int = 0) -> tuple[Path, list[str]]:
     try:
         run_what_to_share(job, out, workers or min(os.cpu_count() or 1, 4))
     except KeyboardInterrupt:
-        raise Interrupted(
-            "interrupted; finished what-to-share folders and the last checkpoint are kept: "
-            "run the same kshare what-to-share command to continue"
-        ) from None
+        raise interrupted("what-to-share folders", "what-to-share") from None
     table, settings = load_what_to_share(out)
     root = out / WHAT_TO_SHARE_DIR
     figs = save_what_to_share_figure(table, settings, root)
